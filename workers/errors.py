@@ -1,0 +1,61 @@
+"""The one exception root of paampc.
+
+Every error the product raises on purpose derives from :class:`PaampcError`. Errors carry their
+context as attributes so the edges (HTTP, CLI) can render them without parsing messages.
+"""
+
+from __future__ import annotations
+
+
+class PaampcError(Exception):
+    """Root of every deliberate paampc error."""
+
+    retryable: bool = False
+    """Whether repeating the same operation may succeed (a lost worker, a busy store)."""
+
+
+class InvalidInputError(PaampcError, ValueError):
+    """An input failed validation.
+
+    Attributes:
+        field: dotted name of the offending input (``"x0"``, ``"theta.M"``).
+        reason: why it was rejected, in words a user can act on.
+    """
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+class UnknownSystemError(InvalidInputError):
+    """A system name that is not registered."""
+
+    def __init__(self, name: str, known: list[str]) -> None:
+        super().__init__("system", f"unknown system {name!r}; known systems: {', '.join(known)}")
+        self.name = name
+        self.known = known
+
+
+class DatasetError(PaampcError):
+    """A dataset directory or shard is inconsistent with what was asked of it.
+
+    Attributes:
+        path: the dataset root or shard concerned.
+    """
+
+    def __init__(self, path: str, reason: str) -> None:
+        super().__init__(f"{path}: {reason}")
+        self.path = path
+        self.reason = reason
+
+
+class ShardTaskError(PaampcError):
+    """A shard task died for a reason outside the samples (worker lost, store unwritable)."""
+
+    retryable = True
+
+    def __init__(self, shard_id: str, reason: str) -> None:
+        super().__init__(f"shard {shard_id}: {reason}")
+        self.shard_id = shard_id
+        self.reason = reason

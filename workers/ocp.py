@@ -1,0 +1,215 @@
+"""The parametric OCP of a system as one CasADi NLP: multiple shooting with RK4, soft state
+limits with slacks, the initial state and θ as NLP parameters.
+
+Decision vector w = [X (N+1)·nx | U N·nu | S N·n_soft] (states, inputs, slacks, each row-major
+by node); parameter vector p = [x0 (nx) | θ (n_theta)].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from workers.systems.base import OcpSettings, System
+
+
+def rk4_step(system: System, dt: float, substeps: int) -> ca.Function:
+    """F(x, u, θ) → x⁺: ``substeps`` RK4 steps over ``dt`` seconds with u held constant."""
+    x = ca.SX.sym("x", system.nx)
+    u = ca.SX.sym("u", system.nu)
+    th = ca.SX.sym("theta", system.n_theta)
+    h = dt / substeps
+    xk = x
+    for _ in range(substeps):
+        k1 = system.dynamics(xk, u, th)
+        k2 = system.dynamics(xk + h / 2 * k1, u, th)
+        k3 = system.dynamics(xk + h / 2 * k2, u, th)
+        k4 = system.dynamics(xk + h * k3, u, th)
+        xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("F", [x, u, th], [xk], ["x", "u", "theta"], ["x_next"])
+
+
+@dataclass(frozen=True)
+class VariableLayout:
+    """Index ranges of the blocks of w and p."""
+
+    nx: int
+    nu: int
+    n_theta: int
+    horizon: int
+    n_soft: int
+
+    @property
+    def n_w(self) -> int:
+        return (self.horizon + 1) * self.nx + self.horizon * self.nu + self.horizon * self.n_soft
+
+    @property
+    def x_slice(self) -> slice:
+        return slice(0, (self.horizon + 1) * self.nx)
+
+    @property
+    def u_slice(self) -> slice:
+        start = (self.horizon + 1) * self.nx
+        return slice(start, start + self.horizon * self.nu)
+
+    @property
+    def s_slice(self) -> slice:
+        start = self.u_slice.stop
+        return slice(start, start + self.horizon * self.n_soft)
+
+    @property
+    def theta_slice(self) -> slice:
+        return slice(self.nx, self.nx + self.n_theta)
+
+    def split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X (N+1, nx), U (N, nu), S (N, n_soft)) views of a decision vector."""
+        w = np.asarray(w).ravel()
+        return (
+            w[self.x_slice].reshape(self.horizon + 1, self.nx),
+            w[self.u_slice].reshape(self.horizon, self.nu),
+            w[self.s_slice].reshape(self.horizon, self.n_soft),
+        )
+
+    def join(self, x: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.ravel(x), np.ravel(u), np.ravel(s)])
+
+
+class ParametricOcp:
+    """The NLP  min_w f(w, p)  s.t.  lbg ≤ g(w, p) ≤ ubg,  lbw ≤ w ≤ ubw  for one system.
+
+    Builds the IPOPT solvers (cold and warm-started) and the derivative functions the
+    sensitivity step needs; all are built lazily and once per instance.
+    """
+
+    def __init__(self, system: System, settings: OcpSettings | None = None) -> None:
+        self.system = system
+        self.settings = settings or system.ocp_settings
+        st = self.settings
+        self.layout = VariableLayout(system.nx, system.nu, system.n_theta, st.horizon, len(system.soft_limits))
+        self.step = rk4_step(system, st.dt, st.substeps)
+        self._build()
+
+    def _build(self) -> None:
+        sys, st, lay = self.system, self.settings, self.layout
+        n = st.horizon
+        w = ca.SX.sym("w", lay.n_w)
+        p = ca.SX.sym("p", sys.nx + sys.n_theta)
+        x = ca.reshape(w[lay.x_slice], sys.nx, n + 1)
+        u = ca.reshape(w[lay.u_slice], sys.nu, n)
+        s = ca.reshape(w[lay.s_slice], lay.n_soft, n) if lay.n_soft else None
+        x0, th = p[: sys.nx], p[sys.nx :]
+
+        x_next = self.step.map(n)(x[:, :n], u, ca.repmat(th, 1, n))
+        g = [x[:, 0] - x0, ca.vec(x[:, 1:] - x_next)]
+        lbg = [np.zeros(sys.nx), np.zeros(n * sys.nx)]
+        ubg = [np.zeros(sys.nx), np.zeros(n * sys.nx)]
+        cost = 0
+        for k in range(n):
+            cost += sys.stage_cost(x[:, k], u[:, k])
+        cost += sys.terminal_cost(x[:, n])
+        for j, lim in enumerate(sys.soft_limits):
+            # |x_i,k| ≤ L + s_k at nodes 1..N (node 0 is fixed by p)
+            xi = x[lim.state_index, 1:].T
+            sj = s[j, :].T
+            g += [xi - sj, -xi - sj]
+            lbg += [np.full(n, -np.inf)] * 2
+            ubg += [np.full(n, lim.limit)] * 2
+            cost += st.slack_l1 * ca.sum1(sj) + st.slack_l2 * ca.sumsqr(sj)
+
+        self.w_sym, self.p_sym = w, p
+        self.f_expr, self.g_expr = cost, ca.vertcat(*g)
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        lbw = np.full(lay.n_w, -np.inf)
+        ubw = np.full(lay.n_w, np.inf)
+        lbw[lay.u_slice] = np.tile(sys.u_min, n)
+        ubw[lay.u_slice] = np.tile(sys.u_max, n)
+        lbw[lay.s_slice] = 0.0
+        self.lbw, self.ubw = lbw, ubw
+        self.n_g = self.g_expr.shape[0]
+
+    def _ipopt_options(self, warm: bool) -> dict[str, object]:
+        opts: dict[str, object] = {
+            "ipopt.tol": self.settings.ipopt_tol,
+            "ipopt.max_iter": self.settings.max_iter,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.linear_solver": "mumps",
+            "print_time": False,
+            "error_on_fail": False,
+        }
+        if warm:
+            opts.update(
+                {
+                    "ipopt.warm_start_init_point": "yes",
+                    "ipopt.warm_start_bound_push": 1e-9,
+                    "ipopt.warm_start_mult_bound_push": 1e-9,
+                    "ipopt.mu_init": 1e-6,
+                }
+            )
+        else:
+            opts["ipopt.mu_strategy"] = "adaptive"
+        return opts
+
+    def _nlp(self) -> dict[str, ca.SX]:
+        return {"x": self.w_sym, "p": self.p_sym, "f": self.f_expr, "g": self.g_expr}
+
+    @cached_property
+    def solver(self) -> ca.Function:
+        """IPOPT from a cold start (used for the multi-start)."""
+        return ca.nlpsol("ocp", "ipopt", self._nlp(), self._ipopt_options(warm=False))
+
+    @cached_property
+    def warm_solver(self) -> ca.Function:
+        """IPOPT warm-started from a primal-dual point (finite-difference re-solves, closed loop)."""
+        return ca.nlpsol("ocp_warm", "ipopt", self._nlp(), self._ipopt_options(warm=True))
+
+    @cached_property
+    def derivatives(self) -> ca.Function:
+        """(w, p, lam_g) → (∇_w f, J_g, ∇²_ww L, ∇²_wθ L, ∂g/∂θ, g).
+
+        L = f + lam_gᵀ g (the bound multipliers enter L linearly, so not its second derivatives).
+        """
+        lam_g = ca.SX.sym("lam_g", self.n_g)
+        w, p = self.w_sym, self.p_sym
+        theta = p[self.layout.theta_slice]
+        lag = self.f_expr + ca.dot(lam_g, self.g_expr)
+        grad_f = ca.gradient(self.f_expr, w)
+        jac_g = ca.jacobian(self.g_expr, w)
+        hess, grad_l = ca.hessian(lag, w)
+        # ∂/∂θ of ∇_w L: θ enters p, so differentiate w.r.t. p and keep θ's columns
+        d2_wp = ca.jacobian(grad_l, p)[:, self.layout.theta_slice.start : self.layout.theta_slice.stop]
+        dg_dp = ca.jacobian(self.g_expr, p)[:, self.layout.theta_slice.start : self.layout.theta_slice.stop]
+        del theta
+        return ca.Function(
+            "kkt_derivatives",
+            [w, p, lam_g],
+            [grad_f, jac_g, hess, d2_wp, dg_dp, self.g_expr],
+            ["w", "p", "lam_g"],
+            ["grad_f", "jac_g", "hess", "d2_wtheta", "dg_dtheta", "g"],
+        )
+
+    def rollout(self, x0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """States (N+1, nx) of the OCP's discrete model driven by inputs u (N, nu)."""
+        xs = [np.asarray(x0, dtype=float)]
+        for k in range(u.shape[0]):
+            xs.append(np.asarray(self.step(xs[-1], u[k], theta)).ravel())
+        return np.array(xs)
+
+    def initial_point(
+        self, x0: np.ndarray, u: np.ndarray, theta: np.ndarray, xs: np.ndarray | None = None
+    ) -> np.ndarray:
+        """A primal start w from a guess: the given states (or the rollout of u), slacks at the
+        values those states need."""
+        xs = self.rollout(x0, u, theta) if xs is None else np.asarray(xs, dtype=float)
+        if not np.all(np.isfinite(xs)) or np.max(np.abs(xs)) > 1e3:
+            xs = np.repeat(np.asarray(x0, dtype=float)[None, :], u.shape[0] + 1, axis=0)
+        slacks = np.zeros((u.shape[0], self.layout.n_soft))
+        for j, lim in enumerate(self.system.soft_limits):
+            slacks[:, j] = np.maximum(np.abs(xs[1:, lim.state_index]) - lim.limit, 0.0)
+        return self.layout.join(xs, u, slacks)
+
+    def parameter_vector(self, x0: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.asarray(x0, dtype=float), np.asarray(theta, dtype=float)])

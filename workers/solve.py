@@ -1,0 +1,129 @@
+"""Multi-start solution of the parametric OCP with IPOPT."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from workers.ocp import ParametricOcp
+
+SUCCESS_STATUSES = frozenset({"Solve_Succeeded"})
+"""IPOPT return statuses accepted as a converged local optimum (``Solved_To_Acceptable_Level``
+is not: its loose tolerance would corrupt the active set the sensitivities are read from)."""
+
+
+@dataclass
+class StartRecord:
+    """What one start of the multi-start did."""
+
+    guess: int
+    return_status: str
+    iterations: int
+    cost: float
+    solve_time_s: float
+
+
+@dataclass
+class OcpSolution:
+    """A solution of the OCP at (x0, θ), with how it was found.
+
+    w: (n_w,) primal solution; lam_g: (n_g,) and lam_x: (n_w,) multipliers (CasADi signs:
+    positive at an upper bound, negative at a lower bound).
+    """
+
+    x0: np.ndarray
+    theta: np.ndarray
+    w: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    cost: float
+    return_status: str
+    iterations: int
+    solve_time_s: float
+    """Wall time of all starts together [s]."""
+    starts_used: int
+    starts: list[StartRecord] = field(default_factory=list)
+
+    @property
+    def converged(self) -> bool:
+        return self.return_status in SUCCESS_STATUSES
+
+
+def _call(solver, ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam_g0=None, lam_x0=None):
+    args = {"x0": w0, "p": p, "lbx": ocp.lbw, "ubx": ocp.ubw, "lbg": ocp.lbg, "ubg": ocp.ubg}
+    if lam_g0 is not None:
+        args["lam_g0"] = lam_g0
+        args["lam_x0"] = lam_x0
+    t0 = time.perf_counter()
+    out = solver(**args)
+    elapsed = time.perf_counter() - t0
+    stats = solver.stats()
+    return out, stats, elapsed
+
+
+def solve_ocp(
+    ocp: ParametricOcp,
+    x0: np.ndarray,
+    theta: np.ndarray,
+    seed: int = 0,
+    starts: int | None = None,
+) -> OcpSolution:
+    """Solve the OCP from x0 at θ by deterministic multi-start and keep the lowest cost.
+
+    The system's structured guesses come first, seeded random ones after. Multi-start stops
+    early once ``min_agreeing`` converged starts reach the best cost within ``agree_tol``.
+    x0: (nx,) initial state; theta: (n_theta,) MPC parameters.
+    """
+    st = ocp.settings
+    max_starts = starts or st.starts
+    rng = np.random.default_rng(seed)
+    nominal = ocp.system.theta_nominal
+    guesses = ocp.system.initial_guesses(
+        np.asarray(x0), rng, max_starts, lambda x, u: np.asarray(ocp.step(x, u, nominal)).ravel()
+    )
+    p = ocp.parameter_vector(x0, theta)
+    records: list[StartRecord] = []
+    best = None
+    t_all = time.perf_counter()
+    for i, (u_guess, x_guess) in enumerate(guesses):
+        out, stats, elapsed = _call(ocp.solver, ocp, p, ocp.initial_point(x0, u_guess, theta, x_guess))
+        status = str(stats.get("return_status", "unknown"))
+        cost = float(out["f"])
+        records.append(StartRecord(i, status, int(stats.get("iter_count", -1)), cost, elapsed))
+        if status in SUCCESS_STATUSES and np.isfinite(cost) and (best is None or cost < best[0]):
+            best = (cost, out, stats, status)
+        if best is not None:
+            ok_costs = [r.cost for r in records if r.return_status in SUCCESS_STATUSES]
+            agreeing = sum(abs(c - best[0]) <= st.agree_tol * max(1.0, abs(best[0])) for c in ok_costs)
+            if agreeing >= st.min_agreeing:
+                break
+    total = time.perf_counter() - t_all
+    if best is None:
+        # keep the last start's point so the failure can be inspected; callers check `converged`
+        last = records[-1]
+        return OcpSolution(
+            np.asarray(x0, float), np.asarray(theta, float), np.asarray(out["x"]).ravel(),
+            np.asarray(out["lam_g"]).ravel(), np.asarray(out["lam_x"]).ravel(), last.cost,
+            last.return_status, sum(r.iterations for r in records), total, len(records), records,
+        )
+    cost, out, stats, status = best
+    return OcpSolution(
+        np.asarray(x0, float), np.asarray(theta, float), np.asarray(out["x"]).ravel(),
+        np.asarray(out["lam_g"]).ravel(), np.asarray(out["lam_x"]).ravel(), cost, status,
+        sum(r.iterations for r in records), total, len(records), records,
+    )
+
+
+def resolve_warm(ocp: ParametricOcp, base: OcpSolution, theta: np.ndarray, x0: np.ndarray | None = None) -> OcpSolution:
+    """Re-solve from a neighbouring solution's primal-dual point at a new θ (and x0)."""
+    x0 = base.x0 if x0 is None else np.asarray(x0, float)
+    p = ocp.parameter_vector(x0, theta)
+    out, stats, elapsed = _call(ocp.warm_solver, ocp, p, base.w, base.lam_g, base.lam_x)
+    status = str(stats.get("return_status", "unknown"))
+    rec = StartRecord(-1, status, int(stats.get("iter_count", -1)), float(out["f"]), elapsed)
+    return OcpSolution(
+        x0, np.asarray(theta, float), np.asarray(out["x"]).ravel(), np.asarray(out["lam_g"]).ravel(),
+        np.asarray(out["lam_x"]).ravel(), rec.cost, status, rec.iterations, elapsed, 1, [rec],
+    )

@@ -1,0 +1,219 @@
+"""What a controlled system is to paampc: named states, inputs and MPC parameters, CasADi
+dynamics, the OCP's cost and constraints, the sampling region and a plant simulator."""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from workers.errors import InvalidInputError
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One MPC parameter θ_j."""
+
+    name: str
+    """Identifier used everywhere (API, Parquet metadata, CLI ``--theta NAME=VALUE``)."""
+    unit: str
+    """SI unit of the value."""
+    nominal: float
+    """θ_nom,j: the value the MPC and the sensitivities are computed at."""
+    bound: float
+    """Half-width of the paper's range: random instances draw θ_j in nominal ± bound."""
+    description: str
+    """What the parameter means physically."""
+    physical_min: float = -math.inf
+    """Smallest physically meaningful value; a plant instance is clipped to it."""
+    physical_max: float = math.inf
+    """Largest physically meaningful value; a plant instance is clipped to it."""
+
+
+@dataclass(frozen=True)
+class SamplingRegion:
+    """Axis-aligned box of initial states from which synthesis samples uniformly."""
+
+    lower: tuple[float, ...]
+    """Lower corner, one entry per state, in the state's units."""
+    upper: tuple[float, ...]
+    """Upper corner, one entry per state; strictly above ``lower``."""
+
+    def validate(self, state_names: Sequence[str]) -> None:
+        """Raise :class:`InvalidInputError` if the box does not fit the system's states."""
+        n = len(state_names)
+        if len(self.lower) != n or len(self.upper) != n:
+            raise InvalidInputError("region", f"needs {n} lower and {n} upper values ({', '.join(state_names)})")
+        for name, lo, hi in zip(state_names, self.lower, self.upper, strict=True):
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise InvalidInputError(f"region.{name}", "bounds must be finite")
+            if not lo < hi:
+                raise InvalidInputError(f"region.{name}", f"lower {lo} must be below upper {hi}")
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        """One state drawn uniformly in the box: (nx,) array."""
+        return rng.uniform(np.asarray(self.lower), np.asarray(self.upper))
+
+
+@dataclass(frozen=True)
+class OcpSettings:
+    """Discretisation, cost and solver settings of a system's parametric OCP."""
+
+    dt: float
+    """Control interval [s]; the input is held constant over it."""
+    horizon: int
+    """N: number of control intervals in the prediction horizon."""
+    substeps: int = 2
+    """RK4 steps per control interval in the OCP's integrator."""
+    slack_l1: float = 1e2
+    """Weight of the L1 penalty on soft state-limit violations (exact penalty)."""
+    slack_l2: float = 1e4
+    """Weight of the quadratic penalty on soft state-limit violations."""
+    ipopt_tol: float = 1e-10
+    """IPOPT's ``tol``: tight, because sensitivities read the active set off the solution."""
+    max_iter: int = 400
+    """IPOPT's ``max_iter`` per start."""
+    starts: int = 4
+    """Maximum number of initial guesses tried per sample (deterministic multi-start)."""
+    agree_tol: float = 1e-6
+    """Relative cost difference under which two starts count as the same local optimum;
+    once ``min_agreeing`` starts agree on the best cost, the remaining starts are skipped."""
+    min_agreeing: int = 2
+    """Number of starts that must find the best cost before multi-start stops early."""
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class SoftStateLimit:
+    """|x_i| ≤ limit, softened with a non-negative slack per node."""
+
+    state_index: int
+    limit: float
+
+
+class System(ABC):
+    """A controlled system with parametric dynamics ẋ = f(x, u; θ)."""
+
+    name: str
+    state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
+    input_names: tuple[str, ...]
+    input_units: tuple[str, ...]
+    parameters: tuple[Parameter, ...]
+    u_min: tuple[float, ...]
+    u_max: tuple[float, ...]
+    soft_limits: tuple[SoftStateLimit, ...] = ()
+    default_region: SamplingRegion
+    ocp_settings: OcpSettings
+    angle_states: tuple[int, ...] = ()
+    """Indices of states that are angles (periodic, 2π)."""
+
+    @property
+    def nx(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def nu(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def n_theta(self) -> int:
+        return len(self.parameters)
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.parameters)
+
+    @property
+    def theta_nominal(self) -> np.ndarray:
+        """θ_nom: (n_theta,) array in the order of :attr:`parameters`."""
+        return np.array([p.nominal for p in self.parameters])
+
+    @property
+    def theta_bound(self) -> np.ndarray:
+        """Half-widths of the paper's parameter ranges: (n_theta,) array."""
+        return np.array([p.bound for p in self.parameters])
+
+    @abstractmethod
+    def dynamics(self, x: ca.SX, u: ca.SX, theta: ca.SX) -> ca.SX:
+        """Continuous-time ẋ = f(x, u; θ) as CasADi symbols: (nx,) expression."""
+
+    @abstractmethod
+    def stage_cost(self, x: ca.SX, u: ca.SX) -> ca.SX:
+        """OCP stage cost ℓ(x, u) per control interval (scalar expression)."""
+
+    @abstractmethod
+    def terminal_cost(self, x: ca.SX) -> ca.SX:
+        """OCP terminal cost V_f(x_N) (scalar expression)."""
+
+    def initial_guesses(
+        self,
+        x0: np.ndarray,
+        rng: np.random.Generator,
+        count: int,
+        step: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    ) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """``count`` starts (U (N, nu), X (N+1, nx) or None) for the solver, deterministic in ``rng``.
+
+        X None means: roll the OCP's model out from x0 under U. ``step(x, u)`` is the OCP's
+        discrete model at θ_nom, for guesses that are rollouts of a heuristic controller. The default: zero input first,
+        then uniform random inputs within half the bounds.
+        """
+        n = self.ocp_settings.horizon
+        lo, hi = np.asarray(self.u_min), np.asarray(self.u_max)
+        guesses: list[tuple[np.ndarray, np.ndarray | None]] = [(np.zeros((n, self.nu)), None)]
+        while len(guesses) < count:
+            guesses.append((rng.uniform(0.5 * lo, 0.5 * hi, size=(n, self.nu)), None))
+        return guesses[:count]
+
+    def theta_from_mapping(self, values: Mapping[str, float] | None) -> np.ndarray:
+        """θ as an array from ``{name: value}`` overrides of the nominal values."""
+        theta = self.theta_nominal.copy()
+        names = self.parameter_names
+        for key, value in (values or {}).items():
+            if key not in names:
+                raise InvalidInputError(f"theta.{key}", f"unknown parameter; {self.name} has {', '.join(names)}")
+            if not math.isfinite(value):
+                raise InvalidInputError(f"theta.{key}", "must be a finite number")
+            theta[names.index(key)] = float(value)
+        return theta
+
+    def physical_theta(self, theta: np.ndarray) -> np.ndarray:
+        """θ clipped to physically meaningful values, as a plant instance uses it."""
+        lo = np.array([p.physical_min for p in self.parameters])
+        hi = np.array([p.physical_max for p in self.parameters])
+        return np.clip(theta, lo, hi)
+
+    def random_instance(self, rng: np.random.Generator) -> np.ndarray:
+        """True parameters of a random plant: uniform in θ_nom ± bound, physically clipped."""
+        return self.physical_theta(rng.uniform(self.theta_nominal - self.theta_bound, self.theta_nominal + self.theta_bound))
+
+    def validate_state(self, x0: Sequence[float], field_name: str = "x0") -> np.ndarray:
+        arr = np.asarray(x0, dtype=float)
+        if arr.shape != (self.nx,):
+            raise InvalidInputError(field_name, f"needs {self.nx} values ({', '.join(self.state_names)}), got {arr.size}")
+        if not np.all(np.isfinite(arr)):
+            raise InvalidInputError(field_name, "values must be finite")
+        return arr
+
+    def metadata(self) -> dict[str, object]:
+        """Description stored with datasets and models."""
+        return {
+            "system": self.name,
+            "state_names": list(self.state_names),
+            "state_units": list(self.state_units),
+            "input_names": list(self.input_names),
+            "input_units": list(self.input_units),
+            "parameter_names": list(self.parameter_names),
+            "parameter_units": [p.unit for p in self.parameters],
+            "theta_nominal": self.theta_nominal.tolist(),
+            "theta_bound": self.theta_bound.tolist(),
+            "u_min": list(self.u_min),
+            "u_max": list(self.u_max),
+        }
