@@ -10,7 +10,7 @@ KKT conditions restricted to the active set A):
 
 with the variables on active bounds held fixed. The active set is read from the constraint
 residuals and the multipliers together; a constraint that is both (nearly) active and has a
-(nearly) zero multiplier breaks strict complementarity and the sample is ``degenerate``.
+(nearly) zero multiplier, so that neither clearly dominates the other, breaks strict complementarity and the sample is ``degenerate``.
 """
 
 from __future__ import annotations
@@ -23,11 +23,11 @@ import scipy.linalg as sla
 from workers.ocp import ParametricOcp
 from workers.solve import OcpSolution, resolve_warm
 
-ACTIVE_RESIDUAL_TOL = 1e-6
-"""A bound or inequality is on its boundary when its residual is below this (in its units)."""
-ACTIVE_MULTIPLIER_TOL = 1e-6
-"""A multiplier is clearly non-zero above this; an active constraint with a smaller one fails
-strict complementarity."""
+AMBIGUITY = 1e-3
+"""A bound with residual r ≥ 0 and multiplier |λ| is active when λ/(λ+r) > 1 − AMBIGUITY,
+inactive when it is < AMBIGUITY, and ambiguous in between. At an interior-point solution an
+active constraint has r ≈ μ/λ ≪ λ and an inactive one λ ≈ μ/r ≪ r; a constraint that is
+active with a zero multiplier (strict complementarity fails) ends with r ≈ λ ≈ √μ."""
 LICQ_TOL = 1e-9
 """LICQ holds when the smallest singular value of J_A exceeds this times the largest."""
 
@@ -63,14 +63,14 @@ class SensitivityResult:
 
 
 def _classify(residual: np.ndarray, multiplier: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(active, weakly active) masks from a bound's residual (≥ 0 distance) and |multiplier|."""
-    on_boundary = residual <= ACTIVE_RESIDUAL_TOL
-    strong = multiplier > ACTIVE_MULTIPLIER_TOL
-    active = on_boundary & strong
-    weak = on_boundary & ~strong
-    # A clearly non-zero multiplier away from the boundary means the point is not a KKT point.
-    inconsistent = ~on_boundary & strong & (residual > 1e3 * ACTIVE_RESIDUAL_TOL)
-    return active, weak | inconsistent
+    """(active, ambiguous) masks from a bound's residual r ≥ 0 and its |multiplier|."""
+    residual = np.maximum(residual, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = np.where(np.isfinite(residual), multiplier / (multiplier + residual), 0.0)
+    share = np.nan_to_num(share, nan=0.0)
+    active = share > 1.0 - AMBIGUITY
+    ambiguous = (share >= AMBIGUITY) & ~active
+    return active, ambiguous
 
 
 def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityResult:

@@ -103,7 +103,7 @@ class Cartpole(System):
 
         The swing-up has several local optima (direction of the swing, number of swings), and a
         rollout of zero input seeds the falling trajectory, from which IPOPT finds poor ones or
-        none. So: (1) states moving straight to the nearest upright (θ → 0) in 1 s,
+        none. So: (1) states moving straight to the nearest upright (θ → 0) in 1–2.5 s,
         (2) the same the other way round (θ → ±2π), (3) a rollout of an energy-pumping
         swing-up controller, which is dynamically feasible and converges from any state;
         further starts are family (1)/(2) with a seeded random reach time and input noise.
@@ -123,7 +123,8 @@ class Cartpole(System):
             xs[0] = x0
             return xs
 
-        reach = max(2, int(round(1.0 / st.dt)))
+        # a hanging pole needs about 2.5 times as long as a nearly upright one to get there
+        reach = max(2, int(round((1.0 + 0.75 * (1.0 - np.cos(theta0))) / st.dt)))
         guesses: list[tuple[np.ndarray, np.ndarray | None]] = [
             (np.zeros((n, 1)), towards(0.0, reach)),
             (np.zeros((n, 1)), towards(other, reach)),

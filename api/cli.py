@@ -1,0 +1,194 @@
+"""The ``paampc`` command line: solve one OCP, synthesise a dataset.
+
+Bad arguments print ``paampc: error: ...`` and exit with status 2; a run that fails for
+another reason exits with status 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from workers.errors import PaampcError
+from workers.systems import get_system, system_names
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's own exit code 2, our prefix
+        self.print_usage(sys.stderr)
+        self.exit(2, f"paampc: error: {message}\n")
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"values must be finite, got {text!r}")
+    return values
+
+
+def _assignment(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"value of {name!r} is not a number: {value!r}") from None
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="paampc", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    solve = sub.add_parser("solve", help="solve one OCP and print u*, ∂u*/∂θ and solver figures")
+    solve.add_argument("--system", default="cartpole", choices=system_names())
+    solve.add_argument("--x0", type=_floats, required=True, help="initial state, comma-separated (cartpole: X,TH,V,OM)")
+    solve.add_argument("--theta", type=_assignment, action="append", default=[], metavar="NAME=VALUE",
+                       help="override an MPC parameter (repeatable)")
+    solve.add_argument("--seed", type=int, default=0, help="seed of the multi-start")
+    solve.add_argument("--check", action="store_true", help="also compare ∂u*/∂θ with finite differences")
+    solve.add_argument("--json", action="store_true", help="print JSON (default: a short summary)")
+
+    synth = sub.add_parser("synth", help="synthesise a dataset of OCP solutions on Ray")
+    synth.add_argument("--system", default="cartpole", choices=system_names())
+    synth.add_argument("--samples", type=_positive_int, required=True)
+    synth.add_argument("--shard-size", type=_positive_int, default=100)
+    synth.add_argument("--workers", type=_positive_int, default=2, help="shards in flight (CPUs of a local Ray)")
+    synth.add_argument("--out", type=Path, required=True, help="dataset directory (resumed if it exists)")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--check-fraction", type=_fraction, default=0.05,
+                       help="share of samples checked against finite differences")
+    synth.add_argument("--region-lower", type=_floats, help="lower corner of the sampling box")
+    synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
+    synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
+    synth.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def _cmd_solve(args: argparse.Namespace) -> int:
+    from workers.ocp import ParametricOcp
+    from workers.sample import solve_sample
+
+    system = get_system(args.system)
+    x0 = system.validate_state(args.x0, "--x0")
+    theta = system.theta_from_mapping(dict(args.theta))
+    res = solve_sample(ParametricOcp(system), x0, args.seed, check_fd=args.check, theta=theta)
+    out = {
+        "system": system.name,
+        "x0": x0.tolist(),
+        "theta": dict(zip(system.parameter_names, theta.tolist(), strict=True)),
+        "status": res.status.value,
+        "ipopt_status": res.ipopt_status,
+        "cost": res.cost,
+        "iterations": res.iterations,
+        "starts_used": res.starts_used,
+        "solve_time_s": res.solve_time_s,
+        "sensitivity_time_s": res.sensitivity_time_s,
+        "kkt_residual": res.kkt_residual,
+        "licq": res.licq,
+        "strict_complementarity": res.strict_complementarity,
+        "second_order": res.second_order,
+        "n_active": res.n_active,
+        "n_weakly_active": res.n_weakly_active,
+        "fd_checked": res.fd_checked,
+        "fd_max_rel_error": res.fd_max_rel_error,
+        "u_opt": None if res.u_opt is None else res.u_opt.tolist(),
+        "du_dtheta": None if res.du_dtheta is None else res.du_dtheta.tolist(),
+        "error": res.error,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"status {out['status']} (IPOPT {res.ipopt_status}), cost {res.cost}, {res.starts_used} starts, "
+              f"{res.iterations} iterations, {res.solve_time_s * 1e3:.1f} ms")
+        if res.u_opt is not None:
+            print(f"u0 = {res.u_opt[0].tolist()} V")
+        if res.du_dtheta is not None:
+            print("du0/dtheta = " + ", ".join(f"{n}: {v:.4g}" for n, v in
+                                             zip(system.parameter_names, res.du_dtheta[0, 0], strict=True)))
+        if res.fd_checked:
+            print(f"finite-difference check: max relative error {res.fd_max_rel_error:.2e}")
+    return 0 if res.status.value in ("ok", "degenerate") else 1
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services.synthesis import SynthesisSpec, init_ray, run_synthesis
+
+    if (args.region_lower is None) != (args.region_upper is None):
+        raise SystemExit(_usage_error("--region-lower and --region-upper go together"))
+    region = None if args.region_lower is None else (tuple(args.region_lower), tuple(args.region_upper))
+    out: Path = args.out
+    spec = SynthesisSpec(out.resolve().name, args.system, args.samples, args.shard_size, args.seed, region,
+                         args.check_fraction)
+    spec.validate()
+    init_ray(args.ray_address, num_cpus=args.workers)
+    bar = None if args.no_progress else tqdm(total=spec.samples, unit="sample", dynamic_ncols=True)
+
+    def show(p) -> None:
+        if bar is None:
+            return
+        bar.n = p.samples_done
+        bar.set_postfix(accepted=p.accepted, failed=p.failed, shards=f"{p.shards_done}/{p.shards_total}",
+                        rate=f"{p.rate:.2f}/s")
+        bar.refresh()
+
+    progress = run_synthesis(spec, out, max_in_flight=args.workers, on_progress=show)
+    if bar is not None:
+        bar.close()
+    print(f"dataset {out.resolve()}: {progress.samples_done} samples, {progress.accepted} accepted (ok), "
+          f"{progress.shards_done} shards")
+    return 0
+
+
+def _usage_error(message: str) -> int:
+    print(f"paampc: error: {message}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "solve":
+            return _cmd_solve(args)
+        if args.command == "synth":
+            return _cmd_synth(args)
+    except PaampcError as exc:
+        if isinstance(exc, ValueError):  # invalid input: a usage error
+            return _usage_error(str(exc))
+        print(f"paampc: {exc}", file=sys.stderr)
+        return 1
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

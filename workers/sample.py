@@ -1,0 +1,94 @@
+"""One sample of the synthesis: solve the OCP from a state, compute and grade ∂u*/∂θ."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from workers.ocp import ParametricOcp
+from workers.sensitivity import compute_sensitivities, finite_difference_check
+from workers.solve import solve_ocp
+
+FD_TOLERANCE = 1e-3
+"""A checked sample agrees with finite differences when its max relative error is at most this."""
+
+
+class SampleStatus(StrEnum):
+    """Numerical status of one sample, stored in every row."""
+
+    OK = "ok"
+    """Converged, regular (LICQ, strict complementarity, second order): sensitivities valid."""
+    INFEASIBLE = "infeasible"
+    """IPOPT reported local infeasibility from every start."""
+    DEGENERATE = "degenerate"
+    """Converged, but the solution is not differentiable (or its KKT system is singular):
+    the inputs are stored, the sensitivities are not."""
+    FAILED = "failed"
+    """No start converged (iteration limit, evaluation error, exception)."""
+
+
+@dataclass
+class SampleResult:
+    """Everything stored for one sample; tensors are None unless the status allows them.
+
+    u_opt: (N, nu) V; x_opt: (N+1, nx); du_dtheta: (N, nu, n_theta), input units per unit of θ.
+    """
+
+    x0: np.ndarray
+    status: SampleStatus
+    ipopt_status: str
+    cost: float | None
+    iterations: int
+    starts_used: int
+    solve_time_s: float
+    sensitivity_time_s: float
+    kkt_residual: float | None
+    licq: bool | None
+    strict_complementarity: bool | None
+    second_order: bool | None
+    n_active: int | None
+    n_weakly_active: int | None
+    u_opt: np.ndarray | None = None
+    x_opt: np.ndarray | None = None
+    du_dtheta: np.ndarray | None = None
+    fd_checked: bool = False
+    fd_max_rel_error: float | None = None
+    error: str | None = None
+    """Exception text for status ``failed`` caused by an exception."""
+
+
+def solve_sample(
+    ocp: ParametricOcp, x0: np.ndarray, seed: int, check_fd: bool = False, theta: np.ndarray | None = None
+) -> SampleResult:
+    """Solve from x0 at θ (default θ_nom), compute ∂u*/∂θ, optionally check it by finite
+    differences. Never raises for numerical trouble: it is recorded in the status."""
+    theta = ocp.system.theta_nominal if theta is None else np.asarray(theta, dtype=float)
+    x0 = np.asarray(x0, dtype=float)
+    try:
+        sol = solve_ocp(ocp, x0, theta, seed=seed)
+    except Exception as exc:  # noqa: BLE001 - any solver crash is a per-sample status
+        return SampleResult(x0, SampleStatus.FAILED, "exception", None, 0, 0, 0.0, 0.0, None, None, None, None,
+                            None, None, error=f"{type(exc).__name__}: {exc}")
+    if not sol.converged:
+        statuses = {r.return_status for r in sol.starts}
+        status = SampleStatus.INFEASIBLE if statuses == {"Infeasible_Problem_Detected"} else SampleStatus.FAILED
+        return SampleResult(x0, status, sol.return_status, None, sol.iterations, sol.starts_used, sol.solve_time_s,
+                            0.0, None, None, None, None, None, None)
+    t0 = time.perf_counter()
+    sens = compute_sensitivities(ocp, sol)
+    sens_time = time.perf_counter() - t0
+    xs, us, _ = ocp.layout.split(sol.w)
+    status = SampleStatus.OK if sens.regular else SampleStatus.DEGENERATE
+    result = SampleResult(
+        x0, status, sol.return_status, sol.cost, sol.iterations, sol.starts_used, sol.solve_time_s, sens_time,
+        sens.kkt_residual, sens.licq, sens.strict_complementarity, sens.second_order, sens.n_active,
+        sens.n_weakly_active, u_opt=us.copy(), x_opt=xs.copy(), du_dtheta=sens.du_dtheta if sens.regular else None,
+    )
+    if check_fd and result.du_dtheta is not None:
+        fd = finite_difference_check(ocp, sol, result.du_dtheta)
+        result.fd_checked = True
+        result.fd_max_rel_error = fd.max_rel_error
+    return result

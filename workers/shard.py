@@ -1,0 +1,212 @@
+"""The shard task's numerics: deterministic samples of one shard → one Arrow table.
+
+A shard is a contiguous range of global sample indices of a job. Every sample's initial
+state, multi-start seed and whether it is finite-difference checked derive from
+(job seed, global sample index) alone, so a retried shard reproduces the same rows.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import pyarrow as pa
+
+import workers
+from workers.ocp import ParametricOcp
+from workers.sample import SampleResult, SampleStatus, solve_sample
+from workers.systems import get_system
+from workers.systems.base import SamplingRegion, System
+
+SCHEMA_VERSION = 1
+"""Version of the sample-row layout below; stored in the schema metadata."""
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """What one shard task computes."""
+
+    job_id: str
+    """Dataset / job identifier the rows belong to."""
+    shard_index: int
+    """Position of the shard in the job (0-based)."""
+    first_sample: int
+    """Global index of the shard's first sample."""
+    n_samples: int
+    """Number of samples (rows) in the shard."""
+    seed: int
+    """The job's seed; with the global sample index it fixes every sample."""
+    system: str = "cartpole"
+    """Registered system name."""
+    region: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    """(lower, upper) corners of the sampling box; None: the system's default region."""
+    check_fraction: float = 0.05
+    """Share of samples whose sensitivities are checked against finite differences."""
+
+    @property
+    def shard_id(self) -> str:
+        return f"{self.job_id}/{self.shard_index:06d}"
+
+    def sampling_region(self, system: System) -> SamplingRegion:
+        if self.region is None:
+            return system.default_region
+        return SamplingRegion(tuple(self.region[0]), tuple(self.region[1]))
+
+
+@dataclass
+class ShardResult:
+    """Summary of a finished shard, returned by the task and recorded in the manifest."""
+
+    shard_index: int
+    n_rows: int
+    status_counts: dict[str, int]
+    fd_checked: int
+    fd_passed: int
+    compute_time_s: float
+    solve_time_s: float
+    starts_used: int
+    path: str = ""
+    size_bytes: int = 0
+    node_id: str = ""
+    extra: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def accepted(self) -> int:
+        return self.status_counts.get(SampleStatus.OK.value, 0)
+
+    def to_json(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def sample_rng(seed: int, sample_index: int) -> np.random.Generator:
+    """The generator of one sample, independent of every other sample's."""
+    return np.random.default_rng(np.random.SeedSequence([seed, sample_index]))
+
+
+@lru_cache(maxsize=4)
+def cached_ocp(system_name: str) -> ParametricOcp:
+    """One OCP (and its compiled solvers) per worker process and system."""
+    return ParametricOcp(get_system(system_name))
+
+
+def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
+    """The schema of sample rows, with provenance in its metadata (JSON values)."""
+    sys = ocp.system
+    n, nu, nx, nt = ocp.settings.horizon, sys.nu, sys.nx, sys.n_theta
+    f64 = pa.float64()
+    fields = [
+        pa.field("job_id", pa.string(), nullable=False),
+        pa.field("shard_index", pa.int32(), nullable=False),
+        pa.field("sample_index", pa.int64(), nullable=False),
+        pa.field("seed", pa.int64(), nullable=False),
+        pa.field("x0", pa.fixed_shape_tensor(f64, [nx]), nullable=False),
+        pa.field("u_opt", pa.fixed_shape_tensor(f64, [n, nu])),
+        pa.field("x_opt", pa.fixed_shape_tensor(f64, [n + 1, nx])),
+        pa.field("du_dtheta", pa.fixed_shape_tensor(f64, [n, nu, nt])),
+        pa.field("cost", f64),
+        pa.field("status", pa.string(), nullable=False),
+        pa.field("ipopt_status", pa.string(), nullable=False),
+        pa.field("iterations", pa.int32(), nullable=False),
+        pa.field("starts_used", pa.int32(), nullable=False),
+        pa.field("solve_time_s", f64, nullable=False),
+        pa.field("sensitivity_time_s", f64, nullable=False),
+        pa.field("kkt_residual", f64),
+        pa.field("licq", pa.bool_()),
+        pa.field("strict_complementarity", pa.bool_()),
+        pa.field("second_order", pa.bool_()),
+        pa.field("n_active", pa.int32()),
+        pa.field("n_weakly_active", pa.int32()),
+        pa.field("fd_checked", pa.bool_(), nullable=False),
+        pa.field("fd_max_rel_error", f64),
+        pa.field("error", pa.string()),
+    ]
+    region = spec.sampling_region(sys)
+    meta = {
+        **sys.metadata(),
+        "dt": ocp.settings.dt,
+        "horizon": n,
+        "solver_options": ocp.settings.as_dict(),
+        "region": {"lower": list(region.lower), "upper": list(region.upper)},
+        "job_id": spec.job_id,
+        "seed": spec.seed,
+        "code_version": workers.__version__,
+        "schema_version": SCHEMA_VERSION,
+    }
+    return pa.schema(fields, metadata={"paampc": json.dumps(meta)})
+
+
+def _tensor_column(values: list[np.ndarray | None], typ: pa.FixedShapeTensorType) -> pa.ExtensionArray:
+    size = int(np.prod(typ.shape))
+    flat = np.zeros((len(values), size))
+    mask = np.zeros(len(values), dtype=bool)
+    for i, v in enumerate(values):
+        if v is None:
+            mask[i] = True
+        else:
+            flat[i] = np.asarray(v, dtype=float).ravel()
+    storage = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel(), pa.float64()), size, mask=pa.array(mask))
+    return pa.ExtensionArray.from_storage(typ, storage)
+
+
+def rows_to_table(schema: pa.Schema, spec: ShardSpec, results: list[SampleResult]) -> pa.Table:
+    """Arrow table of a shard's sample results in sample order."""
+    idx = [spec.first_sample + i for i in range(len(results))]
+    cols: dict[str, pa.Array] = {
+        "job_id": pa.array([spec.job_id] * len(results), pa.string()),
+        "shard_index": pa.array([spec.shard_index] * len(results), pa.int32()),
+        "sample_index": pa.array(idx, pa.int64()),
+        "seed": pa.array([spec.seed] * len(results), pa.int64()),
+    }
+    for name in ("x0", "u_opt", "x_opt", "du_dtheta"):
+        cols[name] = _tensor_column([getattr(r, name) for r in results], schema.field(name).type)
+    scalar = [f.name for f in schema if f.name not in cols]
+    for name in scalar:
+        values = [getattr(r, name) for r in results]
+        if name == "status":
+            values = [v.value for v in values]
+        cols[name] = pa.array(values, schema.field(name).type)
+    return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema)
+
+
+def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) -> tuple[pa.Table, ShardResult]:
+    """Solve every sample of a shard; returns its table and summary.
+
+    ``should_stop`` is polled between samples; when it returns True the shard stops early and
+    the partial table is returned (the caller decides whether to commit it).
+    """
+    ocp = cached_ocp(spec.system)
+    sys = ocp.system
+    region = spec.sampling_region(sys)
+    region.validate(sys.state_names)
+    t0 = time.perf_counter()
+    results: list[SampleResult] = []
+    for i in range(spec.n_samples):
+        if should_stop is not None and should_stop():
+            break
+        k = spec.first_sample + i
+        rng = sample_rng(spec.seed, k)
+        x0 = region.sample(rng)
+        solver_seed = int(rng.integers(0, 2**31 - 1))
+        check = bool(rng.random() < spec.check_fraction)
+        results.append(solve_sample(ocp, x0, solver_seed, check_fd=check))
+    table = rows_to_table(arrow_schema(ocp, spec), spec, results)
+    counts: dict[str, int] = {s.value: 0 for s in SampleStatus}
+    for r in results:
+        counts[r.status.value] += 1
+    summary = ShardResult(
+        shard_index=spec.shard_index,
+        n_rows=len(results),
+        status_counts=counts,
+        fd_checked=sum(r.fd_checked for r in results),
+        fd_passed=sum(
+            bool(r.fd_checked and r.fd_max_rel_error is not None and r.fd_max_rel_error <= 1e-3) for r in results
+        ),
+        compute_time_s=time.perf_counter() - t0,
+        solve_time_s=sum(r.solve_time_s for r in results),
+        starts_used=sum(r.starts_used for r in results),
+    )
+    return table, summary
