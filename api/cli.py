@@ -12,8 +12,6 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from workers.errors import PaampcError
 from workers.systems import get_system, system_names
 
@@ -71,8 +69,14 @@ def build_parser() -> argparse.ArgumentParser:
     solve = sub.add_parser("solve", help="solve one OCP and print u*, ∂u*/∂θ and solver figures")
     solve.add_argument("--system", default="cartpole", choices=system_names())
     solve.add_argument("--x0", type=_floats, required=True, help="initial state, comma-separated (cartpole: X,TH,V,OM)")
-    solve.add_argument("--theta", type=_assignment, action="append", default=[], metavar="NAME=VALUE",
-                       help="override an MPC parameter (repeatable)")
+    solve.add_argument(
+        "--theta",
+        type=_assignment,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override an MPC parameter (repeatable)",
+    )
     solve.add_argument("--seed", type=int, default=0, help="seed of the multi-start")
     solve.add_argument("--check", action="store_true", help="also compare ∂u*/∂θ with finite differences")
     solve.add_argument("--json", action="store_true", help="print JSON (default: a short summary)")
@@ -84,8 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--workers", type=_positive_int, default=2, help="shards in flight (CPUs of a local Ray)")
     synth.add_argument("--out", type=Path, required=True, help="dataset directory (resumed if it exists)")
     synth.add_argument("--seed", type=int, default=0)
-    synth.add_argument("--check-fraction", type=_fraction, default=0.05,
-                       help="share of samples checked against finite differences")
+    synth.add_argument(
+        "--check-fraction", type=_fraction, default=0.05, help="share of samples checked against finite differences"
+    )
     synth.add_argument("--region-lower", type=_floats, help="lower corner of the sampling box")
     synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
     synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
@@ -127,13 +132,17 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"status {out['status']} (IPOPT {res.ipopt_status}), cost {res.cost}, {res.starts_used} starts, "
-              f"{res.iterations} iterations, {res.solve_time_s * 1e3:.1f} ms")
+        print(
+            f"status {out['status']} (IPOPT {res.ipopt_status}), cost {res.cost}, {res.starts_used} starts, "
+            f"{res.iterations} iterations, {res.solve_time_s * 1e3:.1f} ms"
+        )
         if res.u_opt is not None:
             print(f"u0 = {res.u_opt[0].tolist()} V")
         if res.du_dtheta is not None:
-            print("du0/dtheta = " + ", ".join(f"{n}: {v:.4g}" for n, v in
-                                             zip(system.parameter_names, res.du_dtheta[0, 0], strict=True)))
+            print(
+                "du0/dtheta = "
+                + ", ".join(f"{n}: {v:.4g}" for n, v in zip(system.parameter_names, res.du_dtheta[0, 0], strict=True))
+            )
         if res.fd_checked:
             print(f"finite-difference check: max relative error {res.fd_max_rel_error:.2e}")
     return 0 if res.status.value in ("ok", "degenerate") else 1
@@ -148,8 +157,9 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         raise SystemExit(_usage_error("--region-lower and --region-upper go together"))
     region = None if args.region_lower is None else (tuple(args.region_lower), tuple(args.region_upper))
     out: Path = args.out
-    spec = SynthesisSpec(out.resolve().name, args.system, args.samples, args.shard_size, args.seed, region,
-                         args.check_fraction)
+    spec = SynthesisSpec(
+        out.resolve().name, args.system, args.samples, args.shard_size, args.seed, region, args.check_fraction
+    )
     spec.validate()
     init_ray(args.ray_address, num_cpus=args.workers)
     bar = None if args.no_progress else tqdm(total=spec.samples, unit="sample", dynamic_ncols=True)
@@ -158,15 +168,18 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         if bar is None:
             return
         bar.n = p.samples_done
-        bar.set_postfix(accepted=p.accepted, failed=p.failed, shards=f"{p.shards_done}/{p.shards_total}",
-                        rate=f"{p.rate:.2f}/s")
+        bar.set_postfix(
+            accepted=p.accepted, failed=p.failed, shards=f"{p.shards_done}/{p.shards_total}", rate=f"{p.rate:.2f}/s"
+        )
         bar.refresh()
 
     progress = run_synthesis(spec, out, max_in_flight=args.workers, on_progress=show)
     if bar is not None:
         bar.close()
-    print(f"dataset {out.resolve()}: {progress.samples_done} samples, {progress.accepted} accepted (ok), "
-          f"{progress.shards_done} shards")
+    print(
+        f"dataset {out.resolve()}: {progress.samples_done} samples, {progress.accepted} accepted (ok), "
+        f"{progress.shards_done} shards"
+    )
     return 0
 
 

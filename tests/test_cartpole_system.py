@@ -9,7 +9,7 @@ import pytest
 from workers.episode import Plant, run_episode
 from workers.errors import InvalidInputError, UnknownSystemError
 from workers.systems import get_system
-from workers.systems.cartpole import G, L_ROD, M_ROD, episode_reward
+from workers.systems.cartpole import L_ROD, M_ROD, G, episode_reward
 
 
 def _f(system, x, u, theta):

@@ -24,12 +24,17 @@ class Plant:
     parameters are clipped to physical values first (see :meth:`System.physical_theta`).
     """
 
-    def __init__(self, system: System, theta_true: np.ndarray | None = None, control_dt: float | None = None,
-                 sim_dt: float = 0.005) -> None:
+    def __init__(
+        self,
+        system: System,
+        theta_true: np.ndarray | None = None,
+        control_dt: float | None = None,
+        sim_dt: float = 0.005,
+    ) -> None:
         self.system = system
         self.theta = system.physical_theta(system.theta_nominal if theta_true is None else np.asarray(theta_true))
         self.control_dt = control_dt or system.ocp_settings.dt
-        substeps = max(1, int(round(self.control_dt / sim_dt)))
+        substeps = max(1, round(self.control_dt / sim_dt))
         self._step: ca.Function = rk4_step(system, self.control_dt, substeps)
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -51,7 +56,7 @@ class Episode:
 def run_episode(plant: Plant, policy: Policy, x0: np.ndarray, duration: float) -> Episode:
     """Run ``policy`` on ``plant`` from x0 for ``duration`` seconds, inputs clipped to bounds."""
     sys = plant.system
-    n_steps = int(round(duration / plant.control_dt))
+    n_steps = round(duration / plant.control_dt)
     lo, hi = np.asarray(sys.u_min), np.asarray(sys.u_max)
     xs = [np.asarray(x0, dtype=float)]
     us = []
@@ -103,6 +108,16 @@ class MpcPolicy:
             self.previous = full
             return ocp.layout.split(full.w)[1][0]
         w = np.asarray(sol["x"]).ravel()
-        self.previous = OcpSolution(x, self.theta, w, np.asarray(sol["lam_g"]).ravel(),
-                                    np.asarray(sol["lam_x"]).ravel(), float(sol["f"]), "Solve_Succeeded", 0, 0.0, 1)
+        self.previous = OcpSolution(
+            x,
+            self.theta,
+            w,
+            np.asarray(sol["lam_g"]).ravel(),
+            np.asarray(sol["lam_x"]).ravel(),
+            float(sol["f"]),
+            "Solve_Succeeded",
+            0,
+            0.0,
+            1,
+        )
         return ocp.layout.split(w)[1][0]

@@ -174,7 +174,6 @@ class ParametricOcp:
         """
         lam_g = ca.SX.sym("lam_g", self.n_g)
         w, p = self.w_sym, self.p_sym
-        theta = p[self.layout.theta_slice]
         lag = self.f_expr + ca.dot(lam_g, self.g_expr)
         grad_f = ca.gradient(self.f_expr, w)
         jac_g = ca.jacobian(self.g_expr, w)
@@ -182,7 +181,6 @@ class ParametricOcp:
         # ∂/∂θ of ∇_w L: θ enters p, so differentiate w.r.t. p and keep θ's columns
         d2_wp = ca.jacobian(grad_l, p)[:, self.layout.theta_slice.start : self.layout.theta_slice.stop]
         dg_dp = ca.jacobian(self.g_expr, p)[:, self.layout.theta_slice.start : self.layout.theta_slice.stop]
-        del theta
         return ca.Function(
             "kkt_derivatives",
             [w, p, lam_g],

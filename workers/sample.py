@@ -69,23 +69,66 @@ def solve_sample(
     x0 = np.asarray(x0, dtype=float)
     try:
         sol = solve_ocp(ocp, x0, theta, seed=seed)
-    except Exception as exc:  # noqa: BLE001 - any solver crash is a per-sample status
-        return SampleResult(x0, SampleStatus.FAILED, "exception", None, 0, 0, 0.0, 0.0, None, None, None, None,
-                            None, None, error=f"{type(exc).__name__}: {exc}")
+    except Exception as exc:
+        return SampleResult(
+            x0,
+            SampleStatus.FAILED,
+            "exception",
+            None,
+            0,
+            0,
+            0.0,
+            0.0,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+            error=f"{type(exc).__name__}: {exc}",
+        )
     if not sol.converged:
         statuses = {r.return_status for r in sol.starts}
         status = SampleStatus.INFEASIBLE if statuses == {"Infeasible_Problem_Detected"} else SampleStatus.FAILED
-        return SampleResult(x0, status, sol.return_status, None, sol.iterations, sol.starts_used, sol.solve_time_s,
-                            0.0, None, None, None, None, None, None)
+        return SampleResult(
+            x0,
+            status,
+            sol.return_status,
+            None,
+            sol.iterations,
+            sol.starts_used,
+            sol.solve_time_s,
+            0.0,
+            None,
+            None,
+            None,
+            None,
+            None,
+            None,
+        )
     t0 = time.perf_counter()
     sens = compute_sensitivities(ocp, sol)
     sens_time = time.perf_counter() - t0
     xs, us, _ = ocp.layout.split(sol.w)
     status = SampleStatus.OK if sens.regular else SampleStatus.DEGENERATE
     result = SampleResult(
-        x0, status, sol.return_status, sol.cost, sol.iterations, sol.starts_used, sol.solve_time_s, sens_time,
-        sens.kkt_residual, sens.licq, sens.strict_complementarity, sens.second_order, sens.n_active,
-        sens.n_weakly_active, u_opt=us.copy(), x_opt=xs.copy(), du_dtheta=sens.du_dtheta if sens.regular else None,
+        x0,
+        status,
+        sol.return_status,
+        sol.cost,
+        sol.iterations,
+        sol.starts_used,
+        sol.solve_time_s,
+        sens_time,
+        sens.kkt_residual,
+        sens.licq,
+        sens.strict_complementarity,
+        sens.second_order,
+        sens.n_active,
+        sens.n_weakly_active,
+        u_opt=us.copy(),
+        x_opt=xs.copy(),
+        du_dtheta=sens.du_dtheta if sens.regular else None,
     )
     if check_fd and result.du_dtheta is not None:
         fd = finite_difference_check(ocp, sol, result.du_dtheta)

@@ -9,8 +9,9 @@ KKT conditions restricted to the active set A):
     [ J_A        0   ] [ dλ/dθ ] = − [ ∂g_A/∂θ ]
 
 with the variables on active bounds held fixed. The active set is read from the constraint
-residuals and the multipliers together; a constraint that is both (nearly) active and has a
-(nearly) zero multiplier, so that neither clearly dominates the other, breaks strict complementarity and the sample is ``degenerate``.
+residuals and the multipliers together; a constraint whose residual and multiplier are both
+near zero, so that neither clearly dominates the other, breaks strict complementarity and the
+sample is ``degenerate``.
 """
 
 from __future__ import annotations
@@ -127,7 +128,7 @@ def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityRe
     null_dim = n_f - m
     if licq:
         # one SVD gives LICQ and a null-space basis for the second-order check
-        u_, s_, vt = np.linalg.svd(j_a, full_matrices=True)
+        _, s_, vt = np.linalg.svd(j_a, full_matrices=True)
         licq = bool(s_.size == 0 or s_[-1] > LICQ_TOL * s_[0])
         if licq:
             z = vt[m:].T

@@ -104,15 +104,31 @@ def solve_ocp(
         # keep the last start's point so the failure can be inspected; callers check `converged`
         last = records[-1]
         return OcpSolution(
-            np.asarray(x0, float), np.asarray(theta, float), np.asarray(out["x"]).ravel(),
-            np.asarray(out["lam_g"]).ravel(), np.asarray(out["lam_x"]).ravel(), last.cost,
-            last.return_status, sum(r.iterations for r in records), total, len(records), records,
+            np.asarray(x0, float),
+            np.asarray(theta, float),
+            np.asarray(out["x"]).ravel(),
+            np.asarray(out["lam_g"]).ravel(),
+            np.asarray(out["lam_x"]).ravel(),
+            last.cost,
+            last.return_status,
+            sum(r.iterations for r in records),
+            total,
+            len(records),
+            records,
         )
     cost, out, stats, status = best
     return OcpSolution(
-        np.asarray(x0, float), np.asarray(theta, float), np.asarray(out["x"]).ravel(),
-        np.asarray(out["lam_g"]).ravel(), np.asarray(out["lam_x"]).ravel(), cost, status,
-        sum(r.iterations for r in records), total, len(records), records,
+        np.asarray(x0, float),
+        np.asarray(theta, float),
+        np.asarray(out["x"]).ravel(),
+        np.asarray(out["lam_g"]).ravel(),
+        np.asarray(out["lam_x"]).ravel(),
+        cost,
+        status,
+        sum(r.iterations for r in records),
+        total,
+        len(records),
+        records,
     )
 
 
@@ -124,6 +140,15 @@ def resolve_warm(ocp: ParametricOcp, base: OcpSolution, theta: np.ndarray, x0: n
     status = str(stats.get("return_status", "unknown"))
     rec = StartRecord(-1, status, int(stats.get("iter_count", -1)), float(out["f"]), elapsed)
     return OcpSolution(
-        x0, np.asarray(theta, float), np.asarray(out["x"]).ravel(), np.asarray(out["lam_g"]).ravel(),
-        np.asarray(out["lam_x"]).ravel(), rec.cost, status, rec.iterations, elapsed, 1, [rec],
+        x0,
+        np.asarray(theta, float),
+        np.asarray(out["x"]).ravel(),
+        np.asarray(out["lam_g"]).ravel(),
+        np.asarray(out["lam_x"]).ravel(),
+        rec.cost,
+        status,
+        rec.iterations,
+        elapsed,
+        1,
+        [rec],
     )

@@ -192,12 +192,16 @@ class System(ABC):
 
     def random_instance(self, rng: np.random.Generator) -> np.ndarray:
         """True parameters of a random plant: uniform in θ_nom ± bound, physically clipped."""
-        return self.physical_theta(rng.uniform(self.theta_nominal - self.theta_bound, self.theta_nominal + self.theta_bound))
+        return self.physical_theta(
+            rng.uniform(self.theta_nominal - self.theta_bound, self.theta_nominal + self.theta_bound)
+        )
 
     def validate_state(self, x0: Sequence[float], field_name: str = "x0") -> np.ndarray:
         arr = np.asarray(x0, dtype=float)
         if arr.shape != (self.nx,):
-            raise InvalidInputError(field_name, f"needs {self.nx} values ({', '.join(self.state_names)}), got {arr.size}")
+            raise InvalidInputError(
+                field_name, f"needs {self.nx} values ({', '.join(self.state_names)}), got {arr.size}"
+            )
         if not np.all(np.isfinite(arr)):
             raise InvalidInputError(field_name, "values must be finite")
         return arr

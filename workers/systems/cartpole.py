@@ -30,8 +30,14 @@ UPRIGHT_BAND = np.deg2rad(15.0)
 PARAMETERS = (
     Parameter("m_add", "kg", 0.0, 0.016, "mass added at the tip of the rod", physical_min=-M_ROD * 0.5),
     Parameter("M", "kg", 0.7213426947227305, 0.4, "cart mass plus motor equivalent mass", physical_min=0.05),
-    Parameter("C1", "N s/m", -7.92204723902305, 2.0, "velocity coefficient of the cart force (back-EMF and friction)",
-              physical_max=0.0),
+    Parameter(
+        "C1",
+        "N s/m",
+        -7.92204723902305,
+        2.0,
+        "velocity coefficient of the cart force (back-EMF and friction)",
+        physical_max=0.0,
+    ),
     Parameter("C2", "N/V", 1.3002429170001302, 0.4, "motor constant: cart force per volt", physical_min=0.05),
     Parameter("C3", "N m s/rad", 0.0002073799633807001, 0.008, "rotary joint friction of the pole", physical_min=0.0),
 )
@@ -62,7 +68,7 @@ class Cartpole(System):
     terminal_factor = 10.0
 
     def dynamics(self, x: ca.SX, u: ca.SX, theta: ca.SX) -> ca.SX:
-        pos, ang, vel, omg = x[0], x[1], x[2], x[3]
+        _pos, ang, vel, omg = x[0], x[1], x[2], x[3]
         m_add, cart_m, c1, c2, c3 = theta[0], theta[1], theta[2], theta[3], theta[4]
         m = m_add + M_ROD
         length = (L_ROD / 2 * M_ROD + L_ROD * m_add) / m
@@ -124,7 +130,7 @@ class Cartpole(System):
             return xs
 
         # a hanging pole needs about 2.5 times as long as a nearly upright one to get there
-        reach = max(2, int(round((1.0 + 0.75 * (1.0 - np.cos(theta0))) / st.dt)))
+        reach = max(2, round((1.0 + 0.75 * (1.0 - np.cos(theta0))) / st.dt))
         guesses: list[tuple[np.ndarray, np.ndarray | None]] = [
             (np.zeros((n, 1)), towards(0.0, reach)),
             (np.zeros((n, 1)), towards(other, reach)),
@@ -158,6 +164,7 @@ class Cartpole(System):
             us.append([u])
             xs.append(np.asarray(step(x, np.array([u]))).ravel())
         return np.array(us), np.array(xs)
+
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
     """Angle mapped into [-π, π)."""

@@ -1,0 +1,78 @@
+"""Shard rows, their schema and the atomic commit protocol of the dataset store."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from services.dataset_store import Dataset
+from workers.errors import DatasetError, InvalidInputError
+from workers.shard import ShardSpec, run_shard
+
+
+@pytest.fixture(scope="module")
+def shard():
+    return run_shard(ShardSpec("t", shard_index=1, first_sample=3, n_samples=3, seed=11, check_fraction=1.0))
+
+
+def test_rows_schema_and_tensors_survive_parquet(shard, tmp_path):
+    table, summary = shard
+    path = tmp_path / "s.parquet"
+    pq.write_table(table, path)
+    back = pq.read_table(path)
+    assert back.num_rows == 3 and summary.n_rows == 3
+    assert back.column("sample_index").to_pylist() == [3, 4, 5]
+    du_type = back.schema.field("du_dtheta").type
+    assert isinstance(du_type, pa.FixedShapeTensorType) and du_type.shape == [40, 1, 5]
+    meta = json.loads(back.schema.metadata[b"paampc"])
+    assert meta["parameter_names"] == ["m_add", "M", "C1", "C2", "C3"]
+    assert meta["system"] == "cartpole" and meta["horizon"] == 40 and meta["seed"] == 11
+    frame = back.to_pandas()
+    assert set(frame["status"]) <= {"ok", "degenerate", "infeasible", "failed"}
+    ok = frame["status"] == "ok"
+    arr = back.column("du_dtheta").combine_chunks()
+    for i, is_ok in enumerate(ok):
+        assert arr[i].is_valid == is_ok  # failed and degenerate samples have null sensitivities, never NaN
+    assert frame.loc[ok, "fd_checked"].all()
+    assert (frame.loc[ok, "fd_max_rel_error"] <= 1e-3).mean() >= 0.5
+
+
+def test_shard_is_deterministic(shard):
+    again, _ = run_shard(ShardSpec("t", shard_index=1, first_sample=3, n_samples=3, seed=11, check_fraction=1.0))
+    a, b = shard[0], again
+    np.testing.assert_array_equal(
+        a.column("x0").combine_chunks().to_numpy_ndarray(), b.column("x0").combine_chunks().to_numpy_ndarray()
+    )
+    assert a.column("cost").to_pylist() == b.column("cost").to_pylist()
+
+
+def test_commit_is_exclusive_and_orphans_are_invisible(shard, tmp_path):
+    table, summary = shard
+    ds = Dataset(tmp_path / "d")
+    ds.create_or_verify({"samples": 3})
+    first = ds.commit_shard(1, table, summary.to_json())
+    second = ds.commit_shard(1, table.slice(0, 1), summary.to_json())  # a late duplicate attempt
+    assert second == first
+    assert len(list(ds.shard_dir.glob("*.parquet"))) == 1
+    (ds.shard_dir / ".shard-000002.crashed.parquet.tmp").write_bytes(b"partial")  # a crash mid-write
+    (ds.shard_dir / "shard-000002.orphan.parquet").write_bytes(b"never committed")
+    assert list(ds.manifest()) == [1]
+    assert ds.read_table().num_rows == 3
+
+
+def test_dataset_spec_mismatch_is_refused(tmp_path):
+    ds = Dataset(tmp_path / "d")
+    ds.create_or_verify({"samples": 10, "seed": 0})
+    ds.create_or_verify({"samples": 10, "seed": 0})
+    with pytest.raises(DatasetError, match="seed"):
+        ds.create_or_verify({"samples": 10, "seed": 1})
+
+
+def test_bad_region_is_rejected():
+    with pytest.raises(InvalidInputError) as err:
+        run_shard(ShardSpec("t", 0, 0, 1, 0, region=((0.1, -1, -1, -1), (-0.1, 1, 1, 1))))
+    assert err.value.field == "region.x" and "below" in err.value.reason
