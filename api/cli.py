@@ -151,6 +151,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
 def _cmd_synth(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from services.dataset_store import Dataset
     from services.synthesis import SynthesisSpec, init_ray, run_synthesis
 
     if (args.region_lower is None) != (args.region_upper is None):
@@ -161,6 +162,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         out.resolve().name, args.system, args.samples, args.shard_size, args.seed, region, args.check_fraction
     )
     spec.validate()
+    Dataset(out).create_or_verify(spec.to_json())  # refuse a mismatching directory before starting Ray
     init_ray(args.ray_address, num_cpus=args.workers)
     bar = None if args.no_progress else tqdm(total=spec.samples, unit="sample", dynamic_ncols=True)
 
