@@ -10,7 +10,7 @@ import casadi as ca
 import numpy as np
 
 from workers.ocp import ParametricOcp, rk4_step
-from workers.solve import OcpSolution, _call, solve_ocp
+from workers.solve import OcpSolution, call_solver, solve_ocp
 from workers.systems.base import System
 
 Policy = Callable[[np.ndarray], np.ndarray]
@@ -99,7 +99,7 @@ class MpcPolicy:
         sol = None
         if self.previous is not None:
             p = ocp.parameter_vector(x, self.theta)
-            out, stats, _ = _call(ocp.solver, ocp, p, self._shifted_start(x))
+            out, stats, _ = call_solver(ocp.solver, ocp, p, self._shifted_start(x))
             if stats.get("return_status") == "Solve_Succeeded":
                 sol = out
         if sol is None:

@@ -40,17 +40,17 @@ class SampleResult:
     x0: np.ndarray
     status: SampleStatus
     ipopt_status: str
-    cost: float | None
-    iterations: int
-    starts_used: int
-    solve_time_s: float
-    sensitivity_time_s: float
-    kkt_residual: float | None
-    licq: bool | None
-    strict_complementarity: bool | None
-    second_order: bool | None
-    n_active: int | None
-    n_weakly_active: int | None
+    iterations: int = 0
+    starts_used: int = 0
+    solve_time_s: float = 0.0
+    cost: float | None = None
+    sensitivity_time_s: float = 0.0
+    kkt_residual: float | None = None
+    licq: bool | None = None
+    strict_complementarity: bool | None = None
+    second_order: bool | None = None
+    n_active: int | None = None
+    n_weakly_active: int | None = None
     u_opt: np.ndarray | None = None
     x_opt: np.ndarray | None = None
     du_dtheta: np.ndarray | None = None
@@ -69,43 +69,12 @@ def solve_sample(
     x0 = np.asarray(x0, dtype=float)
     try:
         sol = solve_ocp(ocp, x0, theta, seed=seed)
-    except Exception as exc:
-        return SampleResult(
-            x0,
-            SampleStatus.FAILED,
-            "exception",
-            None,
-            0,
-            0,
-            0.0,
-            0.0,
-            None,
-            None,
-            None,
-            None,
-            None,
-            None,
-            error=f"{type(exc).__name__}: {exc}",
-        )
+    except Exception as exc:  # any solver crash is a per-sample status, not a shard failure
+        return SampleResult(x0, SampleStatus.FAILED, "exception", error=f"{type(exc).__name__}: {exc}")
     if not sol.converged:
         statuses = {r.return_status for r in sol.starts}
         status = SampleStatus.INFEASIBLE if statuses == {"Infeasible_Problem_Detected"} else SampleStatus.FAILED
-        return SampleResult(
-            x0,
-            status,
-            sol.return_status,
-            None,
-            sol.iterations,
-            sol.starts_used,
-            sol.solve_time_s,
-            0.0,
-            None,
-            None,
-            None,
-            None,
-            None,
-            None,
-        )
+        return SampleResult(x0, status, sol.return_status, sol.iterations, sol.starts_used, sol.solve_time_s)
     t0 = time.perf_counter()
     sens = compute_sensitivities(ocp, sol)
     sens_time = time.perf_counter() - t0
@@ -115,17 +84,17 @@ def solve_sample(
         x0,
         status,
         sol.return_status,
-        sol.cost,
         sol.iterations,
         sol.starts_used,
         sol.solve_time_s,
-        sens_time,
-        sens.kkt_residual,
-        sens.licq,
-        sens.strict_complementarity,
-        sens.second_order,
-        sens.n_active,
-        sens.n_weakly_active,
+        cost=sol.cost,
+        sensitivity_time_s=sens_time,
+        kkt_residual=sens.kkt_residual,
+        licq=sens.licq,
+        strict_complementarity=sens.strict_complementarity,
+        second_order=sens.second_order,
+        n_active=sens.n_active,
+        n_weakly_active=sens.n_weakly_active,
         u_opt=us.copy(),
         x_opt=xs.copy(),
         du_dtheta=sens.du_dtheta if sens.regular else None,

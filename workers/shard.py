@@ -18,7 +18,7 @@ import pyarrow as pa
 
 import workers
 from workers.ocp import ParametricOcp
-from workers.sample import SampleResult, SampleStatus, solve_sample
+from workers.sample import FD_TOLERANCE, SampleResult, SampleStatus, solve_sample
 from workers.systems import get_system
 from workers.systems.base import SamplingRegion, System
 
@@ -203,7 +203,8 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
         status_counts=counts,
         fd_checked=sum(r.fd_checked for r in results),
         fd_passed=sum(
-            bool(r.fd_checked and r.fd_max_rel_error is not None and r.fd_max_rel_error <= 1e-3) for r in results
+            bool(r.fd_checked and r.fd_max_rel_error is not None and r.fd_max_rel_error <= FD_TOLERANCE)
+            for r in results
         ),
         compute_time_s=time.perf_counter() - t0,
         solve_time_s=sum(r.solve_time_s for r in results),

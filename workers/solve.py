@@ -51,7 +51,8 @@ class OcpSolution:
         return self.return_status in SUCCESS_STATUSES
 
 
-def _call(solver, ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam_g0=None, lam_x0=None):
+def call_solver(solver, ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam_g0=None, lam_x0=None):
+    """One IPOPT call with all bounds passed explicitly; returns (outputs, stats, wall time [s])."""
     args = {"x0": w0, "p": p, "lbx": ocp.lbw, "ubx": ocp.ubw, "lbg": ocp.lbg, "ubg": ocp.ubg}
     if lam_g0 is not None:
         args["lam_g0"] = lam_g0
@@ -88,7 +89,7 @@ def solve_ocp(
     best = None
     t_all = time.perf_counter()
     for i, (u_guess, x_guess) in enumerate(guesses):
-        out, stats, elapsed = _call(ocp.solver, ocp, p, ocp.initial_point(x0, u_guess, theta, x_guess))
+        out, stats, elapsed = call_solver(ocp.solver, ocp, p, ocp.initial_point(x0, u_guess, theta, x_guess))
         status = str(stats.get("return_status", "unknown"))
         cost = float(out["f"])
         records.append(StartRecord(i, status, int(stats.get("iter_count", -1)), cost, elapsed))
@@ -100,23 +101,10 @@ def solve_ocp(
             if agreeing >= st.min_agreeing:
                 break
     total = time.perf_counter() - t_all
-    if best is None:
-        # keep the last start's point so the failure can be inspected; callers check `converged`
-        last = records[-1]
-        return OcpSolution(
-            np.asarray(x0, float),
-            np.asarray(theta, float),
-            np.asarray(out["x"]).ravel(),
-            np.asarray(out["lam_g"]).ravel(),
-            np.asarray(out["lam_x"]).ravel(),
-            last.cost,
-            last.return_status,
-            sum(r.iterations for r in records),
-            total,
-            len(records),
-            records,
-        )
-    cost, out, stats, status = best
+    # without a converged start keep the last start's point, so the failure can be inspected
+    cost, out, status = (
+        (best[0], best[1], best[3]) if best is not None else (records[-1].cost, out, records[-1].return_status)
+    )
     return OcpSolution(
         np.asarray(x0, float),
         np.asarray(theta, float),
@@ -136,7 +124,7 @@ def resolve_warm(ocp: ParametricOcp, base: OcpSolution, theta: np.ndarray, x0: n
     """Re-solve from a neighbouring solution's primal-dual point at a new θ (and x0)."""
     x0 = base.x0 if x0 is None else np.asarray(x0, float)
     p = ocp.parameter_vector(x0, theta)
-    out, stats, elapsed = _call(ocp.warm_solver, ocp, p, base.w, base.lam_g, base.lam_x)
+    out, stats, elapsed = call_solver(ocp.warm_solver, ocp, p, base.w, base.lam_g, base.lam_x)
     status = str(stats.get("return_status", "unknown"))
     rec = StartRecord(-1, status, int(stats.get("iter_count", -1)), float(out["f"]), elapsed)
     return OcpSolution(
