@@ -19,7 +19,7 @@ import ray
 
 from services.dataset_store import Dataset, ManifestEntry
 from workers.errors import InvalidInputError
-from workers.shard import ShardSpec, run_shard
+from workers.shard import ShardSpec, run_shard, sampling_region
 from workers.systems import get_system
 
 
@@ -50,10 +50,7 @@ class SynthesisSpec:
             raise InvalidInputError("shard_size", "must be a positive integer")
         if not 0.0 <= self.check_fraction <= 1.0:
             raise InvalidInputError("check_fraction", "must lie in [0, 1]")
-        if self.region is not None:
-            ShardSpec(self.job_id, 0, 0, 1, self.seed, self.system, self.region).sampling_region(system).validate(
-                system.state_names
-            )
+        sampling_region(system, self.region)
 
     @property
     def n_shards(self) -> int:

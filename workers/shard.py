@@ -52,9 +52,14 @@ class ShardSpec:
         return f"{self.job_id}/{self.shard_index:06d}"
 
     def sampling_region(self, system: System) -> SamplingRegion:
-        if self.region is None:
-            return system.default_region
-        return SamplingRegion(tuple(self.region[0]), tuple(self.region[1]))
+        return sampling_region(system, self.region)
+
+
+def sampling_region(system: System, region: tuple[tuple[float, ...], tuple[float, ...]] | None) -> SamplingRegion:
+    """The validated sampling box (lower, upper), or the system's default for None."""
+    box = system.default_region if region is None else SamplingRegion(tuple(region[0]), tuple(region[1]))
+    box.validate(system.state_names)
+    return box
 
 
 @dataclass
@@ -181,7 +186,6 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
     ocp = cached_ocp(spec.system)
     sys = ocp.system
     region = spec.sampling_region(sys)
-    region.validate(sys.state_names)
     t0 = time.perf_counter()
     results: list[SampleResult] = []
     for i in range(spec.n_samples):
