@@ -71,8 +71,10 @@ def main() -> None:
     init_ray(num_cpus=2)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
+        # warm both workers (process start, OCP build) so that neither timed phase pays for it
+        _phase(root, "warmup", 4, 2, 0.0, seed=0)
         p1, wall1, _ = _phase(root, "one", args.samples, 1, args.check_fraction, seed=1)
-        p2, wall2, table = _phase(root, "two", 2 * args.samples, 2, args.check_fraction, seed=2)
+        p2, wall2, table = _phase(root, "two", 2 * args.samples, 2, args.check_fraction, seed=1)
         _, _, checked = _phase(root, "fd", args.fd_samples, 2, 1.0, seed=3)
     status = table.column("status").to_pylist()
     n = len(status)

@@ -75,9 +75,32 @@ class SynthesisSpec:
         return data
 
 
-def synthesize_shard(spec: ShardSpec, dataset_root: str) -> dict[str, object]:
-    """Body of the Ray task: solve a shard and commit it; returns its manifest entry as JSON."""
-    table, summary = run_shard(spec)
+@ray.remote(num_cpus=0)
+class CancelFlags:
+    """Which jobs have been cancelled, for shard tasks to poll between samples."""
+
+    def __init__(self) -> None:
+        self._cancelled: set[str] = set()
+
+    def set(self, job_ids: list[str]) -> None:
+        self._cancelled = set(job_ids)
+
+    def is_cancelled(self, job_id: str) -> bool:
+        return job_id in self._cancelled
+
+
+def synthesize_shard(spec: ShardSpec, dataset_root: str, cancel_flags=None) -> dict[str, object]:
+    """Body of the Ray task: solve a shard and commit it; returns its manifest entry as JSON,
+    or ``{"cancelled": True}`` when the job was cancelled mid-shard (nothing is committed)."""
+    should_stop = None
+    if cancel_flags is not None:
+
+        def should_stop() -> bool:
+            return bool(ray.get(cancel_flags.is_cancelled.remote(spec.job_id)))
+
+    table, summary = run_shard(spec, should_stop)
+    if table.num_rows < spec.n_samples:
+        return {"cancelled": True, "shard_index": spec.shard_index}
     summary.node_id = ray.get_runtime_context().get_node_id() if ray.is_initialized() else ""
     summary.extra["pid"] = os.getpid()
     entry = Dataset(Path(dataset_root)).commit_shard(spec.shard_index, table, summary.to_json())
@@ -86,6 +109,8 @@ def synthesize_shard(spec: ShardSpec, dataset_root: str) -> dict[str, object]:
 
 # Worker deaths are retried by Ray (system failures); application errors are per-sample statuses.
 shard_task = ray.remote(num_cpus=1, max_retries=3)(synthesize_shard)
+# The service's scheduler counts attempts itself, durably, so its tasks are not retried by Ray.
+scheduled_shard_task = ray.remote(num_cpus=1, max_retries=0)(synthesize_shard)
 
 
 def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:

@@ -59,3 +59,33 @@ class ShardTaskError(PaampcError):
         super().__init__(f"shard {shard_id}: {reason}")
         self.shard_id = shard_id
         self.reason = reason
+
+
+class NotFoundError(PaampcError):
+    """An id that names nothing.
+
+    Attributes:
+        kind: what was looked up (``"job"``, ``"dataset"``, ``"shard"``).
+        id: the id as given.
+    """
+
+    def __init__(self, kind: str, id: str) -> None:
+        super().__init__(f"{kind} {id!r} not found")
+        self.kind = kind
+        self.id = id
+
+
+class ConflictError(PaampcError):
+    """A request that contradicts the current state (cancelling a finished job, reusing an
+    idempotency key with another body).
+
+    Attributes:
+        kind, id: the object concerned; state: its current state; reason: the conflict.
+    """
+
+    def __init__(self, kind: str, id: str, state: str, reason: str) -> None:
+        super().__init__(f"{kind} {id!r} is {state}: {reason}")
+        self.kind = kind
+        self.id = id
+        self.state = state
+        self.reason = reason

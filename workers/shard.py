@@ -10,13 +10,14 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
 import pyarrow as pa
 
 import workers
+from workers.errors import InvalidInputError
 from workers.ocp import ParametricOcp
 from workers.sample import FD_TOLERANCE, SampleResult, SampleStatus, solve_sample
 from workers.systems import get_system
@@ -46,6 +47,8 @@ class ShardSpec:
     """(lower, upper) corners of the sampling box; None: the system's default region."""
     check_fraction: float = 0.05
     """Share of samples whose sensitivities are checked against finite differences."""
+    solver_options: tuple[tuple[str, float], ...] = ()
+    """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs."""
 
     @property
     def shard_id(self) -> str:
@@ -92,10 +95,17 @@ def sample_rng(seed: int, sample_index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, sample_index]))
 
 
-@lru_cache(maxsize=4)
-def cached_ocp(system_name: str) -> ParametricOcp:
-    """One OCP (and its compiled solvers) per worker process and system."""
-    return ParametricOcp(get_system(system_name))
+@lru_cache(maxsize=8)
+def cached_ocp(system_name: str, solver_options: tuple[tuple[str, float], ...] = ()) -> ParametricOcp:
+    """One OCP (and its compiled solvers) per worker process, system and solver options."""
+    system = get_system(system_name)
+    settings = system.ocp_settings
+    if solver_options:
+        unknown = sorted(set(dict(solver_options)) - set(settings.as_dict()))
+        if unknown:
+            raise InvalidInputError("options", f"unknown solver options: {', '.join(unknown)}")
+        settings = replace(settings, **dict(solver_options))
+    return ParametricOcp(system, settings)
 
 
 def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
@@ -183,7 +193,7 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
     ``should_stop`` is polled between samples; when it returns True the shard stops early and
     the partial table is returned (the caller decides whether to commit it).
     """
-    ocp = cached_ocp(spec.system)
+    ocp = cached_ocp(spec.system, spec.solver_options)
     sys = ocp.system
     region = spec.sampling_region(sys)
     t0 = time.perf_counter()

@@ -57,7 +57,7 @@ class Cartpole(System):
     soft_limits = (SoftStateLimit(state_index=0, limit=TRACK_LIMIT),)
     default_region = SamplingRegion(lower=(-0.35, -np.pi, -1.2, -10.0), upper=(0.35, np.pi, 1.2, 10.0))
     # max_iter 80: a start that needs more is almost always heading for a poor optimum (bench/synthesis.py)
-    ocp_settings = OcpSettings(dt=0.1, horizon=40, substeps=2, starts=3, max_iter=80)
+    ocp_settings = OcpSettings(dt=0.1, horizon=40, substeps=1, starts=3, max_iter=80)
     angle_states = (1,)
 
     # Cost weights: a periodic angle term so that a swing-up to θ = ±2π costs the same as to 0.

@@ -1,0 +1,351 @@
+"""Durable job queue: jobs and their shards in SQL (SQLite by default, PostgreSQL by URL).
+
+Every method commits before it returns, so what it reports is on disk. Progress is derived
+from the shard records, never kept in memory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import uuid
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+from alembic import command
+from alembic.config import Config
+from sqlalchemy import Engine, create_engine, event, func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from services.models import JobRow, JobState, ShardRow, ShardState, utcnow
+from workers.errors import ConflictError, NotFoundError
+
+MIGRATIONS = Path(__file__).with_name("migrations")
+
+
+def make_engine(url: str) -> Engine:
+    """An engine for ``url``; SQLite gets WAL, foreign keys and a busy timeout so that the API
+    and the scheduler threads can share it."""
+    if url.startswith("sqlite"):
+        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+
+        @event.listens_for(engine, "connect")
+        def _pragmas(dbapi_conn, _record) -> None:  # pragma: no cover - trivial
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA synchronous=FULL")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.close()
+
+        return engine
+    return create_engine(url, pool_pre_ping=True)
+
+
+def migrate(engine: Engine) -> None:
+    """Bring the schema to the newest revision (a later version opens an older database)."""
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "head")
+
+
+@dataclass(frozen=True)
+class JobProgress:
+    """Counts derived from durable shard records."""
+
+    samples_total: int
+    samples_done: int
+    accepted: int
+    failed: int
+    shards_total: int
+    shards_done: int
+    shards_running: int
+    shards_failed: int
+    rate: float
+    """Samples per second since the job started (0 before it starts)."""
+    eta_s: float | None
+    """Seconds to completion at that rate, None when unknown."""
+
+
+def request_hash(body: dict) -> str:
+    return hashlib.sha256(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()
+
+
+class JobStore:
+    """Jobs and shards; the only code that writes them."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.engine = make_engine(url)
+        migrate(self.engine)
+        self._session = sessionmaker(self.engine, expire_on_commit=False)
+
+    def session(self) -> Session:
+        return self._session()
+
+    # -- jobs -------------------------------------------------------------------------------
+
+    def create_job(self, spec: dict, dataset_root: str, idempotency_key: str | None = None) -> tuple[JobRow, bool]:
+        """Insert a job and its shards; returns (job, created). With an idempotency key that
+        was used before, returns the first job if the body is the same, else ConflictError."""
+        digest = request_hash(spec)
+        if idempotency_key is not None:
+            existing = self._by_key(idempotency_key)
+            if existing is not None:
+                return self._same_or_conflict(existing, digest), False
+        job_id = uuid.uuid4().hex[:16]
+        with self.session() as s:
+            seq = (s.scalar(select(func.max(JobRow.seq))) or 0) + 1
+            job = JobRow(
+                id=job_id,
+                system=spec["system"],
+                samples=spec["samples"],
+                shard_size=spec["shard_size"],
+                seed=spec["seed"],
+                check_fraction=spec["check_fraction"],
+                region=spec.get("region"),
+                options=spec.get("options") or {},
+                priority=spec.get("priority", 0),
+                state=JobState.QUEUED.value,
+                dataset_uri=str(Path(dataset_root) / job_id),
+                idempotency_key=idempotency_key,
+                request_hash=digest,
+                cancel_requested=False,
+                created_at=utcnow(),
+                seq=seq,
+            )
+            s.add(job)
+            n_shards = math.ceil(job.samples / job.shard_size)
+            for i in range(n_shards):
+                first = i * job.shard_size
+                s.add(
+                    ShardRow(
+                        job_id=job_id,
+                        index=i,
+                        first_sample=first,
+                        n_samples=min(job.shard_size, job.samples - first),
+                        state=ShardState.QUEUED.value,
+                        attempts=0,
+                        n_rows=0,
+                        accepted=0,
+                        failed_samples=0,
+                        status_counts={},
+                        size_bytes=0,
+                    )
+                )
+            try:
+                s.commit()
+            except IntegrityError:
+                s.rollback()
+                if idempotency_key is None:
+                    raise
+                existing = self._by_key(idempotency_key)  # a concurrent submission won the race
+                assert existing is not None
+                return self._same_or_conflict(existing, digest), False
+            return job, True
+
+    def _by_key(self, key: str) -> JobRow | None:
+        with self.session() as s:
+            return s.scalar(select(JobRow).where(JobRow.idempotency_key == key))
+
+    @staticmethod
+    def _same_or_conflict(job: JobRow, digest: str) -> JobRow:
+        if job.request_hash != digest:
+            raise ConflictError("job", job.id, job.state, "this Idempotency-Key was used with a different body")
+        return job
+
+    def get_job(self, job_id: str) -> JobRow:
+        with self.session() as s:
+            job = s.get(JobRow, job_id)
+            if job is None:
+                raise NotFoundError("job", job_id)
+            return job
+
+    def list_jobs(self, state: str | None = None, limit: int = 50, offset: int = 0) -> tuple[list[JobRow], int]:
+        with self.session() as s:
+            q = select(JobRow)
+            count_q = select(func.count()).select_from(JobRow)
+            if state is not None:
+                q = q.where(JobRow.state == state)
+                count_q = count_q.where(JobRow.state == state)
+            rows = list(s.scalars(q.order_by(JobRow.seq.desc()).limit(limit).offset(offset)))
+            return rows, int(s.scalar(count_q) or 0)
+
+    def shards(self, job_id: str) -> list[ShardRow]:
+        with self.session() as s:
+            return list(s.scalars(select(ShardRow).where(ShardRow.job_id == job_id).order_by(ShardRow.index)))
+
+    def request_cancel(self, job_id: str) -> JobRow:
+        """Mark a job for cancellation: queued shards are cancelled at once, running ones stop
+        between samples. A finished job cannot be cancelled."""
+        with self.session() as s:
+            job = s.get(JobRow, job_id, with_for_update=True)
+            if job is None:
+                raise NotFoundError("job", job_id)
+            if JobState(job.state).finished:
+                raise ConflictError("job", job_id, job.state, "a finished job cannot be cancelled")
+            job.cancel_requested = True
+            s.execute(
+                update(ShardRow)
+                .where(ShardRow.job_id == job_id, ShardRow.state == ShardState.QUEUED.value)
+                .values(state=ShardState.CANCELLED.value, finished_at=utcnow())
+            )
+            s.commit()
+        self.refresh_job_state(job_id)
+        return self.get_job(job_id)
+
+    def progress(self, job: JobRow, shards: list[ShardRow] | None = None) -> JobProgress:
+        shards = self.shards(job.id) if shards is None else shards
+        done = [sh for sh in shards if sh.state == ShardState.SUCCEEDED.value]
+        samples_done = sum(sh.n_rows for sh in done)
+        rate = 0.0
+        if job.started_at is not None and samples_done:
+            end = job.finished_at or utcnow()
+            elapsed = (_aware(end) - _aware(job.started_at)).total_seconds()
+            rate = samples_done / elapsed if elapsed > 0 else 0.0
+        remaining = job.samples - samples_done
+        return JobProgress(
+            samples_total=job.samples,
+            samples_done=samples_done,
+            accepted=sum(sh.accepted for sh in done),
+            failed=sum(sh.failed_samples for sh in done),
+            shards_total=len(shards),
+            shards_done=len(done),
+            shards_running=sum(sh.state == ShardState.RUNNING.value for sh in shards),
+            shards_failed=sum(sh.state == ShardState.FAILED.value for sh in shards),
+            rate=rate,
+            eta_s=(remaining / rate) if rate > 0 and not JobState(job.state).finished else None,
+        )
+
+    # -- scheduler side ---------------------------------------------------------------------
+
+    def requeue_running(self) -> int:
+        """After a restart or shutdown: shards marked running have no task any more."""
+        with self.session() as s:
+            res = s.execute(
+                update(ShardRow).where(ShardRow.state == ShardState.RUNNING.value).values(state=ShardState.QUEUED.value)
+            )
+            s.commit()
+            return res.rowcount or 0
+
+    def next_shards(self, limit: int) -> list[tuple[JobRow, ShardRow]]:
+        """Up to ``limit`` queued shards, highest priority first, then first come first served."""
+        if limit <= 0:
+            return []
+        with self.session() as s:
+            q = (
+                select(JobRow, ShardRow)
+                .join(ShardRow, ShardRow.job_id == JobRow.id)
+                .where(ShardRow.state == ShardState.QUEUED.value, JobRow.cancel_requested.is_(False))
+                .where(JobRow.state.in_([JobState.QUEUED.value, JobState.RUNNING.value]))
+                .order_by(JobRow.priority.desc(), JobRow.seq, ShardRow.index)
+                .limit(limit)
+            )
+            return [(j, sh) for j, sh in s.execute(q).all()]
+
+    def mark_running(self, job_id: str, index: int) -> ShardRow:
+        with self.session() as s:
+            sh = self._shard(s, job_id, index)
+            sh.state = ShardState.RUNNING.value
+            sh.attempts += 1
+            sh.started_at = utcnow()
+            job = s.get(JobRow, job_id)
+            assert job is not None
+            if job.state == JobState.QUEUED.value:
+                job.state = JobState.RUNNING.value
+                job.started_at = job.started_at or utcnow()
+            s.commit()
+            return sh
+
+    def mark_succeeded(self, job_id: str, index: int, entry: dict) -> None:
+        summary = entry["summary"]
+        counts = summary["status_counts"]
+        with self.session() as s:
+            sh = self._shard(s, job_id, index)
+            sh.state = ShardState.SUCCEEDED.value
+            sh.n_rows = int(entry["n_rows"])
+            sh.accepted = int(counts.get("ok", 0))
+            sh.failed_samples = int(counts.get("failed", 0)) + int(counts.get("infeasible", 0))
+            sh.status_counts = dict(counts)
+            sh.file = entry["file"]
+            sh.size_bytes = int(entry["size_bytes"])
+            sh.node_id = summary.get("node_id") or None
+            sh.last_error = None
+            sh.finished_at = utcnow()
+            s.commit()
+        self.refresh_job_state(job_id)
+
+    def mark_attempt_failed(self, job_id: str, index: int, error: str, max_attempts: int) -> ShardState:
+        """Record a lost attempt: the shard is queued again, or fails with its job after
+        ``max_attempts``."""
+        with self.session() as s:
+            sh = self._shard(s, job_id, index)
+            sh.last_error = error
+            if sh.attempts >= max_attempts:
+                sh.state = ShardState.FAILED.value
+                sh.finished_at = utcnow()
+                job = s.get(JobRow, job_id)
+                assert job is not None
+                job.error = f"shard {index} failed after {sh.attempts} attempts: {error}"
+            else:
+                sh.state = ShardState.QUEUED.value
+            state = ShardState(sh.state)
+            s.commit()
+        self.refresh_job_state(job_id)
+        return state
+
+    def mark_cancelled(self, job_id: str, index: int) -> None:
+        with self.session() as s:
+            sh = self._shard(s, job_id, index)
+            sh.state = ShardState.CANCELLED.value
+            sh.finished_at = utcnow()
+            s.commit()
+        self.refresh_job_state(job_id)
+
+    def refresh_job_state(self, job_id: str) -> JobRow:
+        """Derive the job's state from its shards (and its cancel request)."""
+        with self.session() as s:
+            job = s.get(JobRow, job_id, with_for_update=True)
+            if job is None:
+                raise NotFoundError("job", job_id)
+            if s.scalar(
+                select(func.count()).where(ShardRow.job_id == job_id, ShardRow.state == ShardState.FAILED.value)
+            ):
+                # a job with a failed shard cannot succeed: stop the rest of it
+                s.execute(
+                    update(ShardRow)
+                    .where(ShardRow.job_id == job_id, ShardRow.state == ShardState.QUEUED.value)
+                    .values(state=ShardState.CANCELLED.value, finished_at=utcnow())
+                )
+                job.cancel_requested = True
+            states = set(s.scalars(select(ShardRow.state).where(ShardRow.job_id == job_id)))
+            new = job.state
+            if not states & {ShardState.QUEUED.value, ShardState.RUNNING.value}:
+                if ShardState.FAILED.value in states:
+                    new = JobState.FAILED.value
+                elif states <= {ShardState.SUCCEEDED.value}:
+                    new = JobState.SUCCEEDED.value
+                else:
+                    new = JobState.CANCELLED.value
+            if new != job.state:
+                job.state = new
+                if JobState(new).finished:
+                    job.finished_at = utcnow()
+            s.commit()
+            return job
+
+    @staticmethod
+    def _shard(s: Session, job_id: str, index: int) -> ShardRow:
+        sh = s.scalar(select(ShardRow).where(ShardRow.job_id == job_id, ShardRow.index == index))
+        if sh is None:
+            raise NotFoundError("shard", f"{job_id}/{index}")
+        return sh
+
+
+def _aware(ts: datetime) -> datetime:
+    """SQLite returns naive datetimes for timezone-aware columns; they were stored as UTC."""
+    return ts if ts.tzinfo is not None else ts.replace(tzinfo=UTC)
