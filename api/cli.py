@@ -1,4 +1,4 @@
-"""The ``paampc`` command line: solve one OCP, synthesise a dataset.
+"""The ``paampc`` command line: solve one OCP, synthesise a dataset, run the service.
 
 Bad arguments print ``paampc: error: ...`` and exit with status 2; a run that fails for
 another reason exits with status 1.
@@ -95,6 +95,23 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
     synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
     synth.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    serve = sub.add_parser("serve", help="run the REST API, the scheduler and (by default) a local Ray instance")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path("./paampc-data"),
+        help="embedded defaults live here: paampc.db and datasets/",
+    )
+    serve.add_argument("--database-url", default=None, help="SQLAlchemy URL (default: SQLite under --data-dir)")
+    serve.add_argument("--store", default=None, help="dataset store root shared by all Ray nodes")
+    serve.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
+    serve.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of the local Ray instance")
+    serve.add_argument("--max-in-flight", type=_positive_int, default=None, help="shards at once (default: CPUs)")
+    serve.add_argument("--max-attempts", type=_positive_int, default=3, help="attempts per shard")
+    serve.add_argument("--demo", action="store_true", help="submit a small cartpole demo job at start-up (once)")
     return parser
 
 
@@ -185,6 +202,47 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import logging
+
+    import uvicorn
+
+    from api.app import create_app
+    from api.schemas import JobCreate
+    from services.service import ServiceSettings, SynthesisService
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    log = logging.getLogger("paampc.serve")
+    settings = ServiceSettings(
+        data_dir=args.data_dir,
+        database_url=args.database_url,
+        store=args.store,
+        ray_address=args.ray_address,
+        num_cpus=args.num_cpus,
+        max_in_flight=args.max_in_flight,
+        max_attempts=args.max_attempts,
+    )
+    _ = settings.store_root  # reject an unsupported store before starting anything
+    service = SynthesisService(settings)
+    url = f"http://{args.host}:{args.port}"
+    log.info("job store: %s", settings.resolved_database_url)
+    log.info("dataset store: %s", service.store_root)
+    log.info("ray: %s", settings.ray_address or "local instance")
+    if args.demo:
+        demo = JobCreate(system="cartpole", samples=100, shard_size=10, seed=0)
+        job, _ = service.jobs.create_job(demo.store_spec(), str(service.store_root), "paampc-demo-v1")
+        log.info("demo job %s: %s/api/v1/jobs/%s", job.id, url, job.id)
+    log.info("API on %s (docs %s/docs); Ctrl-C stops and re-queues running shards", url, url)
+    try:
+        uvicorn.run(create_app(service=service), host=args.host, port=args.port, log_level="warning")
+    except KeyboardInterrupt:  # uvicorn re-raises the captured Ctrl-C after its graceful shutdown
+        pass
+    finally:
+        service.close()
+        log.info("stopped; running shards were queued again")
+    return 0
+
+
 def _usage_error(message: str) -> int:
     print(f"paampc: error: {message}", file=sys.stderr)
     return 2
@@ -197,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_solve(args)
         if args.command == "synth":
             return _cmd_synth(args)
+        if args.command == "serve":
+            return _cmd_serve(args)
     except PaampcError as exc:
         if isinstance(exc, ValueError):  # invalid input: a usage error
             return _usage_error(str(exc))

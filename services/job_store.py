@@ -205,7 +205,7 @@ class JobStore:
         rate = 0.0
         if job.started_at is not None and samples_done:
             end = job.finished_at or utcnow()
-            elapsed = (_aware(end) - _aware(job.started_at)).total_seconds()
+            elapsed = (as_utc(end) - as_utc(job.started_at)).total_seconds()
             rate = samples_done / elapsed if elapsed > 0 else 0.0
         remaining = job.samples - samples_done
         return JobProgress(
@@ -274,7 +274,6 @@ class JobStore:
             sh.file = entry["file"]
             sh.size_bytes = int(entry["size_bytes"])
             sh.node_id = summary.get("node_id") or None
-            sh.last_error = None
             sh.finished_at = utcnow()
             s.commit()
         self.refresh_job_state(job_id)
@@ -346,6 +345,6 @@ class JobStore:
         return sh
 
 
-def _aware(ts: datetime) -> datetime:
+def as_utc(ts: datetime) -> datetime:
     """SQLite returns naive datetimes for timezone-aware columns; they were stored as UTC."""
     return ts if ts.tzinfo is not None else ts.replace(tzinfo=UTC)

@@ -1,0 +1,161 @@
+"""The FastAPI application: jobs and datasets under /api/v1, OpenAPI at /docs."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, Response
+from fastapi.responses import FileResponse, HTMLResponse
+
+import workers
+from api.errors import install_error_handlers
+from api.schemas import DatasetOut, ErrorOut, JobCreate, JobOut, JobPage, JobStateName
+from services.job_store import as_utc
+from services.models import JobRow
+from services.service import ServiceSettings, SynthesisService
+
+ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}}
+
+
+def get_service(request: Request) -> SynthesisService:
+    return request.app.state.service
+
+
+Service = Annotated[SynthesisService, Depends(get_service)]
+
+
+def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -> JobOut:
+    shards = service.jobs.shards(job.id)
+    progress = service.jobs.progress(job, shards)
+    return JobOut(
+        id=job.id,
+        state=job.state,  # type: ignore[arg-type]
+        system=job.system,
+        samples=job.samples,
+        shard_size=job.shard_size,
+        seed=job.seed,
+        check_fraction=job.check_fraction,
+        priority=job.priority,
+        region=job.region,
+        options=job.options or {},
+        error=job.error,
+        cancel_requested=job.cancel_requested,
+        created_at=as_utc(job.created_at),
+        started_at=job.started_at and as_utc(job.started_at),
+        finished_at=job.finished_at and as_utc(job.finished_at),
+        dataset_id=job.id,
+        progress=progress.__dict__,
+        shards=[
+            {
+                "index": sh.index,
+                "state": sh.state,
+                "attempts": sh.attempts,
+                "n_samples": sh.n_samples,
+                "n_rows": sh.n_rows,
+                "accepted": sh.accepted,
+                "last_error": sh.last_error,
+                "node_id": sh.node_id,
+                "status_counts": sh.status_counts or {},
+            }
+            for sh in shards
+        ]
+        if with_shards
+        else None,
+    )
+
+
+jobs = APIRouter(prefix="/jobs", tags=["jobs"], responses=ERRORS)
+
+
+@jobs.post("", status_code=201, response_model=JobOut)
+def submit_job(
+    body: JobCreate,
+    service: Service,
+    response: Response,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> JobOut:
+    """Queue a synthesis job. With an ``Idempotency-Key`` a repeat returns the first job (200)."""
+    job, created = service.jobs.create_job(body.store_spec(), str(service.store_root), idempotency_key)
+    if not created:
+        response.status_code = 200
+    response.headers["Location"] = f"/api/v1/jobs/{job.id}"
+    return job_out(service, job)
+
+
+@jobs.get("", response_model=JobPage)
+def list_jobs(
+    service: Service,
+    state: JobStateName | None = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> JobPage:
+    rows, total = service.jobs.list_jobs(state, limit, offset)
+    return JobPage(items=[job_out(service, j) for j in rows], total=total, limit=limit, offset=offset)
+
+
+@jobs.get("/{job_id}", response_model=JobOut)
+def get_job(job_id: str, service: Service) -> JobOut:
+    return job_out(service, service.jobs.get_job(job_id), with_shards=True)
+
+
+@jobs.post("/{job_id}/cancel", response_model=JobOut)
+def cancel_job(job_id: str, service: Service) -> JobOut:
+    """Cancel a queued or running job; running shards stop between samples, committed
+    shards stay readable. A finished job gives 409."""
+    return job_out(service, service.jobs.request_cancel(job_id), with_shards=True)
+
+
+datasets = APIRouter(prefix="/datasets", tags=["datasets"], responses=ERRORS)
+
+
+@datasets.get("/{dataset_id}", response_model=DatasetOut)
+def get_dataset(dataset_id: str, service: Service) -> DatasetOut:
+    return DatasetOut(**service.dataset_summary(dataset_id))
+
+
+@datasets.get("/{dataset_id}/shards/{index}", response_class=FileResponse)
+def download_shard(dataset_id: str, index: int, service: Service) -> FileResponse:
+    """The committed Parquet file of one shard."""
+    path = service.shard_file(dataset_id, index)
+    return FileResponse(path, media_type="application/vnd.apache.parquet", filename=path.name)
+
+
+def create_app(settings: ServiceSettings | None = None, service: SynthesisService | None = None) -> FastAPI:
+    """The app; it owns a service built from ``settings`` unless one is handed in."""
+    owned = service is None
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        app.state.service = service or SynthesisService(settings or ServiceSettings())
+        try:
+            yield
+        finally:
+            if owned:
+                app.state.service.close()
+
+    app = FastAPI(
+        title="paampc",
+        version=workers.__version__,
+        lifespan=lifespan,
+        description="Parameter-adaptive approximate MPC: synthesis, training and tuning.",
+    )
+    install_error_handlers(app)
+    api = APIRouter(prefix="/api/v1")
+    api.include_router(jobs)
+    api.include_router(datasets)
+
+    @api.get("/health", tags=["meta"])
+    def health() -> dict[str, str]:
+        return {"status": "ok", "version": workers.__version__}
+
+    app.include_router(api)
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    def index() -> str:
+        return (
+            "<!doctype html><title>paampc</title><h1>paampc</h1>"
+            "<p>Jobs: <a href='/api/v1/jobs'>/api/v1/jobs</a> · API docs: <a href='/docs'>/docs</a></p>"
+        )
+
+    return app

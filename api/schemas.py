@@ -1,0 +1,157 @@
+"""The client–server contract: request and response bodies of the REST API (pydantic v2)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from workers.systems import get_system, system_names
+
+JobStateName = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Region(Strict):
+    """Box of initial states, one entry per state of the system, in its units."""
+
+    lower: list[float] = Field(description="lower corner")
+    upper: list[float] = Field(description="upper corner, strictly above lower")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> Region:
+        if len(self.lower) != len(self.upper):
+            raise ValueError("lower and upper need the same number of values")
+        for i, (lo, hi) in enumerate(zip(self.lower, self.upper, strict=True)):
+            if not lo < hi:
+                raise ValueError(f"entry {i}: lower {lo} must be below upper {hi}")
+        return self
+
+
+class SolverOptions(Strict):
+    """Overrides of the system's OCP solver settings; unknown names are rejected."""
+
+    starts: int | None = Field(None, ge=1, le=32, description="maximum starts of the multi-start")
+    max_iter: int | None = Field(None, ge=5, le=5000, description="IPOPT iterations per start")
+    ipopt_tol: float | None = Field(None, ge=1e-14, le=1e-6, description="IPOPT tol")
+
+    def overrides(self) -> dict[str, float]:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
+class JobCreate(Strict):
+    """A synthesis job."""
+
+    system: str = Field(description="registered system name", examples=["cartpole"])
+    samples: int = Field(gt=0, le=50_000_000, description="number of sampled states (rows)")
+    shard_size: int = Field(100, gt=0, le=100_000, description="samples per shard")
+    seed: int = Field(0, ge=0, lt=2**31, description="seed of the whole job")
+    region: Region | None = Field(None, description="sampling box; default: the system's")
+    check_fraction: float = Field(0.05, ge=0.0, le=1.0, description="share of samples checked by finite differences")
+    priority: int = Field(
+        0, ge=-100, le=100, description="higher runs first; equal priorities are first come first served"
+    )
+    options: SolverOptions = Field(default_factory=SolverOptions)
+
+    @field_validator("system")
+    @classmethod
+    def _known_system(cls, value: str) -> str:
+        if value not in system_names():
+            raise ValueError(f"unknown system {value!r}; known systems: {', '.join(system_names())}")
+        return value
+
+    @model_validator(mode="after")
+    def _region_fits(self) -> JobCreate:
+        if self.region is not None:
+            names = get_system(self.system).state_names
+            if len(self.region.lower) != len(names):
+                raise ValueError(f"region needs {len(names)} values per corner ({', '.join(names)})")
+        return self
+
+    def store_spec(self) -> dict[str, Any]:
+        data = self.model_dump()
+        data["options"] = self.options.overrides()
+        return data
+
+
+class JobProgressOut(BaseModel):
+    samples_total: int
+    samples_done: int
+    accepted: int
+    failed: int
+    shards_total: int
+    shards_done: int
+    shards_running: int
+    shards_failed: int
+    rate: float = Field(description="samples per second since the job started")
+    eta_s: float | None = Field(description="seconds to completion at that rate")
+
+
+class ShardOut(BaseModel):
+    index: int
+    state: str
+    attempts: int
+    n_samples: int
+    n_rows: int
+    accepted: int
+    last_error: str | None
+    node_id: str | None
+    status_counts: dict[str, int]
+
+
+class JobOut(BaseModel):
+    id: str
+    state: JobStateName
+    system: str
+    samples: int
+    shard_size: int
+    seed: int
+    check_fraction: float
+    priority: int
+    region: dict[str, list[float]] | None
+    options: dict[str, float]
+    error: str | None
+    cancel_requested: bool
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    dataset_id: str
+    progress: JobProgressOut
+    shards: list[ShardOut] | None = None
+
+
+class JobPage(BaseModel):
+    items: list[JobOut]
+    total: int
+    limit: int
+    offset: int
+
+
+class DatasetShardOut(BaseModel):
+    index: int
+    file: str
+    uri: str
+    download: str
+    rows: int
+    size_bytes: int
+
+
+class DatasetOut(BaseModel):
+    id: str
+    job_state: str
+    rows: int
+    status_counts: dict[str, int]
+    shards: list[DatasetShardOut]
+    arrow_schema: list[dict[str, str]]
+    metadata: dict[str, Any]
+
+
+class ErrorOut(BaseModel):
+    """Every 4xx body: what failed, where, and why."""
+
+    error: str
+    detail: list[dict[str, Any]] | str

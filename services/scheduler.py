@@ -1,0 +1,142 @@
+"""Scheduler: moves queued shards onto Ray, records every outcome durably, retries lost
+attempts, stops cancelled jobs, and resumes whatever a restart left behind.
+
+All state lives in the job store; the scheduler's memory holds only the object refs of the
+tasks it has in flight, so killing it loses nothing but those attempts, which it re-runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+import ray
+from ray.exceptions import RayError, RayTaskError
+
+from services.dataset_store import Dataset
+from services.job_store import JobStore
+from services.models import JobRow, ShardRow
+from services.synthesis import CancelFlags, SynthesisSpec, scheduled_shard_task
+from workers.shard import ShardSpec
+
+log = logging.getLogger("paampc.scheduler")
+
+
+def job_spec(job: JobRow) -> SynthesisSpec:
+    region = None if job.region is None else (tuple(job.region["lower"]), tuple(job.region["upper"]))
+    return SynthesisSpec(job.id, job.system, job.samples, job.shard_size, job.seed, region, job.check_fraction)
+
+
+def shard_spec(job: JobRow, shard: ShardRow) -> ShardSpec:
+    spec = job_spec(job).shard(shard.index)
+    options = tuple(sorted((k, v) for k, v in (job.options or {}).items()))
+    return ShardSpec(**{**spec.__dict__, "solver_options": options})
+
+
+class Scheduler:
+    """Runs in a thread of the service process.
+
+    max_in_flight: shards running at once; None follows the cluster's CPU count.
+    max_attempts: attempts per shard before the shard and its job fail.
+    """
+
+    def __init__(self, store: JobStore, max_in_flight: int | None = None, max_attempts: int = 3,
+                 poll_s: float = 0.25) -> None:
+        self.store = store
+        self.max_in_flight = max_in_flight
+        self.max_attempts = max_attempts
+        self.poll_s = poll_s
+        self._in_flight: dict[ray.ObjectRef, tuple[str, int]] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._flags = None
+        self._prepared: set[str] = set()
+
+    # -- life cycle -------------------------------------------------------------------------
+
+    def start(self) -> None:
+        requeued = self.store.requeue_running()
+        if requeued:
+            log.info("resuming: %d shards that were running are queued again", requeued)
+        self._flags = CancelFlags.remote()
+        self._thread = threading.Thread(target=self._run, name="paampc-scheduler", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop dispatching, cancel the tasks in flight and queue their shards again."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30)
+        for ref in list(self._in_flight):
+            ray.cancel(ref, force=True)
+        self._in_flight.clear()
+        self.store.requeue_running()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.step()
+            except Exception:  # keep scheduling; the failure is logged and retried next tick
+                log.exception("scheduler step failed")
+                time.sleep(1.0)
+
+    # -- one tick ---------------------------------------------------------------------------
+
+    def capacity(self) -> int:
+        if self.max_in_flight is not None:
+            return self.max_in_flight
+        return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+    def step(self) -> None:
+        self._sync_cancellations()
+        free = self.capacity() - len(self._in_flight)
+        for job, shard in self.store.next_shards(free):
+            self._dispatch(job, shard)
+        if not self._in_flight:
+            self._stop.wait(self.poll_s)
+            return
+        done, _ = ray.wait(list(self._in_flight), num_returns=len(self._in_flight), timeout=self.poll_s)
+        for ref in done:
+            job_id, index = self._in_flight.pop(ref)
+            self._collect(ref, job_id, index)
+
+    def _sync_cancellations(self) -> None:
+        jobs, _ = self.store.list_jobs(state=None, limit=1000)
+        cancelled = [j.id for j in jobs if j.cancel_requested]
+        self._flags.set.remote(cancelled)  # type: ignore[union-attr]
+
+    def _dispatch(self, job: JobRow, shard: ShardRow) -> None:
+        dataset = Dataset(Path(job.dataset_uri))
+        if job.id not in self._prepared:
+            dataset.create_or_verify({**job_spec(job).to_json(), "options": job.options or {}})
+            self._prepared.add(job.id)
+        committed = dataset.manifest().get(shard.index)
+        if committed is not None:
+            # committed before a crash, but not recorded: record it, never recompute it
+            self.store.mark_running(job.id, shard.index)
+            self.store.mark_succeeded(job.id, shard.index, committed.__dict__)
+            return
+        self.store.mark_running(job.id, shard.index)
+        ref = scheduled_shard_task.remote(shard_spec(job, shard), str(dataset.root), self._flags)
+        self._in_flight[ref] = (job.id, shard.index)
+
+    def _collect(self, ref: ray.ObjectRef, job_id: str, index: int) -> None:
+        try:
+            result = ray.get(ref)
+        except RayTaskError as exc:  # an exception in the task body (not a sample: those are rows)
+            self._attempt_failed(job_id, index, f"task error: {exc.cause!r}")
+            return
+        except RayError as exc:  # worker process or node died, object lost
+            self._attempt_failed(job_id, index, f"worker lost: {type(exc).__name__}: {str(exc).splitlines()[0]}")
+            return
+        if result.get("cancelled"):
+            self.store.mark_cancelled(job_id, index)
+        else:
+            self.store.mark_succeeded(job_id, index, result)
+
+    def _attempt_failed(self, job_id: str, index: int, error: str) -> None:
+        state = self.store.mark_attempt_failed(job_id, index, error, self.max_attempts)
+        log.warning("shard %s/%d attempt failed (%s): %s", job_id, index, state.value, error)
+

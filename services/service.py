@@ -1,0 +1,122 @@
+"""The synthesis service's parts wired together: job store, dataset root, Ray, scheduler."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from services.dataset_store import Dataset
+from services.job_store import JobStore
+from services.models import JobRow
+from services.scheduler import Scheduler
+from services.synthesis import init_ray
+from workers.errors import InvalidInputError, NotFoundError
+
+log = logging.getLogger("paampc.service")
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    """Where the service keeps its state and which cluster it uses."""
+
+    data_dir: Path = Path("./paampc-data")
+    """Root of the embedded defaults: the SQLite file and the dataset store live below it."""
+    database_url: str | None = None
+    """SQLAlchemy URL of the job store; default ``sqlite:///<data_dir>/paampc.db``."""
+    store: str | None = None
+    """Root of the Parquet dataset store (a path shared by every Ray node); default
+    ``<data_dir>/datasets``."""
+    ray_address: str | None = None
+    """Ray cluster to join; default $RAY_ADDRESS, else a local instance."""
+    num_cpus: int | None = None
+    """CPUs of a local Ray instance (ignored when joining a cluster)."""
+    max_in_flight: int | None = None
+    """Shards running at once; default one per CPU of the cluster."""
+    max_attempts: int = 3
+    """Attempts per shard before it and its job fail."""
+
+    @property
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'paampc.db').resolve()}"
+
+    @property
+    def store_root(self) -> Path:
+        if self.store is None:
+            return (self.data_dir / "datasets").resolve()
+        if "://" in self.store and not self.store.startswith("file://"):
+            raise InvalidInputError(
+                "store", "only local or shared-filesystem paths are supported so far (no object-store URIs)"
+            )
+        return Path(self.store.removeprefix("file://")).resolve()
+
+
+class SynthesisService:
+    """Job store + scheduler; started once per process."""
+
+    def __init__(self, settings: ServiceSettings, start_scheduler: bool = True) -> None:
+        self.settings = settings
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        self.store_root = settings.store_root
+        self.store_root.mkdir(parents=True, exist_ok=True)
+        self.jobs = JobStore(settings.resolved_database_url)
+        self.scheduler: Scheduler | None = None
+        if start_scheduler:
+            init_ray(settings.ray_address, num_cpus=settings.num_cpus)
+            self.scheduler = Scheduler(self.jobs, settings.max_in_flight, settings.max_attempts)
+            self.scheduler.start()
+
+    def close(self) -> None:
+        if self.scheduler is not None:
+            self.scheduler.stop()
+        self.jobs.engine.dispose()
+
+    # -- datasets ---------------------------------------------------------------------------
+
+    def dataset(self, dataset_id: str) -> tuple[JobRow, Dataset]:
+        job = self.jobs.get_job(dataset_id)  # a dataset is named after its job
+        return job, Dataset(Path(job.dataset_uri))
+
+    def dataset_summary(self, dataset_id: str) -> dict:
+        job, ds = self.dataset(dataset_id)
+        entries = ds.manifest()
+        counts: dict[str, int] = {}
+        for e in entries.values():
+            for k, v in e.summary["status_counts"].items():  # type: ignore[union-attr]
+                counts[k] = counts.get(k, 0) + int(v)
+        schema_fields: list[dict[str, str]] = []
+        metadata: dict = {}
+        if entries:
+            schema = pq.read_schema(ds.shard_path(entries[min(entries)]))
+            schema_fields = [{"name": f.name, "type": str(f.type)} for f in schema]
+            metadata = json.loads(schema.metadata.get(b"paampc", b"{}"))
+        shards = [
+            {
+                "index": i,
+                "file": e.file,
+                "uri": ds.shard_path(e).as_uri(),
+                "download": f"/api/v1/datasets/{dataset_id}/shards/{i}",
+                "rows": e.n_rows,
+                "size_bytes": e.size_bytes,
+            }
+            for i, e in sorted(entries.items())
+        ]
+        return {
+            "id": dataset_id,
+            "job_state": job.state,
+            "rows": sum(e.n_rows for e in entries.values()),
+            "status_counts": counts,
+            "shards": shards,
+            "arrow_schema": schema_fields,
+            "metadata": metadata,
+        }
+
+    def shard_file(self, dataset_id: str, index: int) -> Path:
+        _, ds = self.dataset(dataset_id)
+        entry = ds.manifest().get(index)
+        if entry is None:
+            raise NotFoundError("shard", f"{dataset_id}/{index}")
+        return ds.shard_path(entry)
