@@ -42,8 +42,9 @@ class Scheduler:
     max_attempts: attempts per shard before the shard and its job fail.
     """
 
-    def __init__(self, store: JobStore, max_in_flight: int | None = None, max_attempts: int = 3,
-                 poll_s: float = 0.25) -> None:
+    def __init__(
+        self, store: JobStore, max_in_flight: int | None = None, max_attempts: int = 3, poll_s: float = 0.25
+    ) -> None:
         self.store = store
         self.max_in_flight = max_in_flight
         self.max_attempts = max_attempts
@@ -139,4 +140,3 @@ class Scheduler:
     def _attempt_failed(self, job_id: str, index: int, error: str) -> None:
         state = self.store.mark_attempt_failed(job_id, index, error, self.max_attempts)
         log.warning("shard %s/%d attempt failed (%s): %s", job_id, index, state.value, error)
-

@@ -31,3 +31,26 @@ def cartpole_ocp(cartpole):
     from workers.ocp import ParametricOcp
 
     return ParametricOcp(cartpole)
+
+
+POSTGRES_ADMIN_URL = os.environ.get("PAAMPC_TEST_POSTGRES", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
+
+
+def _fresh_postgres_database(name: str) -> str:
+    """Create (or recreate) database ``name`` on the loopback PostgreSQL; returns its URL."""
+    from sqlalchemy import create_engine, text
+
+    admin = create_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    admin.dispose()
+    return POSTGRES_ADMIN_URL.rsplit("/", 1)[0] + "/" + name
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request, tmp_path):
+    """One URL per backend; every test that takes it runs against both."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'paampc.db'}"
+    return _fresh_postgres_database(f"paampc_test_{os.getpid()}")

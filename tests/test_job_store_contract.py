@@ -1,0 +1,120 @@
+"""One contract suite for the job store, run against SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.job_store import JobStore
+from services.models import JobState, ShardState
+from workers.errors import ConflictError, NotFoundError
+
+
+def spec(**over):
+    base = {"system": "cartpole", "samples": 5, "shard_size": 2, "seed": 0, "check_fraction": 0.0, "priority": 0}
+    return {**base, **over}
+
+
+@pytest.fixture
+def store(database_url):
+    st = JobStore(database_url)
+    yield st
+    st.engine.dispose()
+
+
+def entry(n_rows: int, ok: int, failed: int = 0) -> dict:
+    counts = {"ok": ok, "failed": failed, "infeasible": 0, "degenerate": n_rows - ok - failed}
+    return {
+        "n_rows": n_rows,
+        "file": "f.parquet",
+        "size_bytes": 10,
+        "summary": {"status_counts": counts, "node_id": "n1"},
+    }
+
+
+def test_job_has_shards_and_derived_progress(store):
+    job, created = store.create_job(spec(), "/data")
+    assert created and job.state == "queued" and job.dataset_uri.endswith(job.id)
+    shards = store.shards(job.id)
+    assert [(s.index, s.first_sample, s.n_samples) for s in shards] == [(0, 0, 2), (1, 2, 2), (2, 4, 1)]
+    for sh in shards:
+        store.mark_running(job.id, sh.index)
+        assert store.get_job(job.id).state == "running"
+        store.mark_succeeded(job.id, sh.index, entry(sh.n_samples, ok=sh.n_samples - (sh.index == 0), failed=0))
+    job = store.get_job(job.id)
+    assert job.state == JobState.SUCCEEDED and job.finished_at is not None
+    p = store.progress(job)
+    assert (p.samples_done, p.accepted, p.shards_done, p.shards_total) == (5, 4, 3, 3)
+    assert p.eta_s is None
+
+
+def test_reopening_an_existing_database_migrates_nothing_away(store, database_url):
+    job, _ = store.create_job(spec(), "/data")
+    again = JobStore(database_url)
+    assert again.get_job(job.id).samples == 5
+    again.engine.dispose()
+
+
+def test_idempotency_key_returns_first_job_or_conflicts(store):
+    first, created = store.create_job(spec(), "/data", idempotency_key="k")
+    second, created2 = store.create_job(spec(), "/data", idempotency_key="k")
+    assert created and not created2 and second.id == first.id
+    with pytest.raises(ConflictError, match="different body"):
+        store.create_job(spec(samples=6), "/data", idempotency_key="k")
+    assert store.list_jobs()[1] == 1
+
+
+def test_list_filter_and_pagination(store):
+    ids = [store.create_job(spec(seed=i), "/data")[0].id for i in range(5)]
+    rows, total = store.list_jobs(limit=2, offset=1)
+    assert total == 5 and [r.id for r in rows] == [ids[3], ids[2]]  # newest first
+    store.request_cancel(ids[0])
+    rows, total = store.list_jobs(state="cancelled")
+    assert total == 1 and rows[0].id == ids[0]
+
+
+def test_fcfs_within_priority(store):
+    a = store.create_job(spec(samples=2), "/data")[0]
+    b = store.create_job(spec(samples=2, priority=5), "/data")[0]
+    c = store.create_job(spec(samples=2), "/data")[0]
+    order = [(j.id, s.index) for j, s in store.next_shards(10)]
+    assert [jid for jid, _ in order] == [b.id, a.id, c.id]
+
+
+def test_cancel_queued_and_finished(store):
+    job = store.create_job(spec(), "/data")[0]
+    store.mark_running(job.id, 0)
+    cancelled = store.request_cancel(job.id)
+    assert cancelled.cancel_requested and cancelled.state == "running"  # shard 0 still stops on its own
+    assert [s.state for s in store.shards(job.id)] == ["running", "cancelled", "cancelled"]
+    assert store.next_shards(10) == []
+    store.mark_cancelled(job.id, 0)
+    assert store.get_job(job.id).state == "cancelled"
+    with pytest.raises(ConflictError) as err:
+        store.request_cancel(job.id)
+    assert err.value.state == "cancelled"
+
+
+def test_lost_attempts_retry_then_fail_the_job(store):
+    job = store.create_job(spec(), "/data")[0]
+    store.mark_running(job.id, 0)
+    assert store.mark_attempt_failed(job.id, 0, "worker died", max_attempts=2) is ShardState.QUEUED
+    store.mark_running(job.id, 0)
+    assert store.mark_attempt_failed(job.id, 0, "worker died again", max_attempts=2) is ShardState.FAILED
+    job = store.get_job(job.id)
+    assert job.state == "failed" and "after 2 attempts: worker died again" in job.error
+    assert {s.state for s in store.shards(job.id)[1:]} == {"cancelled"}
+
+
+def test_requeue_running_after_restart(store):
+    job = store.create_job(spec(), "/data")[0]
+    store.mark_running(job.id, 1)
+    assert store.requeue_running() == 1
+    sh = store.shards(job.id)[1]
+    assert sh.state == "queued" and sh.attempts == 1
+
+
+def test_unknown_ids(store):
+    with pytest.raises(NotFoundError):
+        store.get_job("nope")
+    with pytest.raises(NotFoundError):
+        store.request_cancel("nope")

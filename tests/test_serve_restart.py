@@ -1,0 +1,110 @@
+"""`paampc serve` killed with SIGKILL mid-job and started again: the job resumes and ends with
+exactly the requested rows, no duplicate sample, and no committed shard recomputed."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pyarrow.compute as pc
+import pytest
+
+from services.dataset_store import Dataset
+from tests.conftest import _fresh_postgres_database
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _serve(data_dir: Path, port: int, database_url: str) -> subprocess.Popen:
+    args = [
+        sys.executable,
+        "-m",
+        "api.cli",
+        "serve",
+        "--data-dir",
+        str(data_dir),
+        "--port",
+        str(port),
+        "--num-cpus",
+        "2",
+        "--database-url",
+        database_url,
+    ]
+    log = open(data_dir / f"serve-{time.monotonic_ns()}.log", "w")  # noqa: SIM115 - lives with the process
+    return subprocess.Popen(
+        args,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        start_new_session=True,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+
+
+def _wait_up(base: str, proc: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "serve exited"
+        try:
+            if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise AssertionError("serve did not come up")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_kill_9_and_restart_resumes_the_job(tmp_path, backend):
+    url = (
+        f"sqlite:///{tmp_path / 'jobs.db'}"
+        if backend == "sqlite"
+        else _fresh_postgres_database(f"paampc_restart_{os.getpid()}")
+    )
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    proc = _serve(tmp_path, port, url)
+    try:
+        _wait_up(base, proc)
+        body = {"system": "cartpole", "samples": 20, "shard_size": 2, "seed": 2, "check_fraction": 0.0}
+        job_id = httpx.post(f"{base}/api/v1/jobs", json=body).json()["id"]
+        deadline = time.monotonic() + 180
+        while httpx.get(f"{base}/api/v1/jobs/{job_id}").json()["progress"]["shards_done"] < 2:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    dataset_dir = tmp_path / "datasets" / job_id
+    before = {i: e.file for i, e in Dataset(dataset_dir).manifest().items()}
+    assert 2 <= len(before) < 10
+
+    proc = _serve(tmp_path, port, url)
+    try:
+        _wait_up(base, proc)
+        deadline = time.monotonic() + 300
+        while (job := httpx.get(f"{base}/api/v1/jobs/{job_id}").json())["state"] not in ("succeeded", "failed"):
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        assert job["state"] == "succeeded" and job["progress"]["samples_done"] == 20
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=60)
+    entries = Dataset(dataset_dir).manifest()
+    for index, file in before.items():
+        assert entries[index].file == file, "committed shards are not recomputed"
+    table = Dataset(dataset_dir).read_table()
+    assert table.num_rows == 20 and pc.count_distinct(table.column("sample_index")).as_py() == 20
