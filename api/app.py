@@ -103,7 +103,7 @@ def get_job(job_id: str, service: Service) -> JobOut:
 def cancel_job(job_id: str, service: Service) -> JobOut:
     """Cancel a queued or running job; running shards stop between samples, committed
     shards stay readable. A finished job gives 409."""
-    return job_out(service, service.jobs.request_cancel(job_id), with_shards=True)
+    return job_out(service, service.cancel_job(job_id), with_shards=True)
 
 
 datasets = APIRouter(prefix="/datasets", tags=["datasets"], responses=ERRORS)

@@ -97,6 +97,19 @@ class Dataset:
             raise DatasetError(str(self.root), "is not a paampc dataset (no dataset.json)")
         return json.loads(self.spec_path.read_text())
 
+    @property
+    def cancel_path(self) -> Path:
+        return self.root / "_cancelled"
+
+    def mark_cancelled(self) -> None:
+        """Tell the shard tasks writing here to stop between samples (a marker on the shared store,
+        so every node sees it without a connection to the service)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        _write_exclusive(self.cancel_path, b"cancelled\n")
+
+    def is_cancelled(self) -> bool:
+        return self.cancel_path.exists()
+
     def manifest(self) -> dict[int, ManifestEntry]:
         """Committed shards by index."""
         entries: dict[int, ManifestEntry] = {}

@@ -223,6 +223,15 @@ class JobStore:
 
     # -- scheduler side ---------------------------------------------------------------------
 
+    def cancel_requested_active(self) -> list[JobRow]:
+        """Jobs that are still queued or running although their cancellation was requested."""
+        with self.session() as s:
+            q = select(JobRow).where(
+                JobRow.cancel_requested.is_(True),
+                JobRow.state.in_([JobState.QUEUED.value, JobState.RUNNING.value]),
+            )
+            return list(s.scalars(q))
+
     def requeue_running(self) -> int:
         """After a restart or shutdown: shards marked running have no task any more."""
         with self.session() as s:

@@ -18,7 +18,7 @@ from ray.exceptions import RayError, RayTaskError
 from services.dataset_store import Dataset
 from services.job_store import JobStore
 from services.models import JobRow, ShardRow
-from services.synthesis import CancelFlags, SynthesisSpec, scheduled_shard_task
+from services.synthesis import SynthesisSpec, scheduled_shard_task
 from workers.shard import ShardSpec
 
 log = logging.getLogger("paampc.scheduler")
@@ -52,7 +52,6 @@ class Scheduler:
         self._in_flight: dict[ray.ObjectRef, tuple[str, int]] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._flags = None
         self._prepared: set[str] = set()
 
     # -- life cycle -------------------------------------------------------------------------
@@ -61,7 +60,6 @@ class Scheduler:
         requeued = self.store.requeue_running()
         if requeued:
             log.info("resuming: %d shards that were running are queued again", requeued)
-        self._flags = CancelFlags.remote()
         self._thread = threading.Thread(target=self._run, name="paampc-scheduler", daemon=True)
         self._thread.start()
 
@@ -98,15 +96,22 @@ class Scheduler:
         if not self._in_flight:
             self._stop.wait(self.poll_s)
             return
-        done, _ = ray.wait(list(self._in_flight), num_returns=len(self._in_flight), timeout=self.poll_s)
+        refs = list(self._in_flight)
+        first, _ = ray.wait(refs, num_returns=1, timeout=self.poll_s)
+        if not first:
+            return
+        done, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
         for ref in done:
             job_id, index = self._in_flight.pop(ref)
             self._collect(ref, job_id, index)
 
     def _sync_cancellations(self) -> None:
-        jobs, _ = self.store.list_jobs(state=None, limit=1000)
-        cancelled = [j.id for j in jobs if j.cancel_requested]
-        self._flags.set.remote(cancelled)  # type: ignore[union-attr]
+        """Cancel markers for active jobs whose cancellation is requested (the API writes them
+        too; this covers requests made while the service was down or by another process)."""
+        for job in self.store.cancel_requested_active():
+            dataset = Dataset(Path(job.dataset_uri))
+            if not dataset.is_cancelled():
+                dataset.mark_cancelled()
 
     def _dispatch(self, job: JobRow, shard: ShardRow) -> None:
         dataset = Dataset(Path(job.dataset_uri))
@@ -120,7 +125,7 @@ class Scheduler:
             self.store.mark_succeeded(job.id, shard.index, committed.__dict__)
             return
         self.store.mark_running(job.id, shard.index)
-        ref = scheduled_shard_task.remote(shard_spec(job, shard), str(dataset.root), self._flags)
+        ref = scheduled_shard_task.remote(shard_spec(job, shard), str(dataset.root))
         self._in_flight[ref] = (job.id, shard.index)
 
     def _collect(self, ref: ray.ObjectRef, job_id: str, index: int) -> None:

@@ -74,6 +74,12 @@ class SynthesisService:
             self.scheduler.stop()
         self.jobs.engine.dispose()
 
+    def cancel_job(self, job_id: str) -> JobRow:
+        """Record the cancellation, then signal the running shard tasks through the store."""
+        job = self.jobs.request_cancel(job_id)
+        Dataset(Path(job.dataset_uri)).mark_cancelled()
+        return self.jobs.refresh_job_state(job_id)
+
     # -- datasets ---------------------------------------------------------------------------
 
     def dataset(self, dataset_id: str) -> tuple[JobRow, Dataset]:

@@ -75,35 +75,16 @@ class SynthesisSpec:
         return data
 
 
-@ray.remote(num_cpus=0)
-class CancelFlags:
-    """Which jobs have been cancelled, for shard tasks to poll between samples."""
-
-    def __init__(self) -> None:
-        self._cancelled: set[str] = set()
-
-    def set(self, job_ids: list[str]) -> None:
-        self._cancelled = set(job_ids)
-
-    def is_cancelled(self, job_id: str) -> bool:
-        return job_id in self._cancelled
-
-
-def synthesize_shard(spec: ShardSpec, dataset_root: str, cancel_flags=None) -> dict[str, object]:
+def synthesize_shard(spec: ShardSpec, dataset_root: str) -> dict[str, object]:
     """Body of the Ray task: solve a shard and commit it; returns its manifest entry as JSON,
-    or ``{"cancelled": True}`` when the job was cancelled mid-shard (nothing is committed)."""
-    should_stop = None
-    if cancel_flags is not None:
-
-        def should_stop() -> bool:
-            return bool(ray.get(cancel_flags.is_cancelled.remote(spec.job_id)))
-
-    table, summary = run_shard(spec, should_stop)
+    or ``{"cancelled": True}`` when the dataset was cancelled mid-shard (nothing is committed)."""
+    dataset = Dataset(Path(dataset_root))
+    table, summary = run_shard(spec, dataset.is_cancelled)
     if table.num_rows < spec.n_samples:
         return {"cancelled": True, "shard_index": spec.shard_index}
     summary.node_id = ray.get_runtime_context().get_node_id() if ray.is_initialized() else ""
     summary.extra["pid"] = os.getpid()
-    entry = Dataset(Path(dataset_root)).commit_shard(spec.shard_index, table, summary.to_json())
+    entry = dataset.commit_shard(spec.shard_index, table, summary.to_json())
     return entry.__dict__
 
 
