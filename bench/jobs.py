@@ -16,6 +16,7 @@ import sys
 import tempfile
 import threading
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 
 import httpx
@@ -23,6 +24,7 @@ import numpy as np
 import uvicorn
 
 from api.app import create_app
+from services.job_store import as_utc
 from services.service import ServiceSettings, SynthesisService
 from services.synthesis import SynthesisSpec, init_ray, run_synthesis
 
@@ -78,11 +80,12 @@ def throughput(tmp: Path, samples: int) -> tuple[float, float]:
     service = SynthesisService(ServiceSettings(data_dir=tmp / "svc", max_in_flight=2))
     base, server = _serve_in_thread(service)
     body = {"system": "cartpole", "samples": samples, "shard_size": 10, "seed": 11, "check_fraction": 0.05}
-    t0 = time.perf_counter()
+    t_submit = datetime.now(UTC)
     job_id = httpx.post(f"{base}/api/v1/jobs", json=body).json()["id"]
     while httpx.get(f"{base}/api/v1/jobs/{job_id}").json()["state"] != "succeeded":
-        time.sleep(0.05)
-    through_service = time.perf_counter() - t0
+        time.sleep(0.5)  # a client watching a job; the finish time comes from the job record below
+    job = service.jobs.get_job(job_id)
+    through_service = (as_utc(job.finished_at) - t_submit).total_seconds()
     server.should_exit = True
     service.close()
     return through_service, bare

@@ -108,3 +108,34 @@ def test_kill_9_and_restart_resumes_the_job(tmp_path, backend):
         assert entries[index].file == file, "committed shards are not recomputed"
     table = Dataset(dataset_dir).read_table()
     assert table.num_rows == 20 and pc.count_distinct(table.column("sample_index")).as_py() == 20
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_cleanly_and_requeues_running_shards(tmp_path):
+    from services.job_store import JobStore
+
+    url = f"sqlite:///{tmp_path / 'jobs.db'}"
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    proc = _serve(tmp_path, port, url)
+    try:
+        _wait_up(base, proc)
+        body = {"system": "cartpole", "samples": 40, "shard_size": 4, "seed": 6, "check_fraction": 0.0}
+        job_id = httpx.post(f"{base}/api/v1/jobs", json=body).json()["id"]
+        deadline = time.monotonic() + 180
+        while True:
+            progress = httpx.get(f"{base}/api/v1/jobs/{job_id}").json()["progress"]
+            if progress["shards_done"] >= 1 and progress["shards_running"] >= 1:
+                break
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    store = JobStore(url)
+    states = [sh.state for sh in store.shards(job_id)]
+    assert "running" not in states and "failed" not in states
+    assert states.count("queued") >= 1 and store.get_job(job_id).state == "running"
+    store.engine.dispose()
