@@ -1,0 +1,347 @@
+"""Training of the two networks of the parameter-adaptive AMPC from a synthesis dataset.
+
+Action network Ũ: state features → the first input u*_0 (nu). The first input is what the
+robot applies at every control step; the N-step trajectory would spend the network's capacity
+on inputs that are never applied. Sensitivity network G̃: state features → ∂u*_0/∂θ
+(nu × n_theta), trained on normalised targets (mean, 3·std per entry, clipped to ±clip).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+
+from services.dataset_store import Dataset
+from workers.errors import DatasetError, InvalidInputError
+from workers.policy import FORMAT_VERSION, state_features
+from workers.systems import get_system
+
+
+@dataclass(frozen=True)
+class NetworkSettings:
+    """One MLP."""
+
+    hidden: tuple[int, ...]
+    """Widths of the hidden layers."""
+    activation: str = "tanh"
+    """tanh | relu | gelu."""
+    lr: float = 3e-3
+    """AdamW learning rate (cosine-decayed to 5% over ``epochs``)."""
+
+
+@dataclass(frozen=True)
+class TrainingSettings:
+    """Everything that decides a training run; defaults that work for the cartpole."""
+
+    action: NetworkSettings = field(default_factory=lambda: NetworkSettings((64, 64, 64, 64)))
+    """Ũ: the predecessor used 4 hidden layers of 50 (tanh)."""
+    sensitivity: NetworkSettings = field(default_factory=lambda: NetworkSettings((64,) * 6, lr=2e-3))
+    """G̃: the predecessor used 7 hidden layers of 50 (tanh)."""
+    epochs: int = 400
+    """Upper bound on epochs per network."""
+    batch_size: int = 512
+    patience: int = 40
+    """Early stopping: epochs without a better validation loss."""
+    val_fraction: float = 0.1
+    """Held-out share (by sample, after a seeded shuffle)."""
+    loss: str = "l1.5"
+    """l1.5: mean|e|^1.5 + 0.1 mean|e| on normalised targets (robust to the kinks of u*); or mse."""
+    sensitivity_clip: float = 2.0
+    """Normalised sensitivity targets are clipped to ±this (outliers at active-set changes)."""
+    weight_decay: float = 1e-4
+    seed: int = 0
+
+    def validate(self) -> None:
+        for name, net in (("action", self.action), ("sensitivity", self.sensitivity)):
+            if not net.hidden or any(w <= 0 for w in net.hidden):
+                raise InvalidInputError(f"{name}.hidden", "needs at least one positive layer width")
+            if net.activation not in ("tanh", "relu", "gelu"):
+                raise InvalidInputError(f"{name}.activation", "must be tanh, relu or gelu")
+            if not 0 < net.lr < 1:
+                raise InvalidInputError(f"{name}.lr", "must lie in (0, 1)")
+        if self.epochs <= 0 or self.batch_size <= 0 or self.patience <= 0:
+            raise InvalidInputError("epochs", "epochs, batch_size and patience must be positive")
+        if not 0 < self.val_fraction < 0.5:
+            raise InvalidInputError("val_fraction", "must lie in (0, 0.5)")
+        if self.loss not in ("l1.5", "mse"):
+            raise InvalidInputError("loss", "must be l1.5 or mse")
+
+
+@dataclass
+class TrainingData:
+    """The ok samples of a dataset: states (M, nx), u0 (M, nu), g0 (M, nu, n_theta)."""
+
+    states: np.ndarray
+    u0: np.ndarray
+    g0: np.ndarray
+    metadata: dict
+    n_rows_total: int
+
+
+def load_training_data(dataset_dir: Path) -> TrainingData:
+    """Only committed shards (the manifest) and only ``ok`` rows."""
+    ds = Dataset(Path(dataset_dir))
+    if not ds.manifest():
+        raise DatasetError(str(dataset_dir), "has no finished shard to train on")
+    table = ds.read_table()
+    ok = table.filter(pc.equal(table.column("status"), "ok"))
+    if ok.num_rows < 10:
+        raise DatasetError(str(dataset_dir), f"has only {ok.num_rows} ok samples; need at least 10")
+    meta = json.loads(table.schema.metadata[b"paampc"])
+    states = ok.column("x0").combine_chunks().to_numpy_ndarray()
+    u = ok.column("u_opt").combine_chunks().to_numpy_ndarray()[:, 0, :]
+    g = ok.column("du_dtheta").combine_chunks().to_numpy_ndarray()[:, 0, :, :]
+    return TrainingData(states, u, g, meta, table.num_rows)
+
+
+def _mlp(n_in: int, n_out: int, net: NetworkSettings):
+    import torch
+
+    act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "gelu": lambda: torch.nn.GELU(approximate="tanh")}
+    layers: list = []
+    width = n_in
+    for h in net.hidden:
+        layers += [torch.nn.Linear(width, h), act[net.activation]()]
+        width = h
+    layers.append(torch.nn.Linear(width, n_out))
+    return torch.nn.Sequential(*layers).double()
+
+
+def _loss(kind: str):
+    def l15(pred, target):
+        e = (pred - target).abs()
+        return (e**1.5).mean() + 0.1 * e.mean()
+
+    def mse(pred, target):
+        return ((pred - target) ** 2).mean()
+
+    return l15 if kind == "l1.5" else mse
+
+
+def _fit(
+    net_settings: NetworkSettings,
+    x_tr,
+    y_tr,
+    x_va,
+    y_va,
+    st: TrainingSettings,
+    name: str,
+    on_epoch: Callable[[dict], None] | None,
+):
+    """AdamW with a cosine schedule and early stopping; returns (best model, history)."""
+    import torch
+
+    model = _mlp(x_tr.shape[1], y_tr.shape[1], net_settings)
+    opt = torch.optim.AdamW(model.parameters(), lr=net_settings.lr, weight_decay=st.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=st.epochs, eta_min=0.05 * net_settings.lr)
+    loss_fn = _loss(st.loss)
+    xt, yt = torch.from_numpy(x_tr), torch.from_numpy(y_tr)
+    xv, yv = torch.from_numpy(x_va), torch.from_numpy(y_va)
+    gen = torch.Generator().manual_seed(st.seed)
+    best, best_state, stale, history = math.inf, None, 0, []
+    for epoch in range(st.epochs):
+        model.train()
+        perm = torch.randperm(xt.shape[0], generator=gen)
+        total = 0.0
+        for i in range(0, xt.shape[0], st.batch_size):
+            idx = perm[i : i + st.batch_size]
+            opt.zero_grad()
+            loss = loss_fn(model(xt[idx]), yt[idx])
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        sched.step()
+        model.eval()
+        with torch.no_grad():
+            val = float(loss_fn(model(xv), yv))
+        record = {"network": name, "epoch": epoch, "train_loss": total / xt.shape[0], "val_loss": val}
+        history.append(record)
+        if on_epoch:
+            on_epoch(record)
+        if val < best - 1e-9:
+            best, stale = val, 0
+            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= st.patience:
+                break
+    model.load_state_dict(best_state)
+    return model, history
+
+
+def _layers(model) -> dict:
+    import torch
+
+    linear = [m for m in model if isinstance(m, torch.nn.Linear)]
+    return {
+        "weights": [m.weight.detach().numpy().tolist() for m in linear],
+        "biases": [m.bias.detach().numpy().tolist() for m in linear],
+    }
+
+
+@dataclass
+class TrainedModel:
+    """Result of a training run: the JSON description (with weights) and its metrics."""
+
+    description: dict
+    metrics: dict
+    history: list[dict]
+    torch_state: dict
+
+
+def train(
+    data: TrainingData,
+    settings: TrainingSettings | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
+    provenance: dict | None = None,
+) -> TrainedModel:
+    """Train Ũ and G̃ on ``data``; deterministic for a seed (single-threaded torch)."""
+    import torch
+
+    st = settings or TrainingSettings()
+    st.validate()
+    torch.manual_seed(st.seed)
+    torch.set_num_threads(1)
+    meta = data.metadata
+    system = get_system(meta["system"])
+    angles = list(system.angle_states)
+    feats = state_features(data.states, angles)
+    rng = np.random.default_rng(st.seed)
+    order = rng.permutation(len(feats))
+    n_val = max(1, round(st.val_fraction * len(feats)))
+    va, tr = order[:n_val], order[n_val:]
+
+    in_mean, in_scale = feats[tr].mean(0), feats[tr].std(0) + 1e-9
+    nu, nt = data.g0.shape[1], data.g0.shape[2]
+    u_mean = np.zeros(nu)
+    u_scale = np.maximum(np.abs(np.asarray(system.u_min)), np.abs(np.asarray(system.u_max)))
+    g_flat = data.g0.reshape(len(feats), nu * nt)
+    g_mean, g_scale = g_flat[tr].mean(0), 3 * g_flat[tr].std(0) + 1e-12
+    z = (feats - in_mean) / in_scale
+    yu = (data.u0 - u_mean) / u_scale
+    yg = np.clip((g_flat - g_mean) / g_scale, -st.sensitivity_clip, st.sensitivity_clip)
+
+    t0 = time.perf_counter()
+    action, hist_u = _fit(st.action, z[tr], yu[tr], z[va], yu[va], st, "action", on_epoch)
+    sens, hist_g = _fit(st.sensitivity, z[tr], yg[tr], z[va], yg[va], st, "sensitivity", on_epoch)
+    train_time = time.perf_counter() - t0
+
+    description = {
+        "format_version": FORMAT_VERSION,
+        "system": system.name,
+        "state_names": list(system.state_names),
+        "input_names": list(system.input_names),
+        "parameter_names": list(system.parameter_names),
+        "parameter_units": [p.unit for p in system.parameters],
+        "theta_nominal": system.theta_nominal.tolist(),
+        "theta_bound": system.theta_bound.tolist(),
+        "u_min": list(system.u_min),
+        "u_max": list(system.u_max),
+        "control_dt": meta["dt"],
+        "angle_states": angles,
+        "normalisation": {
+            "input_mean": in_mean.tolist(),
+            "input_scale": in_scale.tolist(),
+            "u_mean": u_mean.tolist(),
+            "u_scale": u_scale.tolist(),
+            "g_mean": g_mean.tolist(),
+            "g_scale": g_scale.tolist(),
+        },
+        "action_net": {"activation": st.action.activation, **_layers(action)},
+        "sensitivity_net": {"activation": st.sensitivity.activation, **_layers(sens)},
+        "settings": _settings_json(st),
+        "provenance": provenance or {},
+    }
+    metrics = held_out_metrics(description, data.states[va], data.u0[va], data.g0[va])
+    metrics.update(
+        {
+            "n_train": len(tr),
+            "n_val": len(va),
+            "train_time_s": train_time,
+            "epochs_action": len(hist_u),
+            "epochs_sensitivity": len(hist_g),
+        }
+    )
+    state = {"action": action.state_dict(), "sensitivity": sens.state_dict()}
+    return TrainedModel(description, metrics, hist_u + hist_g, state)
+
+
+def _settings_json(st: TrainingSettings) -> dict:
+    data = asdict(st)
+    data["action"]["hidden"] = list(st.action.hidden)
+    data["sensitivity"]["hidden"] = list(st.sensitivity.hidden)
+    return data
+
+
+def held_out_metrics(description: dict, states: np.ndarray, u0: np.ndarray, g0: np.ndarray) -> dict:
+    """RMSE of Ũ and G̃ on held-out samples, absolute and relative to the targets' std."""
+    from workers.policy import AmpcPolicy
+
+    pol = AmpcPolicy(description)
+    eu = pol.nominal_action(states) - u0
+    eg = pol.sensitivity(states) - g0
+    rmse_u = float(np.sqrt(np.mean(eu**2)))
+    rmse_g = np.sqrt(np.mean(eg**2, axis=(0, 1)))
+    std_g = g0.std(axis=(0, 1)) + 1e-12
+    return {
+        "rmse_u": rmse_u,
+        "rmse_u_rel": rmse_u / float(u0.std() + 1e-12),
+        "rmse_g": dict(zip(description["parameter_names"], rmse_g.tolist(), strict=True)),
+        "rmse_g_rel": dict(zip(description["parameter_names"], (rmse_g / std_g).tolist(), strict=True)),
+    }
+
+
+def torch_policy(description: dict):
+    """π(s, θ) as a torch module (state (B, nx), θ (B, n_theta)) → u (B, nu), rebuilt from a
+    description: the reference the numpy, ONNX and C evaluators are checked against."""
+    import torch
+
+    d = description
+    norm = {k: torch.tensor(v, dtype=torch.float64) for k, v in d["normalisation"].items()}
+    nu, nt = len(d["input_names"]), len(d["parameter_names"])
+
+    def build(net: dict):
+        hidden = tuple(len(b) for b in net["biases"][:-1])
+        n_in = len(net["weights"][0][0])
+        model = _mlp(n_in, len(net["biases"][-1]), NetworkSettings(hidden, net["activation"]))
+        linear = [m for m in model if isinstance(m, torch.nn.Linear)]
+        with torch.no_grad():
+            for m, w, b in zip(linear, net["weights"], net["biases"], strict=True):
+                m.weight.copy_(torch.tensor(w, dtype=torch.float64))
+                m.bias.copy_(torch.tensor(b, dtype=torch.float64))
+        return model
+
+    class Ampc(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.action = build(d["action_net"])
+            self.sensitivity = build(d["sensitivity_net"])
+            self.angles = list(d["angle_states"])
+            self.nx = len(d["state_names"])
+            self.register_buffer("theta_nominal", torch.tensor(d["theta_nominal"], dtype=torch.float64))
+            self.register_buffer("u_min", torch.tensor(d["u_min"], dtype=torch.float64))
+            self.register_buffer("u_max", torch.tensor(d["u_max"], dtype=torch.float64))
+            for k, v in norm.items():
+                self.register_buffer(k, v)
+
+        def forward(self, state, theta):
+            cols = []
+            for i in range(self.nx):
+                if i in self.angles:
+                    cols += [torch.sin(state[:, i]), torch.cos(state[:, i])]
+                else:
+                    cols.append(state[:, i])
+            z = (torch.stack(cols, dim=1) - self.input_mean) / self.input_scale
+            u = self.action(z) * self.u_scale + self.u_mean
+            g = (self.sensitivity(z) * self.g_scale + self.g_mean).reshape(-1, nu, nt)
+            u = u + torch.einsum("bij,bj->bi", g, theta - self.theta_nominal)
+            return torch.maximum(torch.minimum(u, self.u_max), self.u_min)
+
+    return Ampc().double().eval()

@@ -1,0 +1,136 @@
+"""Training on a small real dataset, and the numpy and C evaluators against PyTorch."""
+
+from __future__ import annotations
+
+import ctypes
+import subprocess
+
+import numpy as np
+import pytest
+
+from services.dataset_store import Dataset
+from services.training import NetworkSettings, TrainingSettings, load_training_data, torch_policy, train
+from workers.errors import DatasetError, InvalidInputError
+from workers.export_c import export_c
+from workers.policy import AmpcPolicy
+from workers.shard import ShardSpec, run_shard
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    """A real 80-sample cartpole dataset in two committed shards."""
+    root = tmp_path_factory.mktemp("train") / "ds"
+    ds = Dataset(root)
+    ds.create_or_verify({"samples": 80})
+    for i in range(2):
+        table, summary = run_shard(ShardSpec("train", i, 40 * i, 40, seed=21, check_fraction=0.0))
+        ds.commit_shard(i, table, summary.to_json())
+    return root
+
+
+@pytest.fixture(scope="module")
+def model(dataset_dir):
+    settings = TrainingSettings(
+        action=NetworkSettings((32, 32)),
+        sensitivity=NetworkSettings((32, 32)),
+        epochs=300,
+        patience=300,
+        batch_size=64,
+        seed=3,
+    )
+    return train(load_training_data(dataset_dir), settings)
+
+
+def test_training_reads_only_ok_rows_and_converges(dataset_dir, model):
+    data = load_training_data(dataset_dir)
+    table = Dataset(dataset_dir).read_table()
+    assert len(data.states) == table.column("status").to_pylist().count("ok")
+    # The bound: on the samples it fitted, the action network must beat the best constant
+    # predictor (the mean, whose l1.5 loss on the normalised targets is the first value below)
+    # by a factor of 3; a network that learned nothing stays near 1.
+    u = data.u0[:, 0] / 9.0
+    e = np.abs(u - u.mean())
+    constant = (e**1.5).mean() + 0.1 * e.mean()
+    train_losses = [h["train_loss"] for h in model.history if h["network"] == "action"]
+    assert train_losses[-1] < constant / 3
+    assert train_losses[-1] < train_losses[0]
+    assert set(model.metrics) >= {"rmse_u", "rmse_u_rel", "rmse_g", "rmse_g_rel"}
+
+
+def test_training_is_deterministic(dataset_dir, model):
+    settings = TrainingSettings(
+        action=NetworkSettings((32, 32)),
+        sensitivity=NetworkSettings((32, 32)),
+        epochs=300,
+        patience=300,
+        batch_size=64,
+        seed=3,
+    )
+    again = train(load_training_data(dataset_dir), settings)
+    assert again.description["action_net"]["weights"] == model.description["action_net"]["weights"]
+
+
+def _random_inputs(description, n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    states = rng.uniform([-0.4, -4, -2, -12], [0.4, 4, 2, 12], size=(n, 4))
+    nom, bound = np.array(description["theta_nominal"]), np.array(description["theta_bound"])
+    thetas = rng.uniform(nom - bound, nom + bound, size=(n, 5))
+    return states, thetas
+
+
+def test_numpy_policy_matches_torch(model):
+    import torch
+
+    states, thetas = _random_inputs(model.description)
+    ref = torch_policy(model.description)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
+    pol = AmpcPolicy(model.description)
+    got = np.array([pol(s, t) for s, t in zip(states, thetas, strict=True)])
+    np.testing.assert_allclose(got, ref, atol=1e-10)
+
+
+def test_c_export_compiles_and_matches_torch(model, tmp_path):
+    import torch
+
+    header, source = export_c(model.description)
+    (tmp_path / "paampc_policy.h").write_text(header)
+    (tmp_path / "paampc_policy.c").write_text(source)
+    lib = tmp_path / "libpolicy.so"
+    subprocess.run(
+        [
+            "gcc",
+            "-std=c99",
+            "-O2",
+            "-Wall",
+            "-Werror",
+            "-pedantic",
+            "-shared",
+            "-fPIC",
+            str(tmp_path / "paampc_policy.c"),
+            "-o",
+            str(lib),
+            "-lm",
+        ],
+        check=True,
+    )
+    c = ctypes.CDLL(str(lib))
+    dbl = ctypes.POINTER(ctypes.c_double)
+    c.paampc_policy.argtypes = [dbl, dbl, dbl]
+    states, thetas = _random_inputs(model.description, seed=1)
+    ref = torch_policy(model.description)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
+    out = np.zeros(1)
+    for s, t, r in zip(states, thetas, ref, strict=True):
+        s, t = np.ascontiguousarray(s), np.ascontiguousarray(t)
+        c.paampc_policy(s.ctypes.data_as(dbl), t.ctypes.data_as(dbl), out.ctypes.data_as(dbl))
+        assert abs(out[0] - r[0]) <= 1e-5
+
+
+def test_bad_training_inputs(tmp_path):
+    empty = Dataset(tmp_path / "empty")
+    empty.create_or_verify({"samples": 1})
+    with pytest.raises(DatasetError, match="no finished shard"):
+        load_training_data(tmp_path / "empty")
+    with pytest.raises(InvalidInputError) as err:
+        TrainingSettings(action=NetworkSettings((32,), activation="sigmoid")).validate()
+    assert err.value.field == "action.activation"
+    with pytest.raises(InvalidInputError):
+        TrainingSettings(val_fraction=0.9).validate()
