@@ -52,6 +52,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated layer widths, got {text!r}") from None
+    if not widths or min(widths) <= 0:
+        raise argparse.ArgumentTypeError(f"layer widths must be positive, got {text!r}")
+    return widths
+
+
 def _fraction(text: str) -> float:
     try:
         value = float(text)
@@ -95,6 +105,16 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
     synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
     synth.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    tr = sub.add_parser("train", help="train the two networks on a dataset and validate them in closed loop")
+    tr.add_argument("--dataset", type=Path, required=True, help="dataset directory (committed shards are used)")
+    tr.add_argument("--out", type=Path, required=True, help="model directory to write")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--epochs", type=_positive_int, default=400)
+    tr.add_argument("--action-hidden", type=_widths, default=(64, 64, 64, 64), help="e.g. 64,64,64,64")
+    tr.add_argument("--sensitivity-hidden", type=_widths, default=(64,) * 6)
+    tr.add_argument("--activation", choices=["tanh", "relu", "gelu"], default="tanh")
+    tr.add_argument("--instances", type=int, default=20, help="random plant instances for validation (0: none)")
 
     serve = sub.add_parser("serve", help="run the REST API, the scheduler and (by default) a local Ray instance")
     serve.add_argument("--host", default="127.0.0.1")
@@ -202,6 +222,53 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    import subprocess
+
+    from services.model_store import save_model
+    from services.training import NetworkSettings, TrainingSettings, load_training_data, train
+    from services.validation import ValidationSettings, validate_closed_loop
+
+    settings = TrainingSettings(
+        action=NetworkSettings(args.action_hidden, args.activation),
+        sensitivity=NetworkSettings(args.sensitivity_hidden, args.activation, lr=2e-3),
+        epochs=args.epochs,
+        seed=args.seed,
+    )
+    settings.validate()
+    data = load_training_data(args.dataset)
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = ""
+    provenance = {
+        "dataset": str(args.dataset.resolve()),
+        "dataset_rows": data.n_rows_total,
+        "ok_rows": len(data.states),
+        "seed": args.seed,
+        "code_version": data.metadata.get("code_version"),
+        "git_commit": commit,
+    }
+
+    def show(rec: dict) -> None:
+        if rec["epoch"] % 25 == 0:
+            print(
+                f"{rec['network']:<12} epoch {rec['epoch']:4d}  train {rec['train_loss']:.4f}  "
+                f"val {rec['val_loss']:.4f}",
+                flush=True,
+            )
+
+    model = train(data, settings, on_epoch=show, provenance=provenance)
+    validation = None
+    if args.instances > 0:
+        validation = validate_closed_loop(
+            model.description, ValidationSettings(instances=args.instances, seed=args.seed)
+        )
+    path = save_model(model, args.out, validation)
+    print(json.dumps({"model": str(path), "metrics": model.metrics, "validation": validation}, indent=2))
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import logging
 
@@ -255,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_solve(args)
         if args.command == "synth":
             return _cmd_synth(args)
+        if args.command == "train":
+            return _cmd_train(args)
         if args.command == "serve":
             return _cmd_serve(args)
     except PaampcError as exc:

@@ -60,3 +60,16 @@ def test_existing_dataset_with_other_arguments_is_refused(tmp_path):
     res = paampc("synth", "--samples", "4", "--shard-size", "2", "--out", str(out), "--workers", "1")
     assert res.returncode == 1
     assert "different specification" in res.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["train", "--dataset", "nowhere", "--out", "m"], "no finished shard"),
+        (["train", "--dataset", "d", "--out", "m", "--action-hidden", "64,0"], "layer widths must be positive"),
+        (["train", "--dataset", "d", "--out", "m", "--activation", "sigmoid"], "invalid choice"),
+    ],
+)
+def test_bad_train_arguments(args, message):
+    res = paampc(*args)
+    assert res.returncode in (1, 2) and message in res.stderr

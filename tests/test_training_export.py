@@ -134,3 +134,25 @@ def test_bad_training_inputs(tmp_path):
     assert err.value.field == "action.activation"
     with pytest.raises(InvalidInputError):
         TrainingSettings(val_fraction=0.9).validate()
+
+
+def test_validation_and_artifacts_round_trip(model, tmp_path):
+    from api.client import load_policy
+    from services.model_store import save_model
+    from services.validation import ValidationSettings, validate_closed_loop
+
+    report = validate_closed_loop(model.description, ValidationSettings(instances=2, random_states=1, duration_s=2.0))
+    for key in ("nominal_hanging", "nominal_random_states", "instances_theta_nominal", "instances_theta_true"):
+        assert 0.0 <= report[key]["success_rate"] <= 1.0 and report[key]["episodes"] >= 1
+    save_model(model, tmp_path / "m", report)
+    assert {p.name for p in (tmp_path / "m").iterdir()} == {
+        "model.json",
+        "weights.pt",
+        "paampc_policy.c",
+        "paampc_policy.h",
+    }
+    policy = load_policy(tmp_path / "m")
+    state = np.array([0.0, 3.0, 0.0, 0.0])
+    np.testing.assert_allclose(policy(state, {"M": 0.8}), AmpcPolicy(model.description)(state, {"M": 0.8}))
+    with pytest.raises(ValueError, match="unknown parameters"):
+        policy(state, {"mass": 1.0})

@@ -1,0 +1,50 @@
+"""Model artifacts on disk: one directory per model version.
+
+model.json          description (names, θ_nom, normalisation, weights), metrics, validation,
+                    training history, provenance: what workers.policy.AmpcPolicy loads
+weights.pt          the PyTorch state dicts of both networks
+paampc_policy.h/.c  the dependency-free C99 evaluator (workers.export_c)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from services.training import TrainedModel
+from workers.errors import DatasetError
+from workers.export_c import export_c
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def save_model(model: TrainedModel, out_dir: Path, validation: dict | None = None) -> Path:
+    """Write every artifact of ``model`` into ``out_dir``; model.json last, so its presence
+    means the version is complete."""
+    import torch
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.save(model.torch_state, out_dir / "weights.pt")
+    header, source = export_c(model.description)
+    _atomic_write(out_dir / "paampc_policy.h", header.encode())
+    _atomic_write(out_dir / "paampc_policy.c", source.encode())
+    doc = {**model.description, "metrics": model.metrics, "validation": validation, "history": model.history}
+    _atomic_write(out_dir / "model.json", json.dumps(doc).encode())
+    return out_dir / "model.json"
+
+
+def load_model_description(path: Path) -> dict:
+    """The description in a model directory (or a model.json path)."""
+    path = Path(path)
+    file = path / "model.json" if path.is_dir() else path
+    if not file.exists():
+        raise DatasetError(str(path), "has no model.json")
+    return json.loads(file.read_text())
