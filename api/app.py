@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, Response
@@ -10,8 +11,19 @@ from fastapi.responses import FileResponse, HTMLResponse
 
 import workers
 from api.errors import install_error_handlers
-from api.schemas import DatasetOut, ErrorOut, JobCreate, JobOut, JobPage, JobStateName
+from api.schemas import (
+    DatasetOut,
+    ErrorOut,
+    JobCreate,
+    JobOut,
+    JobPage,
+    JobStateName,
+    ModelOut,
+    TrainingCreate,
+    TrainingOut,
+)
 from services.job_store import as_utc
+from services.model_store import load_model_description
 from services.models import JobRow
 from services.service import ServiceSettings, SynthesisService
 
@@ -121,6 +133,97 @@ def download_shard(dataset_id: str, index: int, service: Service) -> FileRespons
     return FileResponse(path, media_type="application/vnd.apache.parquet", filename=path.name)
 
 
+trainings = APIRouter(prefix="/trainings", tags=["trainings"], responses=ERRORS)
+
+
+def training_out(service: SynthesisService, row) -> TrainingOut:
+    return TrainingOut(
+        id=row.id,
+        dataset_id=row.dataset_id,
+        state=row.state,
+        attempts=row.attempts,
+        error=row.error,
+        model_id=row.model_id,
+        options=row.options,
+        cancel_requested=row.cancel_requested,
+        created_at=as_utc(row.created_at),
+        started_at=row.started_at and as_utc(row.started_at),
+        finished_at=row.finished_at and as_utc(row.finished_at),
+        progress=service.trainings.progress(row),
+    )
+
+
+@trainings.post("", status_code=201, response_model=TrainingOut)
+def submit_training(
+    body: TrainingCreate,
+    service: Service,
+    response: Response,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> TrainingOut:
+    """Queue a training on a dataset with at least one finished shard (else 409)."""
+    row, created = service.trainings.create(body.model_dump(), service.models_root, idempotency_key)
+    if not created:
+        response.status_code = 200
+    return training_out(service, row)
+
+
+@trainings.get("", response_model=list[TrainingOut])
+def list_trainings(
+    service: Service, limit: Annotated[int, Query(ge=1, le=500)] = 50, offset: Annotated[int, Query(ge=0)] = 0
+) -> list[TrainingOut]:
+    return [training_out(service, r) for r in service.trainings.list(limit, offset)[0]]
+
+
+@trainings.get("/{training_id}", response_model=TrainingOut)
+def get_training(training_id: str, service: Service) -> TrainingOut:
+    return training_out(service, service.trainings.get(training_id))
+
+
+@trainings.post("/{training_id}/cancel", response_model=TrainingOut)
+def cancel_training(training_id: str, service: Service) -> TrainingOut:
+    return training_out(service, service.trainings.request_cancel(training_id))
+
+
+models = APIRouter(prefix="/models", tags=["models"], responses=ERRORS)
+
+
+def model_out(service: SynthesisService, row) -> ModelOut:
+    desc = load_model_description(Path(row.path))
+    return ModelOut(
+        id=row.id,
+        training_id=row.training_id,
+        dataset_id=row.dataset_id,
+        system=row.system,
+        created_at=as_utc(row.created_at),
+        metrics=row.metrics,
+        validation=row.validation,
+        parameter_names=desc["parameter_names"],
+        theta_nominal=desc["theta_nominal"],
+        normalisation=desc["normalisation"],
+        provenance=desc.get("provenance", {}),
+        artifacts={fmt: f"/api/v1/models/{row.id}/artifacts/{fmt}" for fmt in service.ARTIFACTS},
+    )
+
+
+@models.get("", response_model=list[ModelOut])
+def list_models(
+    service: Service, limit: Annotated[int, Query(ge=1, le=500)] = 50, offset: Annotated[int, Query(ge=0)] = 0
+) -> list[ModelOut]:
+    return [model_out(service, m) for m in service.trainings.list_models(limit, offset)[0]]
+
+
+@models.get("/{model_id}", response_model=ModelOut)
+def get_model(model_id: str, service: Service) -> ModelOut:
+    return model_out(service, service.trainings.get_model(model_id))
+
+
+@models.get("/{model_id}/artifacts/{fmt}", response_class=FileResponse)
+def get_artifact(model_id: str, fmt: str, service: Service) -> FileResponse:
+    """json (description with weights: what the robot client loads), pytorch, c-source, c-header."""
+    path, media = service.model_artifact(model_id, fmt)
+    return FileResponse(path, media_type=media, filename=path.name)
+
+
 def create_app(settings: ServiceSettings | None = None, service: SynthesisService | None = None) -> FastAPI:
     """The app; it owns a service built from ``settings`` unless one is handed in."""
     owned = service is None
@@ -144,6 +247,8 @@ def create_app(settings: ServiceSettings | None = None, service: SynthesisServic
     api = APIRouter(prefix="/api/v1")
     api.include_router(jobs)
     api.include_router(datasets)
+    api.include_router(trainings)
+    api.include_router(models)
 
     @api.get("/health", tags=["meta"])
     def health() -> dict[str, str]:

@@ -155,3 +155,58 @@ class ErrorOut(BaseModel):
 
     error: str
     detail: list[dict[str, Any]] | str
+
+
+class TrainingCreate(Strict):
+    """A training run on a dataset (the dataset of a synthesis job, by its id)."""
+
+    dataset_id: str = Field(description="id of the dataset (= its synthesis job)")
+    seed: int = Field(0, ge=0, lt=2**31)
+    epochs: int = Field(400, ge=1, le=100_000, description="upper bound per network (early stopping)")
+    batch_size: int = Field(512, ge=1, le=1_000_000)
+    patience: int = Field(40, ge=1, le=10_000)
+    loss: Literal["l1.5", "mse"] = "l1.5"
+    activation: Literal["tanh", "relu", "gelu"] = "tanh"
+    action_hidden: list[int] = Field([64, 64, 64, 64], min_length=1, max_length=32)
+    sensitivity_hidden: list[int] = Field([64] * 6, min_length=1, max_length=32)
+    action_lr: float = Field(3e-3, gt=0, lt=1)
+    sensitivity_lr: float = Field(2e-3, gt=0, lt=1)
+    validation_instances: int = Field(20, ge=0, le=1000, description="random plant instances, (b) and (c)")
+    validation_states: int = Field(10, ge=0, le=1000, description="random initial states on the nominal plant")
+
+    @field_validator("action_hidden", "sensitivity_hidden")
+    @classmethod
+    def _positive(cls, widths: list[int]) -> list[int]:
+        if any(w <= 0 or w > 4096 for w in widths):
+            raise ValueError("layer widths must lie in 1..4096")
+        return widths
+
+
+class TrainingOut(BaseModel):
+    id: str
+    dataset_id: str
+    state: str
+    attempts: int
+    error: str | None
+    model_id: str | None
+    options: dict[str, Any]
+    cancel_requested: bool
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    progress: dict[str, Any] | None = Field(description="last epoch record: network, epoch, train/val loss")
+
+
+class ModelOut(BaseModel):
+    id: str
+    training_id: str
+    dataset_id: str
+    system: str
+    created_at: datetime
+    metrics: dict[str, Any]
+    validation: dict[str, Any] | None
+    parameter_names: list[str]
+    theta_nominal: list[float]
+    normalisation: dict[str, list[float]]
+    provenance: dict[str, Any]
+    artifacts: dict[str, str]

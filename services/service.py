@@ -14,6 +14,7 @@ from services.job_store import JobStore
 from services.models import JobRow
 from services.scheduler import Scheduler
 from services.synthesis import init_ray
+from services.training_service import TrainingRunner, TrainingStore
 from workers.errors import InvalidInputError, NotFoundError
 
 log = logging.getLogger("paampc.service")
@@ -62,14 +63,21 @@ class SynthesisService:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         self.store_root = settings.store_root
         self.store_root.mkdir(parents=True, exist_ok=True)
+        self.models_root = (settings.data_dir / "models").resolve()
         self.jobs = JobStore(settings.resolved_database_url)
+        self.trainings = TrainingStore(self.jobs)
         self.scheduler: Scheduler | None = None
+        self.training_runner: TrainingRunner | None = None
         if start_scheduler:
             init_ray(settings.ray_address, num_cpus=settings.num_cpus)
             self.scheduler = Scheduler(self.jobs, settings.max_in_flight, settings.max_attempts)
             self.scheduler.start()
+            self.training_runner = TrainingRunner(self.trainings)
+            self.training_runner.start()
 
     def close(self) -> None:
+        if self.training_runner is not None:
+            self.training_runner.stop()
         if self.scheduler is not None:
             self.scheduler.stop()
         self.jobs.engine.dispose()
@@ -119,6 +127,23 @@ class SynthesisService:
             "arrow_schema": schema_fields,
             "metadata": metadata,
         }
+
+    ARTIFACTS = {  # noqa: RUF012 - a constant table
+        "json": ("model.json", "application/json"),
+        "pytorch": ("weights.pt", "application/octet-stream"),
+        "c-source": ("paampc_policy.c", "text/x-c"),
+        "c-header": ("paampc_policy.h", "text/x-c"),
+    }
+
+    def model_artifact(self, model_id: str, fmt: str) -> tuple[Path, str]:
+        model = self.trainings.get_model(model_id)
+        if fmt not in self.ARTIFACTS:
+            raise NotFoundError("artifact format", f"{fmt} (available: {', '.join(self.ARTIFACTS)})")
+        name, media = self.ARTIFACTS[fmt]
+        path = Path(model.path) / name
+        if not path.exists():
+            raise NotFoundError("artifact", f"{model_id}/{fmt}")
+        return path, media
 
     def shard_file(self, dataset_id: str, index: int) -> Path:
         _, ds = self.dataset(dataset_id)

@@ -118,3 +118,32 @@ def test_unknown_ids(store):
         store.get_job("nope")
     with pytest.raises(NotFoundError):
         store.request_cancel("nope")
+
+
+def test_a_newer_version_opens_a_database_of_the_first_schema(database_url):
+    from alembic import command
+    from alembic.config import Config
+    from sqlalchemy import inspect
+
+    from services.job_store import MIGRATIONS, make_engine
+
+    engine = make_engine(database_url)
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "0001")  # the schema of the first release: jobs and shards only
+    assert "trainings" not in inspect(engine).get_table_names()
+    engine.dispose()
+    old = JobStore.__new__(JobStore)  # write a job the way 0001 did, without migrating further
+    old.engine = make_engine(database_url)
+    from sqlalchemy.orm import sessionmaker
+
+    old._session = sessionmaker(old.engine, expire_on_commit=False)
+    job, _ = old.create_job(spec(), "/data")
+    old.engine.dispose()
+
+    store = JobStore(database_url)  # migrates to head
+    assert store.get_job(job.id).samples == 5
+    assert {"trainings", "models"} <= set(inspect(store.engine).get_table_names())
+    store.engine.dispose()

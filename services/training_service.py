@@ -1,0 +1,300 @@
+"""Training as a service: durable training records, a runner that executes them as Ray tasks
+off the API process, progress through a file beside the model, model versions in SQL.
+
+A training whose process dies (an API restart, a lost worker) is queued again at the next start
+and re-run from the start: training is deterministic for a seed, so the re-run yields the same
+model."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import uuid
+from pathlib import Path
+
+import ray
+from ray.exceptions import RayError, RayTaskError, TaskCancelledError
+from sqlalchemy import func, select, update
+
+from services.job_store import JobStore, request_hash
+from services.models import JobRow, ModelRow, ShardRow, ShardState, TrainingRow, TrainingState, utcnow
+from workers.errors import ConflictError, NotFoundError
+
+log = logging.getLogger("paampc.training")
+
+
+def _progress_path(out_dir: Path) -> Path:
+    return out_dir / "progress.json"
+
+
+def run_training(dataset_dir: str, options: dict, out_dir: str) -> dict:
+    """Body of the training task: train, validate in closed loop, write the artifacts."""
+    from services.model_store import save_model
+    from services.training import NetworkSettings, TrainingSettings, load_training_data, train
+    from services.validation import ValidationSettings, validate_closed_loop
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = TrainingSettings(
+        action=NetworkSettings(tuple(options["action_hidden"]), options["activation"], options["action_lr"]),
+        sensitivity=NetworkSettings(
+            tuple(options["sensitivity_hidden"]), options["activation"], options["sensitivity_lr"]
+        ),
+        epochs=options["epochs"],
+        batch_size=options["batch_size"],
+        patience=options["patience"],
+        loss=options["loss"],
+        seed=options["seed"],
+    )
+    data = load_training_data(Path(dataset_dir))
+    progress = _progress_path(out)
+
+    def report(rec: dict) -> None:
+        tmp = progress.with_suffix(".tmp")
+        tmp.write_text(json.dumps({**rec, "n_samples": len(data.states)}))
+        os.replace(tmp, progress)
+
+    provenance = {
+        "dataset_dir": dataset_dir,
+        "dataset_rows": data.n_rows_total,
+        "ok_rows": len(data.states),
+        "seed": options["seed"],
+        "code_version": data.metadata.get("code_version"),
+    }
+    model = train(data, settings, on_epoch=report, provenance=provenance)
+    validation = None
+    if options["validation_instances"] > 0:
+        validation = validate_closed_loop(
+            model.description,
+            ValidationSettings(
+                instances=options["validation_instances"],
+                random_states=options["validation_states"],
+                seed=options["seed"],
+            ),
+        )
+    save_model(model, out, validation)
+    return {"metrics": model.metrics, "validation": validation, "system": model.description["system"]}
+
+
+training_task = ray.remote(num_cpus=1, max_retries=0)(run_training)
+
+
+class TrainingStore:
+    """Trainings and models in the job store's database."""
+
+    def __init__(self, jobs: JobStore) -> None:
+        self.jobs = jobs
+        self.session = jobs.session
+
+    def create(self, options: dict, models_root: Path, key: str | None) -> tuple[TrainingRow, bool]:
+        digest = request_hash(options)
+        with self.session() as s:
+            if key is not None:
+                existing = s.scalar(select(TrainingRow).where(TrainingRow.idempotency_key == key))
+                if existing is not None:
+                    if existing.request_hash != digest:
+                        raise ConflictError(
+                            "training",
+                            existing.id,
+                            existing.state,
+                            "this Idempotency-Key was used with a different body",
+                        )
+                    return existing, False
+            job = s.get(JobRow, options["dataset_id"])
+            if job is None:
+                raise NotFoundError("dataset", options["dataset_id"])
+            done = s.scalar(
+                select(func.count()).where(ShardRow.job_id == job.id, ShardRow.state == ShardState.SUCCEEDED.value)
+            )
+            if not done:
+                raise ConflictError("dataset", job.id, job.state, "it has no finished shard to train on yet")
+            tid = uuid.uuid4().hex[:16]
+            row = TrainingRow(
+                id=tid,
+                dataset_id=job.id,
+                options=options,
+                state=TrainingState.QUEUED.value,
+                attempts=0,
+                output_dir=str(models_root / tid),
+                idempotency_key=key,
+                request_hash=digest,
+                cancel_requested=False,
+                created_at=utcnow(),
+                seq=(s.scalar(select(func.max(TrainingRow.seq))) or 0) + 1,
+            )
+            s.add(row)
+            s.commit()
+            return row, True
+
+    def get(self, training_id: str) -> TrainingRow:
+        with self.session() as s:
+            row = s.get(TrainingRow, training_id)
+            if row is None:
+                raise NotFoundError("training", training_id)
+            return row
+
+    def list(self, limit: int = 50, offset: int = 0) -> tuple[list[TrainingRow], int]:
+        with self.session() as s:
+            rows = list(s.scalars(select(TrainingRow).order_by(TrainingRow.seq.desc()).limit(limit).offset(offset)))
+            return rows, int(s.scalar(select(func.count()).select_from(TrainingRow)) or 0)
+
+    def progress(self, row: TrainingRow) -> dict | None:
+        path = _progress_path(Path(row.output_dir))
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def request_cancel(self, training_id: str) -> TrainingRow:
+        with self.session() as s:
+            row = s.get(TrainingRow, training_id)
+            if row is None:
+                raise NotFoundError("training", training_id)
+            if TrainingState(row.state).finished:
+                raise ConflictError("training", training_id, row.state, "a finished training cannot be cancelled")
+            row.cancel_requested = True
+            if row.state == TrainingState.QUEUED.value:
+                row.state = TrainingState.CANCELLED.value
+                row.finished_at = utcnow()
+            s.commit()
+            return row
+
+    def _set(self, training_id: str, **values) -> None:
+        with self.session() as s:
+            s.execute(update(TrainingRow).where(TrainingRow.id == training_id).values(**values))
+            s.commit()
+
+    def next_queued(self) -> TrainingRow | None:
+        with self.session() as s:
+            return s.scalar(
+                select(TrainingRow)
+                .where(TrainingRow.state == TrainingState.QUEUED.value)
+                .order_by(TrainingRow.seq)
+                .limit(1)
+            )
+
+    def requeue_running(self) -> int:
+        with self.session() as s:
+            res = s.execute(
+                update(TrainingRow)
+                .where(TrainingRow.state == TrainingState.RUNNING.value)
+                .values(state=TrainingState.QUEUED.value)
+            )
+            s.commit()
+            return res.rowcount or 0
+
+    def finish(self, row: TrainingRow, result: dict) -> ModelRow:
+        with self.session() as s:
+            model = ModelRow(
+                id=row.id,
+                training_id=row.id,
+                dataset_id=row.dataset_id,
+                system=result["system"],
+                path=row.output_dir,
+                metrics=result["metrics"],
+                validation=result["validation"],
+                created_at=utcnow(),
+            )
+            s.add(model)
+            s.execute(
+                update(TrainingRow)
+                .where(TrainingRow.id == row.id)
+                .values(state=TrainingState.SUCCEEDED.value, model_id=model.id, finished_at=utcnow())
+            )
+            s.commit()
+            return model
+
+    def get_model(self, model_id: str) -> ModelRow:
+        with self.session() as s:
+            row = s.get(ModelRow, model_id)
+            if row is None:
+                raise NotFoundError("model", model_id)
+            return row
+
+    def list_models(self, limit: int = 50, offset: int = 0) -> tuple[list[ModelRow], int]:
+        with self.session() as s:
+            rows = list(s.scalars(select(ModelRow).order_by(ModelRow.created_at.desc()).limit(limit).offset(offset)))
+            return rows, int(s.scalar(select(func.count()).select_from(ModelRow)) or 0)
+
+
+class TrainingRunner:
+    """Runs queued trainings one at a time as Ray tasks (the API process only waits)."""
+
+    def __init__(self, store: TrainingStore, max_attempts: int = 2, poll_s: float = 0.5) -> None:
+        self.store = store
+        self.max_attempts = max_attempts
+        self.poll_s = poll_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._current: tuple[ray.ObjectRef, str] | None = None
+
+    def start(self) -> None:
+        n = self.store.requeue_running()
+        if n:
+            log.info("resuming: %d trainings that were running are queued again", n)
+        self._thread = threading.Thread(target=self._run, name="paampc-training", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30)
+        if self._current is not None:
+            ray.cancel(self._current[0], force=True)
+        self.store.requeue_running()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.step()
+            except Exception:
+                log.exception("training runner step failed")
+                self._stop.wait(1.0)
+
+    def step(self) -> None:
+        if self._current is None:
+            row = self.store.next_queued()
+            if row is None:
+                self._stop.wait(self.poll_s)
+                return
+            job = self.store.jobs.get_job(row.dataset_id)
+            self.store._set(
+                row.id,
+                state=TrainingState.RUNNING.value,
+                attempts=row.attempts + 1,
+                started_at=row.started_at or utcnow(),
+            )
+            ref = training_task.remote(job.dataset_uri, row.options, row.output_dir)
+            self._current = (ref, row.id)
+            return
+        ref, tid = self._current
+        row = self.store.get(tid)
+        if row.cancel_requested:
+            ray.cancel(ref, force=True)
+            self.store._set(tid, state=TrainingState.CANCELLED.value, finished_at=utcnow())
+            self._current = None
+            return
+        done, _ = ray.wait([ref], timeout=self.poll_s)
+        if not done:
+            return
+        self._current = None
+        try:
+            result = ray.get(ref)
+        except TaskCancelledError:
+            self.store._set(tid, state=TrainingState.CANCELLED.value, finished_at=utcnow())
+        except RayTaskError as exc:
+            self.store._set(tid, state=TrainingState.FAILED.value, error=str(exc.cause), finished_at=utcnow())
+        except RayError as exc:
+            if row.attempts >= self.max_attempts:
+                self.store._set(
+                    tid,
+                    state=TrainingState.FAILED.value,
+                    finished_at=utcnow(),
+                    error=f"worker lost after {row.attempts} attempts: {type(exc).__name__}",
+                )
+            else:
+                self.store._set(tid, state=TrainingState.QUEUED.value, error=f"worker lost: {type(exc).__name__}")
+        else:
+            self.store.finish(row, result)

@@ -1,0 +1,97 @@
+"""Trainings and models over the REST API, with the real scheduler and Ray."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from api.app import create_app
+from services.service import ServiceSettings, SynthesisService
+from tests.test_api_jobs import wait_for
+from workers.policy import AmpcPolicy
+
+TINY = {
+    "action_hidden": [16, 16],
+    "sensitivity_hidden": [16, 16],
+    "epochs": 20,
+    "batch_size": 32,
+    "validation_instances": 1,
+    "validation_states": 1,
+}
+
+
+@pytest.fixture(scope="module")
+def client(ray_cluster, tmp_path_factory):
+    svc = SynthesisService(ServiceSettings(data_dir=tmp_path_factory.mktemp("trainsvc"), max_in_flight=2))
+    with TestClient(create_app(service=svc)) as c:
+        yield c
+    svc.close()
+
+
+@pytest.fixture(scope="module")
+def dataset_id(client):
+    body = {"system": "cartpole", "samples": 24, "shard_size": 12, "seed": 8, "check_fraction": 0.0}
+    job = client.post("/api/v1/jobs", json=body).json()
+    return wait_for(client, job["id"], {"succeeded"})["id"]
+
+
+def wait_training(client, tid: str, states: set[str], timeout: float = 300.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        row = client.get(f"/api/v1/trainings/{tid}").json()
+        if row["state"] in states:
+            return row
+        time.sleep(0.2)
+    raise AssertionError(row)
+
+
+def test_training_produces_a_model_with_artifacts(client, dataset_id):
+    res = client.post("/api/v1/trainings", json={"dataset_id": dataset_id, **TINY})
+    assert res.status_code == 201
+    row = wait_training(client, res.json()["id"], {"succeeded", "failed"})
+    assert row["state"] == "succeeded", row["error"]
+    assert row["progress"]["network"] == "sensitivity" and row["progress"]["epoch"] >= 0
+    model = client.get(f"/api/v1/models/{row['model_id']}").json()
+    assert model["parameter_names"] == ["m_add", "M", "C1", "C2", "C3"]
+    assert model["metrics"]["n_train"] + model["metrics"]["n_val"] > 10
+    assert "instances_theta_true" in model["validation"]
+    assert model["provenance"]["seed"] == 0
+    desc = client.get(model["artifacts"]["json"]).json()
+    assert AmpcPolicy(desc)([0.0, 3.1, 0.0, 0.0]).shape == (1,)
+    assert b"paampc_policy" in client.get(model["artifacts"]["c-source"]).content
+    assert client.get(f"/api/v1/models/{row['model_id']}/artifacts/tflite").status_code == 404
+    assert row["model_id"] in [m["id"] for m in client.get("/api/v1/models").json()]
+
+
+def test_bad_training_requests(client, dataset_id):
+    assert client.post("/api/v1/trainings", json={"dataset_id": "nope"}).status_code == 404
+    for bad, field in [
+        ({"action_hidden": [0]}, "action_hidden"),
+        ({"activation": "sigmoid"}, "activation"),
+        ({"epochs": 0}, "epochs"),
+        ({"colour": 1}, "colour"),
+    ]:
+        res = client.post("/api/v1/trainings", json={"dataset_id": dataset_id, **bad})
+        assert res.status_code == 422 and any(d["field"] == field for d in res.json()["detail"]), res.json()
+    job = client.post("/api/v1/jobs", json={"system": "cartpole", "samples": 30, "shard_size": 30}).json()
+    res = client.post("/api/v1/trainings", json={"dataset_id": job["id"]})
+    assert res.status_code == 409 and "no finished shard" in res.json()["detail"]
+    client.post(f"/api/v1/jobs/{job['id']}/cancel")
+    assert client.get("/api/v1/trainings/nope").status_code == 404
+    assert client.get("/api/v1/models/nope").status_code == 404
+
+
+def test_idempotent_training_and_cancel(client, dataset_id):
+    body = {"dataset_id": dataset_id, **TINY, "epochs": 100000, "patience": 10000}
+    first = client.post("/api/v1/trainings", json=body, headers={"Idempotency-Key": "t1"})
+    again = client.post("/api/v1/trainings", json=body, headers={"Idempotency-Key": "t1"})
+    assert again.status_code == 200 and again.json()["id"] == first.json()["id"]
+    other = client.post("/api/v1/trainings", json={**body, "seed": 1}, headers={"Idempotency-Key": "t1"})
+    assert other.status_code == 409
+    tid = first.json()["id"]
+    wait_training(client, tid, {"running"})
+    assert client.post(f"/api/v1/trainings/{tid}/cancel").status_code == 200
+    assert wait_training(client, tid, {"cancelled", "failed", "succeeded"})["state"] == "cancelled"
+    assert client.post(f"/api/v1/trainings/{tid}/cancel").status_code == 409
