@@ -74,9 +74,9 @@ def _time(fn, n: int = 3000) -> tuple[float, float]:
 
 def untrained_description() -> dict:
     """A model of the default sizes with random weights: latency does not depend on the values."""
-    from services.training import _layers, _mlp
-
     import torch
+
+    from services.training import _layers, _mlp
 
     st = TrainingSettings()
     rng = np.random.default_rng(0)
