@@ -131,6 +131,7 @@ class SynthesisService:
     ARTIFACTS = {  # noqa: RUF012 - a constant table
         "json": ("model.json", "application/json"),
         "pytorch": ("weights.pt", "application/octet-stream"),
+        "onnx": ("model.onnx", "application/octet-stream"),
         "c-source": ("paampc_policy.c", "text/x-c"),
         "c-header": ("paampc_policy.h", "text/x-c"),
     }

@@ -148,6 +148,7 @@ def test_validation_and_artifacts_round_trip(model, tmp_path):
     assert {p.name for p in (tmp_path / "m").iterdir()} == {
         "model.json",
         "weights.pt",
+        "model.onnx",
         "paampc_policy.c",
         "paampc_policy.h",
     }
@@ -156,3 +157,16 @@ def test_validation_and_artifacts_round_trip(model, tmp_path):
     np.testing.assert_allclose(policy(state, {"M": 0.8}), AmpcPolicy(model.description)(state, {"M": 0.8}))
     with pytest.raises(ValueError, match="unknown parameters"):
         policy(state, {"mass": 1.0})
+
+
+def test_onnx_export_matches_torch(model, tmp_path):
+    import onnxruntime as ort
+    import torch
+
+    from services.model_store import export_onnx
+
+    export_onnx(model.description, tmp_path / "m.onnx")
+    states, thetas = _random_inputs(model.description, seed=2)
+    ref = torch_policy(model.description)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
+    got = ort.InferenceSession(str(tmp_path / "m.onnx")).run(None, {"state": states, "theta": thetas})[0]
+    np.testing.assert_allclose(got, ref, atol=1e-10)
