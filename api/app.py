@@ -48,6 +48,7 @@ def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -
         shard_size=job.shard_size,
         seed=job.seed,
         check_fraction=job.check_fraction,
+        sampling=job.sampling,
         priority=job.priority,
         region=job.region,
         options=job.options or {},

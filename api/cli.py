@@ -101,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument(
         "--check-fraction", type=_fraction, default=0.05, help="share of samples checked against finite differences"
     )
+    synth.add_argument(
+        "--sampling",
+        choices=["uniform", "closed_loop"],
+        default="uniform",
+        help="uniform in the region, or along noisy closed-loop runs of the MPC",
+    )
     synth.add_argument("--region-lower", type=_floats, help="lower corner of the sampling box")
     synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
     synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
@@ -196,7 +202,14 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     region = None if args.region_lower is None else (tuple(args.region_lower), tuple(args.region_upper))
     out: Path = args.out
     spec = SynthesisSpec(
-        out.resolve().name, args.system, args.samples, args.shard_size, args.seed, region, args.check_fraction
+        out.resolve().name,
+        args.system,
+        args.samples,
+        args.shard_size,
+        args.seed,
+        region,
+        args.check_fraction,
+        args.sampling,
     )
     spec.validate()
     Dataset(out).create_or_verify(spec.to_json())  # refuse a mismatching directory before starting Ray

@@ -52,6 +52,9 @@ class JobCreate(Strict):
     seed: int = Field(0, ge=0, lt=2**31, description="seed of the whole job")
     region: Region | None = Field(None, description="sampling box; default: the system's")
     check_fraction: float = Field(0.05, ge=0.0, le=1.0, description="share of samples checked by finite differences")
+    sampling: Literal["uniform", "closed_loop"] = Field(
+        "uniform", description="uniform in the region, or along noisy closed-loop runs of the MPC"
+    )
     priority: int = Field(
         0, ge=-100, le=100, description="higher runs first; equal priorities are first come first served"
     )
@@ -111,6 +114,7 @@ class JobOut(BaseModel):
     shard_size: int
     seed: int
     check_fraction: float
+    sampling: str
     priority: int
     region: dict[str, list[float]] | None
     options: dict[str, float]

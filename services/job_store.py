@@ -107,6 +107,7 @@ class JobStore:
                 shard_size=spec["shard_size"],
                 seed=spec["seed"],
                 check_fraction=spec["check_fraction"],
+                sampling=spec.get("sampling", "uniform"),
                 region=spec.get("region"),
                 options=spec.get("options") or {},
                 priority=spec.get("priority", 0),

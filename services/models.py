@@ -48,6 +48,7 @@ class JobRow(Base):
     shard_size: Mapped[int] = mapped_column(Integer)
     seed: Mapped[int] = mapped_column(Integer)
     check_fraction: Mapped[float]
+    sampling: Mapped[str] = mapped_column(String(32), default="uniform")
     region: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     options: Mapped[dict] = mapped_column(JSON, default=dict)
     priority: Mapped[int] = mapped_column(Integer, default=0)

@@ -19,7 +19,7 @@ import ray
 
 from services.dataset_store import Dataset, ManifestEntry
 from workers.errors import InvalidInputError
-from workers.shard import ShardSpec, run_shard, sampling_region
+from workers.shard import SAMPLING_MODES, ShardSpec, run_shard, sampling_region
 from workers.systems import get_system
 
 
@@ -41,6 +41,8 @@ class SynthesisSpec:
     """(lower, upper) of the sampling box; None: the system's default."""
     check_fraction: float = 0.05
     """Share of samples checked against finite differences."""
+    sampling: str = "uniform"
+    """uniform | closed_loop (see :class:`workers.shard.ShardSpec`)."""
 
     def validate(self) -> None:
         system = get_system(self.system)
@@ -51,6 +53,8 @@ class SynthesisSpec:
         if not 0.0 <= self.check_fraction <= 1.0:
             raise InvalidInputError("check_fraction", "must lie in [0, 1]")
         sampling_region(system, self.region)
+        if self.sampling not in SAMPLING_MODES:
+            raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
 
     @property
     def n_shards(self) -> int:
@@ -67,6 +71,7 @@ class SynthesisSpec:
             system=self.system,
             region=self.region,
             check_fraction=self.check_fraction,
+            sampling=self.sampling,
         )
 
     def to_json(self) -> dict[str, object]:

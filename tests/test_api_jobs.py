@@ -121,7 +121,19 @@ def test_cancel_stops_a_running_job_and_keeps_committed_shards(client):
     assert ds["rows"] == 4 * done and len(ds["shards"]) == done
 
 
+def _descends_from(pid: int, ancestor: int) -> bool:
+    while pid > 1:
+        if pid == ancestor:
+            return True
+        try:
+            pid = int((Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            return False
+    return False
+
+
 def _shard_worker_pids() -> list[int]:
+    """Shard-task worker processes of this test session's Ray instance (not of any other)."""
     pids = []
     for proc in Path("/proc").iterdir():
         if proc.name.isdigit():
@@ -129,7 +141,7 @@ def _shard_worker_pids() -> list[int]:
                 cmd = (proc / "cmdline").read_bytes().decode(errors="replace")
             except OSError:
                 continue
-            if cmd.startswith("ray::synthesize_shard"):
+            if cmd.startswith("ray::synthesize_shard") and _descends_from(int(proc.name), os.getpid()):
                 pids.append(int(proc.name))
     return pids
 

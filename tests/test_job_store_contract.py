@@ -123,7 +123,7 @@ def test_unknown_ids(store):
 def test_a_newer_version_opens_a_database_of_the_first_schema(database_url):
     from alembic import command
     from alembic.config import Config
-    from sqlalchemy import inspect
+    from sqlalchemy import inspect, text
 
     from services.job_store import MIGRATIONS, make_engine
 
@@ -133,17 +133,18 @@ def test_a_newer_version_opens_a_database_of_the_first_schema(database_url):
     with engine.begin() as conn:
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, "0001")  # the schema of the first release: jobs and shards only
+        conn.execute(
+            text(
+                "INSERT INTO jobs (id, system, samples, shard_size, seed, check_fraction, options, priority, state,"
+                " dataset_uri, cancel_requested, created_at, seq) VALUES ('old1', 'cartpole', 5, 2, 0, 0.0, '{}',"
+                " 0, 'queued', '/data/old1', false, CURRENT_TIMESTAMP, 1)"
+            )
+        )
     assert "trainings" not in inspect(engine).get_table_names()
     engine.dispose()
-    old = JobStore.__new__(JobStore)  # write a job the way 0001 did, without migrating further
-    old.engine = make_engine(database_url)
-    from sqlalchemy.orm import sessionmaker
-
-    old._session = sessionmaker(old.engine, expire_on_commit=False)
-    job, _ = old.create_job(spec(), "/data")
-    old.engine.dispose()
 
     store = JobStore(database_url)  # migrates to head
-    assert store.get_job(job.id).samples == 5
+    job = store.get_job("old1")
+    assert job.samples == 5 and job.sampling == "uniform"
     assert {"trainings", "models"} <= set(inspect(store.engine).get_table_names())
     store.engine.dispose()

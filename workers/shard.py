@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 import workers
+from workers.episode import Plant
 from workers.errors import InvalidInputError
 from workers.ocp import ParametricOcp
 from workers.sample import FD_TOLERANCE, SampleResult, SampleStatus, solve_sample
@@ -24,6 +25,7 @@ from workers.systems import get_system
 from workers.systems.base import SamplingRegion, System
 
 SCHEMA_VERSION = 1
+SAMPLING_MODES = ("uniform", "closed_loop")
 """Version of the sample-row layout below; stored in the schema metadata."""
 
 
@@ -49,6 +51,14 @@ class ShardSpec:
     """Share of samples whose sensitivities are checked against finite differences."""
     solver_options: tuple[tuple[str, float], ...] = ()
     """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs."""
+    sampling: str = "uniform"
+    """uniform: every state uniform in the region. closed_loop: states along noisy closed-loop
+    runs of the MPC itself (see :func:`closed_loop_states`), where its policy will be used."""
+    rollout_steps: int = 40
+    """closed_loop: samples per run before a fresh initial state is drawn (40 × 0.1 s = 4 s)."""
+    input_noise: float = 1.5
+    """closed_loop: std of the Gaussian noise added to the applied input [input units], so that
+    the runs visit the neighbourhood of the MPC's trajectories, not only the trajectories."""
 
     @property
     def shard_id(self) -> str:
@@ -146,6 +156,7 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         "horizon": n,
         "solver_options": ocp.settings.as_dict(),
         "region": {"lower": list(region.lower), "upper": list(region.upper)},
+        "sampling": {"mode": spec.sampling, "rollout_steps": spec.rollout_steps, "input_noise": spec.input_noise},
         "job_id": spec.job_id,
         "seed": spec.seed,
         "code_version": workers.__version__,
@@ -198,12 +209,25 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
     region = spec.sampling_region(sys)
     t0 = time.perf_counter()
     results: list[SampleResult] = []
+    if spec.sampling not in SAMPLING_MODES:
+        raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
+    plant = Plant(sys, control_dt=ocp.settings.dt) if spec.sampling == "closed_loop" else None
+    lo, hi = np.asarray(sys.u_min), np.asarray(sys.u_max)
     for i in range(spec.n_samples):
         if should_stop is not None and should_stop():
             break
         k = spec.first_sample + i
         rng = sample_rng(spec.seed, k)
         x0 = region.sample(rng)
+        if plant is not None and i % spec.rollout_steps and results and results[-1].u_opt is not None:
+            # continue the run: the plant under the previous sample's first input plus noise
+            prev = results[-1]
+            u = np.clip(prev.u_opt[0] + rng.normal(0.0, spec.input_noise, size=sys.nu), lo, hi)
+            x_next = plant.step(prev.x0, u)
+            for a in sys.angle_states:  # the OCP is 2π-periodic in its angles: keep them in [-π, π)
+                x_next[a] = (x_next[a] + np.pi) % (2 * np.pi) - np.pi
+            if np.all(np.isfinite(x_next)) and region.contains(x_next, margin=1.0):
+                x0 = x_next
         solver_seed = int(rng.integers(0, 2**31 - 1))
         check = bool(rng.random() < spec.check_fraction)
         results.append(solve_sample(ocp, x0, solver_seed, check_fd=check))

@@ -54,6 +54,12 @@ class SamplingRegion:
             if not lo < hi:
                 raise InvalidInputError(f"region.{name}", f"lower {lo} must be below upper {hi}")
 
+    def contains(self, x: np.ndarray, margin: float = 0.0) -> bool:
+        """x inside the box grown by ``margin`` times its half-widths on every side."""
+        lo, hi = np.asarray(self.lower), np.asarray(self.upper)
+        pad = margin * (hi - lo) / 2
+        return bool(np.all(x >= lo - pad) and np.all(x <= hi + pad))
+
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         """One state drawn uniformly in the box: (nx,) array."""
         return rng.uniform(np.asarray(self.lower), np.asarray(self.upper))
