@@ -113,7 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     tr = sub.add_parser("train", help="train the two networks on a dataset and validate them in closed loop")
-    tr.add_argument("--dataset", type=Path, required=True, help="dataset directory (committed shards are used)")
+    tr.add_argument(
+        "--dataset",
+        type=Path,
+        required=True,
+        action="append",
+        help="dataset directory (committed shards are used); repeat to train on several",
+    )
     tr.add_argument("--out", type=Path, required=True, help="model directory to write")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--epochs", type=_positive_int, default=400)

@@ -85,20 +85,39 @@ class TrainingData:
     n_rows_total: int
 
 
-def load_training_data(dataset_dir: Path) -> TrainingData:
-    """Only committed shards (the manifest) and only ``ok`` rows."""
+def _load_one(dataset_dir: Path) -> TrainingData:
     ds = Dataset(Path(dataset_dir))
     if not ds.manifest():
         raise DatasetError(str(dataset_dir), "has no finished shard to train on")
     table = ds.read_table()
     ok = table.filter(pc.equal(table.column("status"), "ok"))
-    if ok.num_rows < 10:
-        raise DatasetError(str(dataset_dir), f"has only {ok.num_rows} ok samples; need at least 10")
     meta = json.loads(table.schema.metadata[b"paampc"])
     states = ok.column("x0").combine_chunks().to_numpy_ndarray()
     u = ok.column("u_opt").combine_chunks().to_numpy_ndarray()[:, 0, :]
     g = ok.column("du_dtheta").combine_chunks().to_numpy_ndarray()[:, 0, :, :]
     return TrainingData(states, u, g, meta, table.num_rows)
+
+
+def load_training_data(dataset_dirs: Path | list[Path]) -> TrainingData:
+    """Only committed shards (the manifest) and only ``ok`` rows, of one or several datasets of
+    the same system and OCP."""
+    dirs = [dataset_dirs] if isinstance(dataset_dirs, (str, Path)) else list(dataset_dirs)
+    parts = [_load_one(d) for d in dirs]
+    first = parts[0].metadata
+    for d, part in zip(dirs[1:], parts[1:], strict=True):
+        for key in ("system", "dt", "horizon", "parameter_names", "theta_nominal"):
+            if part.metadata[key] != first[key]:
+                raise DatasetError(str(d), f"differs from {dirs[0]} in {key}; datasets must share system and OCP")
+    n_ok = sum(len(p.states) for p in parts)
+    if n_ok < 10:
+        raise DatasetError(str(dirs[0]), f"has only {n_ok} ok samples; need at least 10")
+    return TrainingData(
+        np.concatenate([p.states for p in parts]),
+        np.concatenate([p.u0 for p in parts]),
+        np.concatenate([p.g0 for p in parts]),
+        {**first, "datasets": [str(d) for d in dirs]},
+        sum(p.n_rows_total for p in parts),
+    )
 
 
 def _mlp(n_in: int, n_out: int, net: NetworkSettings):
