@@ -34,16 +34,22 @@ def _network(prefix: str, name: str, net: dict) -> tuple[str, str, int]:
     n_layers = len(net["weights"])
     for k, (w, bias) in enumerate(zip(net["weights"], net["biases"], strict=True)):
         w, bias = np.asarray(w), np.asarray(bias)
-        arrays.append(_array(f"{prefix}_{name}_w{k}", w))
+        # weights stored transposed (in × out): the inner loop runs over contiguous outputs,
+        # which compilers vectorise without reordering a floating-point sum
+        arrays.append(_array(f"{prefix}_{name}_w{k}", w.T))
         arrays.append(_array(f"{prefix}_{name}_b{k}", bias))
         n_out, n_in = w.shape
         last = k == n_layers - 1
         act = "z" if last else _ACT[net["activation"]]
         target = "out" if last else "b"
         lines += [
+            f"    for (i = 0; i < {n_out}; ++i) b[i] = {prefix}_{name}_b{k}[i];",
+            f"    for (j = 0; j < {n_in}; ++j) {{",
+            "        const REAL aj = a[j];",
+            f"        for (i = 0; i < {n_out}; ++i) b[i] += {prefix}_{name}_w{k}[j * {n_out} + i] * aj;",
+            "    }",
             f"    for (i = 0; i < {n_out}; ++i) {{",
-            f"        REAL z = {prefix}_{name}_b{k}[i];",
-            f"        for (j = 0; j < {n_in}; ++j) z += {prefix}_{name}_w{k}[i * {n_in} + j] * a[j];",
+            "        const REAL z = b[i];",
             f"        {target}[i] = {act};",
             "    }",
         ]
