@@ -261,7 +261,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     except OSError:
         commit = ""
     provenance = {
-        "dataset": str(args.dataset.resolve()),
+        "datasets": [str(d.resolve()) for d in args.dataset],
         "dataset_rows": data.n_rows_total,
         "ok_rows": len(data.states),
         "seed": args.seed,

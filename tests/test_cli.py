@@ -73,3 +73,33 @@ def test_existing_dataset_with_other_arguments_is_refused(tmp_path):
 def test_bad_train_arguments(args, message):
     res = paampc(*args)
     assert res.returncode in (1, 2) and message in res.stderr
+
+
+def test_train_writes_a_model_directory(tmp_path):
+    from services.dataset_store import Dataset
+    from workers.shard import ShardSpec, run_shard
+
+    ds = Dataset(tmp_path / "ds")
+    ds.create_or_verify({"samples": 16})
+    table, summary = run_shard(ShardSpec("cli", 0, 0, 16, seed=4, check_fraction=0.0))
+    ds.commit_shard(0, table, summary.to_json())
+    res = paampc(
+        "train",
+        "--dataset",
+        str(tmp_path / "ds"),
+        "--out",
+        str(tmp_path / "m"),
+        "--epochs",
+        "5",
+        "--action-hidden",
+        "8",
+        "--sensitivity-hidden",
+        "8",
+        "--instances",
+        "1",
+    )
+    assert res.returncode == 0, res.stderr
+    report = json.loads(res.stdout[res.stdout.index("{") :])
+    assert report["metrics"]["n_train"] >= 9 and "instances_theta_true" in report["validation"]
+    model = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert model["provenance"]["datasets"] == [str((tmp_path / "ds").resolve())]
