@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.model_store import export_onnx
 from services.training import NetworkSettings, TrainingSettings, torch_policy
 from workers.export_c import export_c
 from workers.policy import AmpcPolicy
@@ -138,7 +139,7 @@ def main() -> None:
 
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "m.onnx"
-            torch.onnx.export(tp, (ts, tt), str(path), input_names=["state", "theta"], output_names=["u"], dynamo=False)
+            export_onnx(desc, path)
             opts = ort.SessionOptions()
             opts.intra_op_num_threads = 1
             sess = ort.InferenceSession(str(path), opts)
