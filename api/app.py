@@ -145,6 +145,8 @@ def training_out(service: SynthesisService, row) -> TrainingOut:
         attempts=row.attempts,
         error=row.error,
         model_id=row.model_id,
+        rounds=row.rounds,
+        shards_used=row.shards_used,
         options=row.options,
         cancel_requested=row.cancel_requested,
         created_at=as_utc(row.created_at),

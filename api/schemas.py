@@ -177,6 +177,9 @@ class TrainingCreate(Strict):
     sensitivity_lr: float = Field(2e-3, gt=0, lt=1)
     validation_instances: int = Field(20, ge=0, le=1000, description="random plant instances, (b) and (c)")
     validation_states: int = Field(10, ge=0, le=1000, description="random initial states on the nominal plant")
+    follow: bool = Field(
+        False, description="on a running job: retrain as new shards commit, one model version per round"
+    )
 
     @field_validator("action_hidden", "sensitivity_hidden")
     @classmethod
@@ -193,6 +196,8 @@ class TrainingOut(BaseModel):
     attempts: int
     error: str | None
     model_id: str | None
+    rounds: int
+    shards_used: int
     options: dict[str, Any]
     cancel_requested: bool
     created_at: datetime

@@ -144,9 +144,9 @@ class Dataset:
     def shard_path(self, entry: ManifestEntry) -> Path:
         return self.shard_dir / entry.file
 
-    def read_table(self) -> pa.Table:
-        """All committed rows, in shard order."""
-        entries = self.manifest()
+    def read_table(self, entries: dict[int, ManifestEntry] | None = None) -> pa.Table:
+        """All committed rows (or those of ``entries``, a manifest snapshot), in shard order."""
+        entries = self.manifest() if entries is None else entries
         if not entries:
             raise DatasetError(str(self.root), "has no committed shards")
         tables = [pq.read_table(self.shard_path(entries[i])) for i in sorted(entries)]

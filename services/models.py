@@ -114,6 +114,11 @@ class TrainingRow(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     model_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    """The newest model version this training produced."""
+    rounds: Mapped[int] = mapped_column(Integer, default=0)
+    """Finished training rounds (more than one when following a running job)."""
+    shards_used: Mapped[int] = mapped_column(Integer, default=0)
+    """Committed shards the newest model was trained on."""
     output_dir: Mapped[str] = mapped_column(Text)
     idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True, unique=True)
     request_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)

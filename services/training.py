@@ -83,19 +83,22 @@ class TrainingData:
     g0: np.ndarray
     metadata: dict
     n_rows_total: int
+    n_shards: int = 0
+    """Committed shards read (of all datasets together)."""
 
 
 def _load_one(dataset_dir: Path) -> TrainingData:
     ds = Dataset(Path(dataset_dir))
-    if not ds.manifest():
+    entries = ds.manifest()  # one snapshot: shards committed while we read are left for the next round
+    if not entries:
         raise DatasetError(str(dataset_dir), "has no finished shard to train on")
-    table = ds.read_table()
+    table = ds.read_table(entries)
     ok = table.filter(pc.equal(table.column("status"), "ok"))
     meta = json.loads(table.schema.metadata[b"paampc"])
     states = ok.column("x0").combine_chunks().to_numpy_ndarray()
     u = ok.column("u_opt").combine_chunks().to_numpy_ndarray()[:, 0, :]
     g = ok.column("du_dtheta").combine_chunks().to_numpy_ndarray()[:, 0, :, :]
-    return TrainingData(states, u, g, meta, table.num_rows)
+    return TrainingData(states, u, g, meta, table.num_rows, len(entries))
 
 
 def load_training_data(dataset_dirs: Path | list[Path]) -> TrainingData:
@@ -117,6 +120,7 @@ def load_training_data(dataset_dirs: Path | list[Path]) -> TrainingData:
         np.concatenate([p.g0 for p in parts]),
         {**first, "datasets": [str(d) for d in dirs]},
         sum(p.n_rows_total for p in parts),
+        sum(p.n_shards for p in parts),
     )
 
 

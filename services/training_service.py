@@ -19,7 +19,7 @@ from ray.exceptions import RayError, RayTaskError, TaskCancelledError
 from sqlalchemy import func, select, update
 
 from services.job_store import JobStore, request_hash
-from services.models import JobRow, ModelRow, ShardRow, ShardState, TrainingRow, TrainingState, utcnow
+from services.models import JobRow, JobState, ModelRow, ShardRow, ShardState, TrainingRow, TrainingState, utcnow
 from workers.errors import ConflictError, NotFoundError
 
 log = logging.getLogger("paampc.training")
@@ -75,7 +75,12 @@ def run_training(dataset_dir: str, options: dict, out_dir: str) -> dict:
             ),
         )
     save_model(model, out, validation)
-    return {"metrics": model.metrics, "validation": validation, "system": model.description["system"]}
+    return {
+        "metrics": model.metrics,
+        "validation": validation,
+        "system": model.description["system"],
+        "shards_used": data.n_shards,
+    }
 
 
 training_task = ray.remote(num_cpus=1, max_retries=0)(run_training)
@@ -167,13 +172,24 @@ class TrainingStore:
             s.commit()
 
     def next_queued(self) -> TrainingRow | None:
+        """The oldest queued training with something to do. A following training that has used
+        every committed shard waits; once its job has finished, it is complete."""
         with self.session() as s:
-            return s.scalar(
-                select(TrainingRow)
-                .where(TrainingRow.state == TrainingState.QUEUED.value)
-                .order_by(TrainingRow.seq)
-                .limit(1)
+            rows = list(
+                s.scalars(
+                    select(TrainingRow).where(TrainingRow.state == TrainingState.QUEUED.value).order_by(TrainingRow.seq)
+                )
             )
+        for row in rows:
+            if row.rounds == 0:
+                return row
+            job = self.jobs.get_job(row.dataset_id)
+            committed = sum(sh.state == ShardState.SUCCEEDED.value for sh in self.jobs.shards(job.id))
+            if committed > row.shards_used:
+                return row
+            if JobState(job.state).finished:
+                self._set(row.id, state=TrainingState.SUCCEEDED.value, finished_at=utcnow())
+        return None
 
     def requeue_running(self) -> int:
         with self.session() as s:
@@ -185,24 +201,34 @@ class TrainingStore:
             s.commit()
             return res.rowcount or 0
 
-    def finish(self, row: TrainingRow, result: dict) -> ModelRow:
+    @staticmethod
+    def round_dir(row: TrainingRow, round_no: int) -> str:
+        """Model directory of a round: the training's own for the first, a subdirectory after."""
+        return row.output_dir if round_no == 1 else str(Path(row.output_dir) / f"round-{round_no}")
+
+    def finish(self, row: TrainingRow, result: dict, round_no: int) -> ModelRow:
+        """Register the round's model version; a following training goes back to the queue to
+        wait for more shards, any other one has succeeded."""
+        model_id = row.id if round_no == 1 else f"{row.id}-{round_no}"
+        follow = bool(row.options.get("follow"))
         with self.session() as s:
             model = ModelRow(
-                id=row.id,
+                id=model_id,
                 training_id=row.id,
                 dataset_id=row.dataset_id,
                 system=result["system"],
-                path=row.output_dir,
+                path=self.round_dir(row, round_no),
                 metrics=result["metrics"],
                 validation=result["validation"],
                 created_at=utcnow(),
             )
             s.add(model)
-            s.execute(
-                update(TrainingRow)
-                .where(TrainingRow.id == row.id)
-                .values(state=TrainingState.SUCCEEDED.value, model_id=model.id, finished_at=utcnow())
-            )
+            values = {"model_id": model_id, "rounds": round_no, "shards_used": result["shards_used"]}
+            if follow:
+                values["state"] = TrainingState.QUEUED.value
+            else:
+                values.update(state=TrainingState.SUCCEEDED.value, finished_at=utcnow())
+            s.execute(update(TrainingRow).where(TrainingRow.id == row.id).values(**values))
             s.commit()
             return model
 
@@ -266,7 +292,7 @@ class TrainingRunner:
                 attempts=row.attempts + 1,
                 started_at=row.started_at or utcnow(),
             )
-            ref = training_task.remote(job.dataset_uri, row.options, row.output_dir)
+            ref = training_task.remote(job.dataset_uri, row.options, self.store.round_dir(row, row.rounds + 1))
             self._current = (ref, row.id)
             return
         ref, tid = self._current
@@ -297,4 +323,4 @@ class TrainingRunner:
             else:
                 self.store._set(tid, state=TrainingState.QUEUED.value, error=f"worker lost: {type(exc).__name__}")
         else:
-            self.store.finish(row, result)
+            self.store.finish(row, result, row.rounds + 1)

@@ -95,3 +95,49 @@ def test_idempotent_training_and_cancel(client, dataset_id):
     assert client.post(f"/api/v1/trainings/{tid}/cancel").status_code == 200
     assert wait_training(client, tid, {"cancelled", "failed", "succeeded"})["state"] == "cancelled"
     assert client.post(f"/api/v1/trainings/{tid}/cancel").status_code == 409
+
+
+def test_follow_mode_retrains_as_shards_commit(client):
+    body = {"system": "cartpole", "samples": 48, "shard_size": 8, "seed": 12, "check_fraction": 0.0}
+    job = client.post("/api/v1/jobs", json=body).json()
+    deadline = time.monotonic() + 120
+    while client.get(f"/api/v1/jobs/{job['id']}").json()["progress"]["shards_done"] < 2:
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    res = client.post(
+        "/api/v1/trainings",
+        json={"dataset_id": job["id"], **TINY, "follow": True, "validation_instances": 0, "validation_states": 0},
+    )
+    assert res.status_code == 201
+    row = wait_training(client, res.json()["id"], {"succeeded", "failed", "cancelled"})
+    assert row["state"] == "succeeded", row["error"]
+    assert wait_for(client, job["id"], {"succeeded"})["progress"]["shards_done"] == 6
+    assert row["shards_used"] == 6 and row["rounds"] >= 2
+    versions = [m for m in client.get("/api/v1/models").json() if m["training_id"] == row["id"]]
+    assert len(versions) == row["rounds"] and row["model_id"] in {m["id"] for m in versions}
+    first = client.get(f"/api/v1/models/{row['id']}").json()
+    assert first["metrics"]["n_train"] < client.get(f"/api/v1/models/{row['model_id']}").json()["metrics"]["n_train"]
+
+
+def test_training_survives_a_service_restart(ray_cluster, tmp_path):
+    settings = ServiceSettings(data_dir=tmp_path, max_in_flight=2)
+    first = SynthesisService(settings)
+    with TestClient(create_app(service=first)) as c:
+        job = c.post(
+            "/api/v1/jobs", json={"system": "cartpole", "samples": 16, "shard_size": 8, "check_fraction": 0.0}
+        ).json()
+        wait_for(c, job["id"], {"succeeded"})
+        tid = c.post(
+            "/api/v1/trainings", json={"dataset_id": job["id"], **TINY, "epochs": 3000, "patience": 3000}
+        ).json()["id"]
+        wait_training(c, tid, {"running"})
+    first.close()  # the service stops mid-training: the training is queued again
+    second = SynthesisService(settings)
+    try:
+        with TestClient(create_app(service=second)) as c:
+            assert c.get(f"/api/v1/trainings/{tid}").json()["state"] in ("queued", "running")
+            row = wait_training(c, tid, {"succeeded", "failed", "cancelled"}, timeout=600)
+            assert row["state"] == "succeeded" and row["attempts"] == 2
+            assert c.get(f"/api/v1/models/{row['model_id']}").status_code == 200
+    finally:
+        second.close()
