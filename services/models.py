@@ -15,7 +15,9 @@ def utcnow() -> datetime:
     return datetime.now(UTC)
 
 
-class JobState(StrEnum):
+class RunState(StrEnum):
+    """Life cycle shared by jobs, shards and trainings."""
+
     QUEUED = "queued"
     RUNNING = "running"
     SUCCEEDED = "succeeded"
@@ -24,15 +26,10 @@ class JobState(StrEnum):
 
     @property
     def finished(self) -> bool:
-        return self in (JobState.SUCCEEDED, JobState.FAILED, JobState.CANCELLED)
+        return self in (RunState.SUCCEEDED, RunState.FAILED, RunState.CANCELLED)
 
 
-class ShardState(StrEnum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-    CANCELLED = "cancelled"
+JobState = ShardState = TrainingState = RunState
 
 
 class Base(DeclarativeBase):
@@ -90,18 +87,6 @@ class ShardRow(Base):
     finished_at: Mapped[datetime | None] = mapped_column(nullable=True)
 
     job: Mapped[JobRow] = relationship(back_populates="shards")
-
-
-class TrainingState(StrEnum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-    CANCELLED = "cancelled"
-
-    @property
-    def finished(self) -> bool:
-        return self in (TrainingState.SUCCEEDED, TrainingState.FAILED, TrainingState.CANCELLED)
 
 
 class TrainingRow(Base):

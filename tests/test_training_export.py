@@ -28,17 +28,19 @@ def dataset_dir(tmp_path_factory):
     return root
 
 
+SMALL_NETS = TrainingSettings(
+    action=NetworkSettings((32, 32)),
+    sensitivity=NetworkSettings((32, 32)),
+    epochs=300,
+    patience=300,
+    batch_size=64,
+    seed=3,
+)
+
+
 @pytest.fixture(scope="module")
 def model(dataset_dir):
-    settings = TrainingSettings(
-        action=NetworkSettings((32, 32)),
-        sensitivity=NetworkSettings((32, 32)),
-        epochs=300,
-        patience=300,
-        batch_size=64,
-        seed=3,
-    )
-    return train(load_training_data(dataset_dir), settings)
+    return train(load_training_data(dataset_dir), SMALL_NETS)
 
 
 def test_training_reads_only_ok_rows_and_converges(dataset_dir, model):
@@ -58,15 +60,7 @@ def test_training_reads_only_ok_rows_and_converges(dataset_dir, model):
 
 
 def test_training_is_deterministic(dataset_dir, model):
-    settings = TrainingSettings(
-        action=NetworkSettings((32, 32)),
-        sensitivity=NetworkSettings((32, 32)),
-        epochs=300,
-        patience=300,
-        batch_size=64,
-        seed=3,
-    )
-    again = train(load_training_data(dataset_dir), settings)
+    again = train(load_training_data(dataset_dir), SMALL_NETS)
     assert again.description["action_net"]["weights"] == model.description["action_net"]["weights"]
 
 
