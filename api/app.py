@@ -11,6 +11,7 @@ from fastapi.responses import FileResponse, HTMLResponse
 
 import workers
 from api.errors import install_error_handlers
+from api.routes_tuning import router as tuning_router
 from api.schemas import (
     DatasetOut,
     ErrorOut,
@@ -252,6 +253,7 @@ def create_app(settings: ServiceSettings | None = None, service: SynthesisServic
     api.include_router(datasets)
     api.include_router(trainings)
     api.include_router(models)
+    api.include_router(tuning_router)
 
     @api.get("/health", tags=["meta"])
     def health() -> dict[str, str]:

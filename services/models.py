@@ -126,3 +126,49 @@ class ModelRow(Base):
     metrics: Mapped[dict] = mapped_column(JSON, default=dict)
     validation: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class StudyRow(Base):
+    __tablename__ = "studies"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    system: Mapped[str] = mapped_column(String(64))
+    model_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    parameters: Mapped[list] = mapped_column(JSON)
+    """[{name, lower, upper, initial}] in θ units; the engine works in the unit cube of these bounds."""
+    strategy: Mapped[str] = mapped_column(String(16))
+    seed: Mapped[int] = mapped_column(Integer)
+    settings: Mapped[dict] = mapped_column(JSON)
+    failure_reward: Mapped[float]
+    lease_s: Mapped[float]
+    grace_s: Mapped[float]
+    state: Mapped[str] = mapped_column(String(16))
+    turbo_state: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True, unique=True)
+    request_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    seq: Mapped[int] = mapped_column(Integer, index=True)
+
+
+class TrialRow(Base):
+    __tablename__ = "trials"
+    __table_args__ = (UniqueConstraint("study_id", "number", name="uq_trial_study_number"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    number: Mapped[int] = mapped_column(Integer)
+    theta: Mapped[dict] = mapped_column(JSON)
+    x: Mapped[list] = mapped_column(JSON)
+    """The point in the unit cube."""
+    status: Mapped[str] = mapped_column(String(16), index=True)
+    """pending | completed | failed | abandoned"""
+    reward: Mapped[float | None] = mapped_column(nullable=True)
+    """The reward the engine uses: the measured one, or the study's failure reward."""
+    failure_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    client_id: Mapped[str] = mapped_column(String(200))
+    request_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    told_seq: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """Order in which trials were told (TuRBO's counters replay in this order)."""
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    leased_until: Mapped[datetime | None] = mapped_column(nullable=True)
+    finished_at: Mapped[datetime | None] = mapped_column(nullable=True)

@@ -15,6 +15,7 @@ from services.models import JobRow
 from services.scheduler import Scheduler
 from services.synthesis import init_ray
 from services.training_service import TrainingRunner, TrainingStore
+from services.tuning import TuningEngine
 from workers.errors import InvalidInputError, NotFoundError
 
 log = logging.getLogger("paampc.service")
@@ -66,6 +67,7 @@ class SynthesisService:
         self.models_root = (settings.data_dir / "models").resolve()
         self.jobs = JobStore(settings.resolved_database_url)
         self.trainings = TrainingStore(self.jobs)
+        self.tuning = TuningEngine(self.jobs)
         self.scheduler: Scheduler | None = None
         self.training_runner: TrainingRunner | None = None
         if start_scheduler:
@@ -76,6 +78,7 @@ class SynthesisService:
             self.training_runner.start()
 
     def close(self) -> None:
+        self.tuning.close()
         if self.training_runner is not None:
             self.training_runner.stop()
         if self.scheduler is not None:

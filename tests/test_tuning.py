@@ -1,0 +1,167 @@
+"""The tuning engine (both database backends), its HTTP surface, and TuRBO against Sobol."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from api.app import create_app
+from services.job_store import JobStore
+from services.service import ServiceSettings, SynthesisService
+from services.tuning import TuningEngine
+from workers.errors import ConflictError, NotFoundError
+from workers.systems import get_system
+from workers.turbo import TurboSettings, initial_state, sobol_suggest, turbo_suggest, update_state
+
+SPEC = {
+    "system": "cartpole",
+    "strategy": "turbo",
+    "seed": 3,
+    "failure_reward": -1.0,
+    "lease_s": 600.0,
+    "grace_s": 300.0,
+    "settings": {"length_init": 0.4},
+    "parameters": None,
+    "model_id": None,
+}
+
+
+def reward_of(theta: dict[str, float]) -> float:
+    """A smooth stand-in for an episode: best at M = 0.9, C2 = 1.4."""
+    return -((theta["M"] - 0.9) ** 2) / 0.1 - ((theta["C2"] - 1.4) ** 2) / 0.1
+
+
+@pytest.fixture
+def engine(database_url):
+    jobs = JobStore(database_url)
+    eng = TuningEngine(jobs)
+    yield eng
+    eng.close()
+    jobs.engine.dispose()
+
+
+def test_first_trial_is_the_initial_point_and_leases_are_per_client(engine):
+    study, _ = engine.create_study(dict(SPEC))
+    nominal = get_system("cartpole").theta_nominal
+    a = engine.ask(study.id, "robot-a")
+    np.testing.assert_allclose(list(a.theta.values()), nominal, atol=1e-12)
+    assert engine.ask(study.id, "robot-a").number == a.number  # same client, same pending trial
+    b = engine.ask(study.id, "robot-b")
+    assert b.number != a.number and b.theta != a.theta
+
+
+def test_tell_is_idempotent_and_conflicts_are_refused(engine):
+    study, _ = engine.create_study(dict(SPEC))
+    t = engine.ask(study.id, "r")
+    told = engine.tell(study.id, t.number, 0.5, False, None, "req-1")
+    assert told.status == "completed" and told.reward == 0.5
+    assert engine.tell(study.id, t.number, 0.5, False, None, None).reward == 0.5  # same value: no-op
+    assert engine.tell(study.id, t.number, 0.9, False, None, "req-1").reward == 0.5  # same request id: no-op
+    with pytest.raises(ConflictError):
+        engine.tell(study.id, t.number, 0.9, False, None, "req-2")
+    crash = engine.ask(study.id, "r")
+    failed = engine.tell(study.id, crash.number, None, True, "fell over", None)
+    assert failed.status == "failed" and failed.reward == -1.0 and failed.failure_reason == "fell over"
+    with pytest.raises(NotFoundError):
+        engine.tell(study.id, 99, 1.0, False, None, None)
+    state = engine.get_study(study.id).turbo_state
+    assert state["best_value"] == 0.5 and len(state["history"]) == 2
+
+
+def _run(engine: TuningEngine, study_id: str, n: int) -> list[dict]:
+    thetas = []
+    for _ in range(n):
+        t = engine.ask(study_id, "r")
+        thetas.append(t.theta)
+        engine.tell(study_id, t.number, reward_of(t.theta), False, None, None)
+    return thetas
+
+
+def test_same_seed_same_rewards_same_suggestions_even_across_a_restart(engine, database_url):
+    a, _ = engine.create_study(dict(SPEC))
+    b, _ = engine.create_study(dict(SPEC))
+    first = _run(engine, a.id, 4)
+    engine.close()
+    restarted = TuningEngine(JobStore(database_url))  # a new process on the same database
+    try:
+        first += _run(restarted, a.id, 2)
+        second = _run(restarted, b.id, 6)
+        for x, y in zip(first, second, strict=True):
+            assert x == pytest.approx(y, abs=1e-9)
+        assert restarted.get_study(a.id).turbo_state == restarted.get_study(b.id).turbo_state
+    finally:
+        restarted.close()
+        engine._thread = restarted._thread  # the fixture closes the engine it made; this one is closed
+
+
+def test_expired_lease_abandons_the_trial_and_grace_decides_a_late_tell(engine):
+    study, _ = engine.create_study({**SPEC, "lease_s": 0.05, "grace_s": 60.0})
+    t = engine.ask(study.id, "slow")
+    time.sleep(0.1)
+    other = engine.ask(study.id, "fast")  # expires the slow robot's lease
+    assert other.number != t.number
+    assert next(x for x in engine.trials(study.id) if x.number == t.number).status == "abandoned"
+    assert engine.tell(study.id, t.number, 0.1, False, None, None).status == "completed"  # within grace
+    strict, _ = engine.create_study({**SPEC, "lease_s": 0.05, "grace_s": 0.0})
+    late = engine.ask(strict.id, "slow")
+    time.sleep(0.1)
+    engine.ask(strict.id, "fast")
+    with pytest.raises(ConflictError):
+        engine.tell(strict.id, late.number, 0.1, False, None, None)
+
+
+def test_turbo_beats_sobol_on_a_smooth_5d_problem():
+    target, weights = np.array([0.3, 0.6, 0.45, 0.7, 0.2]), np.array([1, 3, 2, 5, 1])
+
+    def f(x):
+        return -float(np.sum(weights * (x - target) ** 2))
+
+    st = TurboSettings(length_init=0.4)
+    for seed in range(3):
+        xs, ys = [np.full(5, 0.5)], [f(np.full(5, 0.5))]
+        state = update_state(initial_state(5, st), st, ys[0])
+        for i in range(24):
+            x = turbo_suggest(np.array(xs), np.array(ys), np.zeros((0, 5)), state, st, seed * 100 + i)
+            xs.append(x)
+            ys.append(f(x))
+            state = update_state(state, st, ys[-1])
+        sobol = max([ys[0]] + [f(sobol_suggest(i, 5, seed)) for i in range(24)])
+        assert max(ys) > sobol
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    svc = SynthesisService(ServiceSettings(data_dir=tmp_path_factory.mktemp("tune")), start_scheduler=False)
+    with TestClient(create_app(service=svc)) as c:
+        yield c
+    svc.close()
+
+
+def test_http_ask_tell_and_errors(client):
+    study = client.post("/api/v1/studies", json={"seed": 1, "failure_reward": -1}).json()
+    assert len(study["parameters"]) == 5 and study["trust_region"]["length"] == 0.4
+    sid = study["id"]
+    trial = client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "bench-robot"}).json()
+    assert set(trial["theta"]) == {"m_add", "M", "C1", "C2", "C3"}
+    url = f"/api/v1/studies/{sid}/trials/{trial['trial_id']}/tell"
+    bad = client.post(url, content=b'{"reward": NaN}', headers={"content-type": "application/json"})
+    assert bad.status_code == 422
+    assert client.post(url, json={}).status_code == 422
+    assert client.post(url, json={"reward": 1.0, "failed": True}).status_code == 422
+    assert client.post(url, json={"reward": 0.7, "request_id": "x"}).status_code == 200
+    assert client.post(url, json={"reward": 0.7, "request_id": "x"}).json()["reward"] == 0.7
+    assert client.post(url, json={"reward": 0.8}).status_code == 409
+    assert client.post(f"/api/v1/studies/{sid}/trials/77/tell", json={"reward": 1}).status_code == 404
+    assert client.post("/api/v1/studies/nope/ask", json={"client_id": "r"}).status_code == 404
+    bad_params = {"parameters": [{"name": "mass", "lower": 0, "upper": 1}]}
+    res = client.post("/api/v1/studies", json=bad_params)
+    assert res.status_code == 422 and res.json()["detail"][0]["field"] == "parameters.mass"
+    got = client.get(f"/api/v1/studies/{sid}").json()
+    assert got["best"]["reward"] == 0.7 and got["trials"][0]["status"] == "completed"
+    csv_text = client.get(f"/api/v1/studies/{sid}/trials.csv").text
+    assert csv_text.splitlines()[0].startswith("trial_id,status,reward,client_id,m_add")
+    assert client.post(f"/api/v1/studies/{sid}/close").json()["state"] == "closed"
+    assert client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "r"}).status_code == 409

@@ -1,0 +1,184 @@
+"""TuRBO-1 (Eriksson et al., 2019) as the paper uses it, in the unit cube: one trust region
+around the best point, shaped by the GP's ARD lengthscales, Thompson sampling on Sobol
+candidates, success/failure counters that grow and shrink it. Also the Sobol baseline.
+
+Everything is a pure function of (observations, pending points, state, seed), so a study is
+rebuilt exactly from its stored trials.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TurboSettings:
+    """TuRBO's knobs; defaults are BoTorch's tutorial values unless the paper says otherwise."""
+
+    length_init: float = 0.8
+    """Initial base side length L of the trust region in the unit cube (paper, cartpole: 0.4)."""
+    length_min: float = 0.5**7
+    """Below this the region has collapsed onto a local optimum."""
+    length_max: float = 1.6
+    success_tolerance: int = 3
+    """Consecutive improvements that double L (the paper's original code: 3)."""
+    failure_tolerance: int | None = None
+    """Consecutive non-improvements that halve L; None: ceil(max(4, d)) (Mini Wheelbot: 3)."""
+    n_candidates: int | None = None
+    """Sobol candidates per step; None: min(5000, max(2000, 200 d))."""
+    noise_min: float = 1e-6
+    """Lower bound of the GP's noise variance on standardised rewards."""
+    noise_max: float = 0.1
+    """Upper bound (rewards measured on a robot are noisy; BoTorch's tutorial uses 1e-3)."""
+    restart_on_collapse: bool = False
+    """Start a fresh region at L_init once L < L_min; the paper lets the region collapse."""
+
+    def failure_tol(self, dim: int) -> int:
+        return self.failure_tolerance or math.ceil(max(4.0, float(dim)))
+
+    def candidates(self, dim: int) -> int:
+        return self.n_candidates or min(5000, max(2000, 200 * dim))
+
+
+@dataclass
+class TurboState:
+    """The trust region's state after the observations so far."""
+
+    dim: int
+    length: float
+    success_counter: int = 0
+    failure_counter: int = 0
+    best_value: float = -math.inf
+    collapsed: bool = False
+    restarts: int = 0
+    history: list[float] = field(default_factory=list)
+    """L after each observation (for plots)."""
+
+    def to_json(self) -> dict:
+        """Strict JSON (no infinities): best_value is null before the first observation."""
+        data = asdict(self)
+        if not math.isfinite(data["best_value"]):
+            data["best_value"] = None
+        return data
+
+
+def initial_state(dim: int, settings: TurboSettings) -> TurboState:
+    return TurboState(dim=dim, length=settings.length_init)
+
+
+def update_state(state: TurboState, settings: TurboSettings, value: float) -> TurboState:
+    """The state after one more observed reward (maximisation)."""
+    s = TurboState(**{**asdict(state), "history": list(state.history)})
+    if value > s.best_value + 1e-3 * abs(s.best_value):
+        s.success_counter += 1
+        s.failure_counter = 0
+    else:
+        s.success_counter = 0
+        s.failure_counter += 1
+    if s.success_counter >= settings.success_tolerance:
+        s.length = min(2.0 * s.length, settings.length_max)
+        s.success_counter = 0
+    elif s.failure_counter >= settings.failure_tol(s.dim):
+        s.length /= 2.0
+        s.failure_counter = 0
+    s.best_value = max(s.best_value, value)
+    if s.length < settings.length_min:
+        if settings.restart_on_collapse:
+            s.length, s.restarts = settings.length_init, s.restarts + 1
+        else:
+            s.length, s.collapsed = settings.length_min, True
+    s.history.append(s.length)
+    return s
+
+
+def replay(values: list[float], dim: int, settings: TurboSettings) -> TurboState:
+    """The state after ``values`` in the order they were observed."""
+    state = initial_state(dim, settings)
+    for v in values:
+        state = update_state(state, settings, v)
+    return state
+
+
+def _fit_gp(x, y, settings: TurboSettings):
+    from botorch.exceptions.errors import ModelFittingError
+    from botorch.fit import fit_gpytorch_mll
+    from botorch.models import SingleTaskGP
+    from botorch.models.transforms.outcome import Standardize
+    from gpytorch.constraints import Interval
+    from gpytorch.kernels import MaternKernel, ScaleKernel
+    from gpytorch.likelihoods import GaussianLikelihood
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    dim = x.shape[1]
+    likelihood = GaussianLikelihood(noise_constraint=Interval(settings.noise_min, settings.noise_max))
+    kernel = ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=dim, lengthscale_constraint=Interval(0.005, 4.0)))
+    model = SingleTaskGP(x, y, covar_module=kernel, likelihood=likelihood, outcome_transform=Standardize(m=1))
+    # a fit that fails to converge keeps the prior hyperparameters; the step still proceeds
+    with contextlib.suppress(ModelFittingError):
+        fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+    return model
+
+
+def turbo_suggest(
+    x: np.ndarray,
+    y: np.ndarray,
+    pending: np.ndarray,
+    state: TurboState,
+    settings: TurboSettings,
+    seed: int,
+) -> np.ndarray:
+    """The next point in [0, 1]^d.
+
+    x: (n, d) observed points, y: (n,) rewards (maximised), pending: (m, d) points suggested and
+    not yet told, which enter as the GP's posterior mean (kriging believer) so that concurrent
+    robots get distinct suggestions. With fewer than two observations there is no GP yet: a
+    Sobol point in the region around the best (or only) point.
+    """
+    import torch
+    from botorch.generation import MaxPosteriorSampling
+    from torch.quasirandom import SobolEngine
+
+    dim = state.dim
+    torch.manual_seed(seed)
+    xt = torch.as_tensor(np.asarray(x, dtype=float).reshape(-1, dim), dtype=torch.float64)
+    yt = torch.as_tensor(np.asarray(y, dtype=float).reshape(-1, 1), dtype=torch.float64)
+    centre = xt[int(torch.argmax(yt))] if len(xt) else torch.full((dim,), 0.5, dtype=torch.float64)
+    weights = torch.ones(dim, dtype=torch.float64)
+    model = None
+    if len(xt) >= 2:
+        model = _fit_gp(xt, yt, settings)
+        ls = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
+        weights = ls / ls.mean()
+        weights = weights / torch.prod(weights.pow(1.0 / dim))
+        if len(pending):
+            pt = torch.as_tensor(np.asarray(pending, dtype=float).reshape(-1, dim), dtype=torch.float64)
+            with torch.no_grad():
+                believed = model.posterior(pt).mean
+            model = model.condition_on_observations(pt, believed)
+    lb = torch.clamp(centre - weights * state.length / 2, 0.0, 1.0)
+    ub = torch.clamp(centre + weights * state.length / 2, 0.0, 1.0)
+    n_cand = settings.candidates(dim)
+    sobol = SobolEngine(dim, scramble=True, seed=seed)
+    pert = lb + (ub - lb) * sobol.draw(n_cand, dtype=torch.float64)
+    mask = torch.rand(n_cand, dim, dtype=torch.float64) <= min(1.0, 20.0 / dim)
+    mask[torch.arange(n_cand), torch.randint(0, dim, (n_cand,))] = True  # perturb at least one coordinate
+    cand = torch.where(mask, pert, centre.expand(n_cand, dim))
+    if model is None:
+        return cand[0].numpy()
+    with torch.no_grad():
+        choice = MaxPosteriorSampling(model=model, replacement=False)(cand, num_samples=1)
+    return choice[0].numpy()
+
+
+def sobol_suggest(index: int, dim: int, seed: int) -> np.ndarray:
+    """The ``index``-th point of a scrambled Sobol sequence in [0, 1]^d (the paper's baseline)."""
+    from torch.quasirandom import SobolEngine
+
+    engine = SobolEngine(dim, scramble=True, seed=seed)
+    if index:
+        engine.fast_forward(index)
+    return engine.draw(1).double()[0].numpy()
