@@ -128,6 +128,21 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--activation", choices=["tanh", "relu", "gelu"], default="tanh")
     tr.add_argument("--instances", type=int, default=20, help="random plant instances for validation (0: none)")
 
+    robot = sub.add_parser("robot-sim", help="a simulated cartpole robot that runs episodes for a study")
+    robot.add_argument("--study", required=True, help="study id")
+    robot.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
+    robot.add_argument("--instance-seed", type=int, default=0, help="seed of the random system instance")
+    robot.add_argument("--nominal", action="store_true", help="use the nominal plant instead of a random one")
+    robot.add_argument("--episodes", type=_positive_int, default=1)
+    robot.add_argument(
+        "--model",
+        type=Path,
+        default=Path(__file__).resolve().parents[1] / "models" / "cartpole",
+        help="model directory (default: the shipped cartpole policy)",
+    )
+    robot.add_argument("--client-id", default=None, help="default: robot-sim-<instance seed>")
+    robot.add_argument("--token", default=None)
+
     serve = sub.add_parser("serve", help="run the REST API, the scheduler and (by default) a local Ray instance")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
@@ -288,6 +303,35 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_robot_sim(args: argparse.Namespace) -> int:
+    from api.client import TuningClient, load_policy
+    from workers.robot_sim import SimulatedRobot
+
+    policy = load_policy(args.model)
+    robot = SimulatedRobot(policy, instance_seed=None if args.nominal else args.instance_seed)
+    client_id = args.client_id or f"robot-sim-{'nominal' if args.nominal else args.instance_seed}"
+    with TuningClient(args.url, args.study, client_id, token=args.token) as client:
+        for _ in range(args.episodes):
+            trial = client.ask()
+            result = robot.run(trial.theta)
+            if result.crashed:
+                client.tell_failed(trial.trial_id, result.reason or "crashed")
+            else:
+                client.tell(trial.trial_id, result.reward)
+            print(
+                json.dumps(
+                    {
+                        "trial_id": trial.trial_id,
+                        "reward": result.reward,
+                        "crashed": result.crashed,
+                        "theta": trial.theta,
+                    }
+                ),
+                flush=True,
+            )
+    return 0
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import logging
 
@@ -343,6 +387,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_synth(args)
         if args.command == "train":
             return _cmd_train(args)
+        if args.command == "robot-sim":
+            return _cmd_robot_sim(args)
         if args.command == "serve":
             return _cmd_serve(args)
     except PaampcError as exc:

@@ -1,14 +1,23 @@
-"""What a robot needs: load a trained policy and evaluate π(s, θ) with numpy alone.
+"""What a robot needs: the tuning client (ask/tell over HTTP) and the numpy policy evaluator.
 
-from api.client import load_policy
-policy = load_policy("models/cartpole")          # a model directory or its model.json
-u = policy(state, {"M": 0.8, "C1": -7.5})        # θ by name; omitted names stay nominal
+from api.client import TuningClient, load_policy
+policy = load_policy("models/cartpole")
+client = TuningClient("http://127.0.0.1:8000", study_id="...", client_id="cartpole-1")
+while True:
+    trial = client.ask()
+    reward = run_episode_on_the_robot(lambda s: policy(s, trial.theta))
+    client.tell(trial.trial_id, reward)           # or client.tell_failed(trial.trial_id, "fell")
 """
 
 from __future__ import annotations
 
 import json
+import time
+import uuid
+from dataclasses import dataclass
 from pathlib import Path
+
+import httpx
 
 from workers.policy import AmpcPolicy
 
@@ -20,4 +29,86 @@ def load_policy(path: str | Path) -> AmpcPolicy:
     return AmpcPolicy(json.loads(file.read_text()))
 
 
-__all__ = ["AmpcPolicy", "load_policy"]
+@dataclass(frozen=True)
+class Trial:
+    trial_id: int
+    theta: dict[str, float]
+
+
+class TuningError(RuntimeError):
+    """The service refused a request (4xx); ``status`` and ``body`` say why."""
+
+    def __init__(self, status: int, body: object) -> None:
+        super().__init__(f"HTTP {status}: {body}")
+        self.status = status
+        self.body = body
+
+
+class TuningClient:
+    """ask/tell for one robot on one study.
+
+    Connection errors and 5xx answers are retried with exponential backoff. Every tell carries a
+    request id fixed before the first try, so a retry of a tell that did reach the service is a
+    no-op there: a reward is never counted twice.
+    """
+
+    def __init__(
+        self,
+        base_url: str,
+        study_id: str,
+        client_id: str,
+        token: str | None = None,
+        retries: int = 6,
+        backoff_s: float = 0.2,
+        timeout_s: float = 30.0,
+    ) -> None:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self._http = httpx.Client(base_url=base_url.rstrip("/") + "/api/v1", headers=headers, timeout=timeout_s)
+        self.study_id = study_id
+        self.client_id = client_id
+        self.retries = retries
+        self.backoff_s = backoff_s
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> TuningClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _post(self, path: str, body: dict) -> dict:
+        delay = self.backoff_s
+        for attempt in range(self.retries + 1):
+            try:
+                res = self._http.post(path, json=body)
+            except httpx.TransportError:
+                if attempt == self.retries:
+                    raise
+            else:
+                if res.status_code < 500:
+                    if res.status_code >= 400:
+                        raise TuningError(res.status_code, res.json())
+                    return res.json()
+                if attempt == self.retries:
+                    raise TuningError(res.status_code, res.text)
+            time.sleep(delay)
+            delay *= 2
+        raise AssertionError("unreachable")
+
+    def ask(self) -> Trial:
+        """The θ to run next (the same trial again until it is told)."""
+        data = self._post(f"/studies/{self.study_id}/ask", {"client_id": self.client_id})
+        return Trial(int(data["trial_id"]), dict(data["theta"]))
+
+    def tell(self, trial_id: int, reward: float) -> dict:
+        body = {"reward": float(reward), "request_id": uuid.uuid4().hex}
+        return self._post(f"/studies/{self.study_id}/trials/{trial_id}/tell", body)
+
+    def tell_failed(self, trial_id: int, reason: str) -> dict:
+        body = {"failed": True, "reason": reason, "request_id": uuid.uuid4().hex}
+        return self._post(f"/studies/{self.study_id}/trials/{trial_id}/tell", body)
+
+
+__all__ = ["AmpcPolicy", "Trial", "TuningClient", "TuningError", "load_policy"]

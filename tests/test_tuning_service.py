@@ -1,0 +1,71 @@
+"""Tuning over a real `paampc serve` process: a simulated robot, concurrent clients, and a
+real kill -9 and restart that keeps every study."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import httpx
+import pytest
+
+from api.client import TuningClient
+from tests.test_serve_restart import ROOT, _free_port, _serve, _wait_up
+
+
+@pytest.mark.slow
+def test_robot_sim_concurrent_clients_and_restart(tmp_path):
+    url = f"sqlite:///{tmp_path / 'jobs.db'}"
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    proc = _serve(tmp_path, port, url)
+    try:
+        _wait_up(base, proc)
+        study = httpx.post(f"{base}/api/v1/studies", json={"seed": 5}).json()
+        sid = study["id"]
+        # the first trial is θ_nom; on the nominal plant the shipped policy swings up
+        res = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "api.cli",
+                "robot-sim",
+                "--study",
+                sid,
+                "--url",
+                base,
+                "--nominal",
+                "--episodes",
+                "1",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )
+        assert res.returncode == 0, res.stderr
+        episode = json.loads(res.stdout.splitlines()[-1])
+        assert episode["trial_id"] == 0 and not episode["crashed"] and episode["reward"] > 0.6
+        with TuningClient(base, sid, "robot-a") as a, TuningClient(base, sid, "robot-b") as b:
+            ta, tb = a.ask(), b.ask()
+            assert ta.trial_id != tb.trial_id and ta.theta != tb.theta
+            assert a.ask().trial_id == ta.trial_id  # asking again before telling: the same trial
+            a.tell(ta.trial_id, 0.5)
+        before = httpx.get(f"{base}/api/v1/studies/{sid}").json()
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    proc = _serve(tmp_path, port, url)
+    try:
+        _wait_up(base, proc)
+        after = httpx.get(f"{base}/api/v1/studies/{sid}").json()
+        assert after["trials"] == before["trials"] and after["trust_region"] == before["trust_region"]
+        with TuningClient(base, sid, "robot-b") as b:
+            assert b.ask().trial_id == tb.trial_id  # its lease survived the restart
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=60)
