@@ -10,6 +10,7 @@ from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, Respons
 from fastapi.responses import FileResponse, HTMLResponse
 
 import workers
+from api.auth import authorize, install_body_limit
 from api.errors import install_error_handlers
 from api.routes_tuning import router as tuning_router
 from api.schemas import (
@@ -228,8 +229,15 @@ def get_artifact(model_id: str, fmt: str, service: Service) -> FileResponse:
     return FileResponse(path, media_type=media, filename=path.name)
 
 
-def create_app(settings: ServiceSettings | None = None, service: SynthesisService | None = None) -> FastAPI:
-    """The app; it owns a service built from ``settings`` unless one is handed in."""
+MAX_BODY_BYTES = 1 << 20
+"""Largest request body accepted (1 MiB): every legitimate body is a few kB."""
+
+
+def create_app(
+    settings: ServiceSettings | None = None, service: SynthesisService | None = None, auth_required: bool = False
+) -> FastAPI:
+    """The app; it owns a service built from ``settings`` unless one is handed in. With
+    ``auth_required`` every API call but /health needs a bearer token (see api.auth)."""
     owned = service is None
 
     @asynccontextmanager
@@ -247,8 +255,10 @@ def create_app(settings: ServiceSettings | None = None, service: SynthesisServic
         lifespan=lifespan,
         description="Parameter-adaptive approximate MPC: synthesis, training and tuning.",
     )
+    app.state.auth_required = auth_required
     install_error_handlers(app)
-    api = APIRouter(prefix="/api/v1")
+    install_body_limit(app, MAX_BODY_BYTES)
+    api = APIRouter(prefix="/api/v1", dependencies=[Depends(authorize)])
     api.include_router(jobs)
     api.include_router(datasets)
     api.include_router(trainings)

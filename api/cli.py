@@ -159,6 +159,20 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--max-in-flight", type=_positive_int, default=None, help="shards at once (default: CPUs)")
     serve.add_argument("--max-attempts", type=_positive_int, default=3, help="attempts per shard")
     serve.add_argument("--demo", action="store_true", help="submit a small cartpole demo job at start-up (once)")
+    serve.add_argument(
+        "--auth",
+        action="store_true",
+        help="require bearer tokens (needed on any address but loopback; see `paampc token create`)",
+    )
+
+    token = sub.add_parser("token", help="manage access tokens")
+    token_sub = token.add_subparsers(dest="token_command", required=True, parser_class=_Parser)
+    create = token_sub.add_parser("create", help="create a token and print it (once)")
+    create.add_argument("--scope", choices=["admin", "robot"], required=True)
+    create.add_argument("--study", default=None, help="the study a robot token may ask and tell on")
+    create.add_argument("--name", default="", help="a label (who or which robot)")
+    create.add_argument("--data-dir", type=Path, default=Path("./paampc-data"))
+    create.add_argument("--database-url", default=None)
     return parser
 
 
@@ -332,6 +346,39 @@ def _cmd_robot_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_token(args: argparse.Namespace) -> int:
+    from services.job_store import JobStore
+    from services.service import ServiceSettings
+    from services.tokens import TokenStore
+
+    settings = ServiceSettings(data_dir=args.data_dir, database_url=args.database_url)
+    args.data_dir.mkdir(parents=True, exist_ok=True)
+    jobs = JobStore(settings.resolved_database_url)
+    try:
+        row, token = TokenStore(jobs).create(args.scope, args.name, args.study)
+    finally:
+        jobs.engine.dispose()
+    print(token)
+    scope = row.scope + (f" on study {row.study_id}" if row.study_id else "")
+    print(f"token {row.id} ({scope}); shown once, stored only as a hash", file=sys.stderr)
+    return 0
+
+
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def _admin_tokens(settings) -> int:
+    from services.job_store import JobStore
+    from services.tokens import TokenStore
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    jobs = JobStore(settings.resolved_database_url)
+    try:
+        return TokenStore(jobs).count_admin()
+    finally:
+        jobs.engine.dispose()
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import logging
 
@@ -353,6 +400,15 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         max_attempts=args.max_attempts,
     )
     _ = settings.store_root  # reject an unsupported store before starting anything
+    if args.host not in LOOPBACK and not args.auth:
+        return _usage_error(
+            f"--host {args.host} is reachable from other machines: run with --auth "
+            "(and an admin token from `paampc token create --scope admin`)"
+        )
+    if args.auth and _admin_tokens(settings) == 0:
+        return _usage_error(
+            f"--auth needs at least one admin token: `paampc token create --scope admin --data-dir {args.data_dir}`"
+        )
     service = SynthesisService(settings)
     url = f"http://{args.host}:{args.port}"
     log.info("job store: %s", settings.resolved_database_url)
@@ -364,7 +420,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         log.info("demo job %s: %s/api/v1/jobs/%s", job.id, url, job.id)
     log.info("API on %s (docs %s/docs); Ctrl-C stops and re-queues running shards", url, url)
     try:
-        uvicorn.run(create_app(service=service), host=args.host, port=args.port, log_level="warning")
+        if not args.auth:
+            log.warning("running open, without authentication, for a single user on %s", args.host)
+        app = create_app(service=service, auth_required=args.auth)
+        uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
     except KeyboardInterrupt:  # uvicorn re-raises the captured Ctrl-C after its graceful shutdown
         pass
     finally:
@@ -389,6 +448,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_train(args)
         if args.command == "robot-sim":
             return _cmd_robot_sim(args)
+        if args.command == "token":
+            return _cmd_token(args)
         if args.command == "serve":
             return _cmd_serve(args)
     except PaampcError as exc:

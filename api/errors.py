@@ -6,7 +6,14 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from workers.errors import ConflictError, InvalidInputError, NotFoundError, PaampcError
+from workers.errors import (
+    AuthenticationError,
+    ConflictError,
+    InvalidInputError,
+    NotFoundError,
+    PaampcError,
+    PermissionDeniedError,
+)
 
 
 def _body(error: str, detail) -> dict:
@@ -28,6 +35,10 @@ def install_error_handlers(app: FastAPI) -> None:
             return JSONResponse(_body("invalid_input", [{"field": exc.field, "reason": exc.reason}]), 422)
         if isinstance(exc, NotFoundError):
             return JSONResponse(_body("not_found", f"{exc.kind} {exc.id!r} not found"), 404)
+        if isinstance(exc, AuthenticationError):
+            return JSONResponse(_body("unauthorized", exc.reason), 401, headers={"WWW-Authenticate": "Bearer"})
+        if isinstance(exc, PermissionDeniedError):
+            return JSONResponse(_body("forbidden", str(exc)), 403)
         if isinstance(exc, ConflictError):
             return JSONResponse(_body("conflict", str(exc)), 409)
         return JSONResponse(_body("error", str(exc)), 500)

@@ -172,3 +172,18 @@ class TrialRow(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     leased_until: Mapped[datetime | None] = mapped_column(nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(nullable=True)
+
+
+class TokenRow(Base):
+    __tablename__ = "tokens"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    """SHA-256 of the token: the token itself is shown once and never stored."""
+    scope: Mapped[str] = mapped_column(String(16))
+    """admin | robot"""
+    study_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    """The one study a robot token may ask and tell on."""
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(nullable=True)

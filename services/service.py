@@ -14,6 +14,7 @@ from services.job_store import JobStore
 from services.models import JobRow
 from services.scheduler import Scheduler
 from services.synthesis import init_ray
+from services.tokens import TokenStore
 from services.training_service import TrainingRunner, TrainingStore
 from services.tuning import TuningEngine
 from workers.errors import InvalidInputError, NotFoundError
@@ -68,6 +69,7 @@ class SynthesisService:
         self.jobs = JobStore(settings.resolved_database_url)
         self.trainings = TrainingStore(self.jobs)
         self.tuning = TuningEngine(self.jobs)
+        self.tokens = TokenStore(self.jobs)
         self.scheduler: Scheduler | None = None
         self.training_runner: TrainingRunner | None = None
         if start_scheduler:

@@ -89,3 +89,24 @@ class ConflictError(PaampcError):
         self.id = id
         self.state = state
         self.reason = reason
+
+
+class AuthenticationError(PaampcError):
+    """No valid credentials (HTTP 401)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+class PermissionDeniedError(PaampcError):
+    """Valid credentials without the right to do this (HTTP 403).
+
+    Attributes:
+        scope: the credential's scope; reason: what it may not do.
+    """
+
+    def __init__(self, scope: str, reason: str) -> None:
+        super().__init__(f"{scope} token: {reason}")
+        self.scope = scope
+        self.reason = reason
