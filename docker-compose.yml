@@ -1,33 +1,52 @@
-# A Ray cluster that synthesises a cartpole dataset onto a shared volume.
-#   docker compose up --scale ray-worker=4
-# The synth service is the driver: it joins the head, dispatches the missing shards and exits;
-# run it again to resume. (The REST service, PostgreSQL and training join in later versions.)
+# paampc on a Ray cluster with PostgreSQL, from one image:
+#   POSTGRES_PASSWORD=... docker compose up --scale ray-worker=4
+#   docker compose exec api paampc token create --scope admin \
+#       --database-url postgresql+psycopg://paampc:$POSTGRES_PASSWORD@postgres:5432/paampc
+# Shards are written by the Ray workers themselves: every node mounts the same data volume.
+# No secret has a default: compose refuses to start without POSTGRES_PASSWORD.
+x-paampc: &paampc
+  build: {context: ., dockerfile: deploy/Dockerfile}
+  image: paampc:latest
+  shm_size: 2gb
+  volumes: [paampc-data:/data]
+
 services:
+  postgres:
+    image: postgres:16
+    environment:
+      POSTGRES_USER: paampc
+      POSTGRES_DB: paampc
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}
+    volumes: [postgres-data:/var/lib/postgresql/data]
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "paampc", "-d", "paampc"]
+      interval: 5s
+      retries: 24
+
   ray-head:
-    build: {context: ., dockerfile: deploy/Dockerfile}
-    image: paampc:latest
+    <<: *paampc
     command: ["ray", "start", "--head", "--port=6379", "--num-cpus=0", "--block"]
-    shm_size: 2gb
-    volumes: [paampc-data:/data]
     healthcheck:
       test: ["CMD", "ray", "status", "--address=127.0.0.1:6379"]
       interval: 5s
       retries: 24
+
   ray-worker:
-    image: paampc:latest
+    <<: *paampc
     command: ["ray", "start", "--address=ray-head:6379", "--block"]
-    shm_size: 2gb
-    volumes: [paampc-data:/data]
     depends_on:
       ray-head: {condition: service_healthy}
-  synth:
-    image: paampc:latest
-    command: ["paampc", "synth", "--system", "cartpole", "--samples", "10000", "--shard-size", "100",
-              "--workers", "8", "--seed", "0", "--out", "/data/datasets/cartpole-10k",
-              "--ray-address", "ray-head:6379", "--no-progress"]
-    volumes: [paampc-data:/data]
+
+  api:
+    <<: *paampc
+    command: ["paampc", "serve", "--host", "0.0.0.0", "--port", "8000", "--auth", "--data-dir", "/data",
+              "--store", "/data/datasets", "--ray-address", "ray-head:6379",
+              "--database-url", "postgresql+psycopg://paampc:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/paampc"]
+    ports: ["8000:8000"]
     depends_on:
+      postgres: {condition: service_healthy}
       ray-head: {condition: service_healthy}
-      ray-worker: {condition: service_started}
+
 volumes:
   paampc-data:
+  postgres-data:
