@@ -5,8 +5,9 @@ from __future__ import annotations
 from workers.errors import UnknownSystemError
 from workers.systems.base import OcpSettings, Parameter, SamplingRegion, System
 from workers.systems.cartpole import Cartpole
+from workers.systems.wheelbot import Wheelbot
 
-_SYSTEMS: dict[str, type[System]] = {"cartpole": Cartpole}
+_SYSTEMS: dict[str, type[System]] = {"cartpole": Cartpole, "wheelbot": Wheelbot}
 
 
 def system_names() -> list[str]:

@@ -74,7 +74,13 @@ class OcpSettings:
     horizon: int
     """N: number of control intervals in the prediction horizon."""
     substeps: int = 2
-    """RK4 steps per control interval in the OCP's integrator."""
+    """RK4 steps per control interval in the OCP's integrator (``integrator`` rk4)."""
+    integrator: str = "rk4"
+    """How the OCP discretises the dynamics: ``rk4`` (explicit, ``substeps`` steps per
+    interval, the states at the nodes only) or ``collocation`` (Radau IIA direct collocation,
+    one collocation polynomial per interval whose stage states are decision variables: stiff-safe)."""
+    collocation_degree: int = 2
+    """Radau IIA stages per interval (``integrator`` collocation); order 2·degree − 1."""
     slack_l1: float = 1e2
     """Weight of the L1 penalty on soft state-limit violations (exact penalty)."""
     slack_l2: float = 1e4
@@ -101,6 +107,9 @@ class SoftStateLimit:
 
     state_index: int
     limit: float
+    terminal_limit: float | None = None
+    """A tighter (or looser) limit at the terminal node N, as a soft terminal constraint;
+    None: ``limit`` there too."""
 
 
 class System(ABC):
@@ -119,6 +128,9 @@ class System(ABC):
     ocp_settings: OcpSettings
     angle_states: tuple[int, ...] = ()
     """Indices of states that are angles (periodic, 2π)."""
+    plant_integrator: str = "rk4"
+    """How :class:`workers.episode.Plant` simulates: ``rk4`` (fixed step) or ``cvodes``
+    (adaptive BDF, for stiff dynamics)."""
 
     @property
     def nx(self) -> int:

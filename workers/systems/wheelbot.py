@@ -1,0 +1,336 @@
+"""The Mini Wheelbot of the paper: a reaction-wheel unicycle balancing on its drive wheel.
+
+State (model order of the robot's public model, see ``shared/reference/wheelbot.md`` §1.1):
+s = [ψ, φ, θ, ψ̇, φ̇, θ̇, q_W, q_R, ω_W, ω_R] (yaw, roll, pitch [rad], their rates [rad/s],
+drive-wheel angle, reaction-wheel angle relative to the body [rad], wheel speeds [rad/s]).
+Input u = [τ_W, τ_R] [N·m], drive and reaction motor torques.
+
+Dynamics M(q) q̈ + b(q, q̇) + g(q, u) + f(q̇) = 0 with q = (ψ, φ, θ, q_W, q_R), transcribed from
+the reference (§2), with the 11 tied parameters of §3.1. Yaw has no actuator: it is steered
+only through the nonlinear coupling of lean and wheel motion (linearly uncontrollable).
+
+Setpoints. The OCP and the networks see the *error* state: ψ − ψ_ref in place of ψ and
+q_W − q_W,ref in place of q_W (both coordinates are cyclic, so shifting them leaves the
+dynamics unchanged). A sampled state therefore already is an error, and one network serves
+every setpoint; the episode runner subtracts the reference before calling a policy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+import scipy.linalg as sla
+
+from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
+
+G0 = 9.81
+"""Gravitational acceleration [m/s²] (the model's 981/100)."""
+TORQUE_LIMIT = 0.35
+"""|τ_W|, |τ_R| ≤ 0.35 N·m: the deployed AMPC's output clip u_max (reference §5.2, step 5);
+the stand-up controllers use up to 0.55 N·m, but balancing and turning run under 0.35."""
+TILT_LIMIT = 0.3
+"""Soft limit of the OCP on |φ| and |θ| [rad]: well inside the 0.8 rad crash cut-off."""
+TERMINAL_TILT_LIMIT = 0.1
+"""Soft terminal constraint on |φ_N| and |θ_N| [rad]: the prediction must end near upright."""
+DEPLOYED_K_PITCH = np.array([-0.4, -0.04, -0.004, -0.003])
+"""Deployed pitch gains on (θ, θ̇, q_W, ω_W): τ_W = −K e (reference §5.2, default.json)."""
+DEPLOYED_K_ROLL = np.array([-1.3, -0.16, -8e-5, -4e-4])
+"""Deployed roll gains on (φ, φ̇, q_R, ω_R): τ_R = −K e (reference §5.2, default.json)."""
+
+# The nominal values are the identified set of the robot's sysid (reference §3.2, the
+# full-precision values of sysid_parameters.json); the bounds are the paper's Appendix 2.
+# The paper's {x} wheel-inertia bound (±50e-6) goes to the spin-axis inertia I_Wy_Rx and its
+# {y,z} bound (±20e-6) to the transverse one I_Wxz_Ryz (reference, "Parameter bounds").
+PARAMETERS = (
+    Parameter("m_WR", "kg", 0.154800009999768, 0.05, "mass of either wheel (m_W = m_R)", physical_min=0.01),
+    Parameter("m_B", "kg", 0.22470645904855896, 0.1, "mass of the body", physical_min=0.01),
+    Parameter(
+        "I_Wxz_Ryz",
+        "kg m^2",
+        6.360999999966876e-05,
+        20e-6,
+        "transverse inertia of either wheel (I_Wx = I_Wz = I_Ry = I_Rz)",
+        physical_min=1e-6,
+    ),
+    Parameter(
+        "I_Wy_Rx",
+        "kg m^2",
+        0.00010279151990686121,
+        50e-6,
+        "spin-axis inertia of either wheel (I_Wy = I_Rx)",
+        physical_min=1e-6,
+    ),
+    Parameter("I_Bx", "kg m^2", 0.0001099900000194522, 1e-4, "body inertia about x_B (roll)", physical_min=1e-6),
+    Parameter("I_By", "kg m^2", 0.0004500099999982192, 1e-4, "body inertia about y_B (pitch)", physical_min=1e-6),
+    Parameter("I_Bz", "kg m^2", 0.0002850099999992028, 1e-4, "body inertia about z_B (yaw)", physical_min=1e-6),
+    Parameter("r_W", "m", 0.032, 0.005, "effective radius of the drive wheel", physical_min=0.005),
+    Parameter(
+        "l_WB", "m", 0.065, 0.005, "wheel centre to body centre of mass (reaction wheel at 2 l_WB)", physical_min=0.005
+    ),
+    Parameter(
+        "fric_magn",
+        "N m",
+        0.002802071865854826,
+        0.01,
+        "saturation torque of the yaw friction of the contact patch",
+        physical_min=1e-4,
+    ),
+    Parameter(
+        "fric_slope", "s/rad", 119.99742098981706, 50.0, "yaw-rate scale of the friction's tanh", physical_min=1.0
+    ),
+)
+
+
+def physical_parameters(theta: ca.SX) -> dict[str, ca.SX]:
+    """The 14 mass/inertia/geometry parameters of the generic model from the 11 tied ones
+    (reference §3.1), plus the two friction parameters."""
+    return {
+        "m_W": theta[0],
+        "m_B": theta[1],
+        "m_R": theta[0],
+        "I_Wx": theta[2],
+        "I_Wy": theta[3],
+        "I_Wz": theta[2],
+        "I_Bx": theta[4],
+        "I_By": theta[5],
+        "I_Bz": theta[6],
+        "I_Rx": theta[3],
+        "I_Ry": theta[2],
+        "I_Rz": theta[2],
+        "r_W": theta[7],
+        "l_WB": theta[8],
+        "f_m": theta[9],
+        "f_s": theta[10],
+    }
+
+
+def model_terms(x: ca.SX, u: ca.SX, theta: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """(M (5, 5), b (5,), g (5,), f (5,)) of M q̈ + b + g + f = 0 at state x (10,), input u (2,)
+    and parameters θ (11,), exactly as the reference's §2.3–2.6 write them."""
+    p = physical_parameters(theta)
+    phi, th = x[1], x[2]
+    dpsi, dphi, dth, w_w, w_r = x[3], x[4], x[5], x[8], x[9]
+    sp, cp, st, ct = ca.sin(phi), ca.cos(phi), ca.sin(th), ca.cos(th)
+    r, l_wb = p["r_W"], p["l_WB"]
+    i_wx, i_wy, i_wz, i_rx, i_ry, i_rz = p["I_Wx"], p["I_Wy"], p["I_Wz"], p["I_Rx"], p["I_Ry"], p["I_Rz"]
+
+    m_sum = p["m_W"] + p["m_B"] + p["m_R"]
+    mu = l_wb * (p["m_B"] + 2 * p["m_R"])
+    kappa = l_wb**2 * (p["m_B"] + 4 * p["m_R"])
+    a_x, a_y, a_z = p["I_Bx"] + i_rx, p["I_By"] + i_ry, p["I_Bz"] + i_rz
+    d = a_x + kappa - a_z
+    f_ = a_y + a_z - a_x
+    j_w = i_wy + m_sum * r**2
+    w_plus, w_minus = i_wx + i_wy - i_wz, i_wy + i_wz - i_wx
+    r_plus, r_minus, r_delta = i_rx + i_ry - i_rz, i_rx - i_ry + i_rz, i_ry - i_rz
+    mr = mu * r
+
+    big_p = d * ct + mr
+    big_y = a_y + kappa + mr * ct
+    big_z = j_w + mr * ct
+    big_e = a_y - a_x + i_wy - i_wz + m_sum * r**2 + d * ct**2 + 2 * mr * ct
+    big_g = f_ + 2 * d * ct**2 + 2 * mr * ct
+    big_h = f_ + 2 * d * st**2
+
+    m11 = sp**2 * (a_y + kappa + j_w + 2 * mr * ct) + cp**2 * (i_wz + (a_x + kappa) * st**2 + a_z * ct**2)
+    m12 = -cp * st * big_p
+    m13 = sp * big_y
+    m14 = sp * big_z
+    m15 = -i_rx * cp * st
+    m22 = i_wx + m_sum * r**2 + a_z + d * ct**2 + 2 * mr * ct
+    m25 = i_rx * ct
+    m33 = a_y + kappa
+    m34 = mr * ct
+    zero = ca.SX(0)
+    mass = ca.vertcat(
+        ca.horzcat(m11, m12, m13, m14, m15),
+        ca.horzcat(m12, m22, zero, zero, m25),
+        ca.horzcat(m13, zero, m33, m34, zero),
+        ca.horzcat(m14, zero, m34, j_w, zero),
+        ca.horzcat(m15, m25, zero, zero, i_rx),
+    )
+
+    b1 = (
+        ca.sin(2 * phi) * big_e * dpsi * dphi
+        + 2 * st * (cp**2 * big_p - mr) * dpsi * dth
+        + mr * st * dpsi * w_w
+        + 2 * r_delta * sp * cp * ct * dpsi * w_r
+        + sp * st * big_p * dphi**2
+        + cp * big_h * dphi * dth
+        + w_minus * cp * dphi * w_w
+        + r_plus * sp * st * dphi * w_r
+        - mr * sp * st * dth**2
+        - r_minus * cp * ct * dth * w_r
+    )
+    b2 = (
+        -sp * cp * big_e * dpsi**2
+        - cp * big_g * dpsi * dth
+        - cp * (w_plus + m_sum * r**2 + mr * ct) * dpsi * w_w
+        - r_minus * sp * st * dpsi * w_r
+        - 2 * st * big_p * dphi * dth
+        - r_minus * st * dth * w_r
+    )
+    b3 = (
+        -st * (cp**2 * big_p - mr) * dpsi**2
+        + cp * big_g * dpsi * dphi
+        + mr * sp * st * dpsi * w_w
+        + r_plus * cp * ct * dpsi * w_r
+        + st * big_p * dphi**2
+        + r_plus * st * dphi * w_r
+    )
+    b4 = (
+        -mr * st * dpsi**2
+        + cp * (w_plus + 2 * m_sum * r**2 + 2 * mr * ct) * dpsi * dphi
+        - 2 * mr * sp * st * dpsi * dth
+        - mr * st * dth**2
+    )
+    b5 = (
+        -r_delta * sp * cp * ct * dpsi**2
+        + r_minus * sp * st * dpsi * dphi
+        - r_plus * cp * ct * dpsi * dth
+        - r_plus * st * dphi * dth
+    )
+    bias = ca.vertcat(b1, b2, b3, b4, b5)
+
+    gravity = ca.vertcat(
+        zero,
+        -G0 * sp * (m_sum * r + mu * ct),
+        u[0] - G0 * mu * cp * st,
+        -u[0],
+        -u[1],
+    )
+    friction = ca.vertcat(p["f_m"] * ca.tanh(p["f_s"] * dpsi), zero, zero, zero, zero)
+    return mass, bias, gravity, friction
+
+
+class Wheelbot(System):
+    """Balancing in place and yaw steps of the Mini Wheelbot; the paper's second system.
+
+    OCP cost on the error state e (see the module docstring), per unit time:
+    eᵀ Q e + uᵀ R u with the weights below; terminal cost: the continuous-time LQR cost-to-go of
+    the linearisation at upright for the balancing states, plus a yaw term (the yaw is not
+    linearly controllable, so no LQR covers it).
+    """
+
+    name = "wheelbot"
+    state_names = ("psi", "phi", "theta", "psi_dot", "phi_dot", "theta_dot", "q_W", "q_R", "omega_W", "omega_R")
+    state_units = ("rad", "rad", "rad", "rad/s", "rad/s", "rad/s", "rad", "rad", "rad/s", "rad/s")
+    input_names = ("tau_W", "tau_R")
+    input_units = ("N m", "N m")
+    parameters = PARAMETERS
+    u_min = (-TORQUE_LIMIT, -TORQUE_LIMIT)
+    u_max = (TORQUE_LIMIT, TORQUE_LIMIT)
+    soft_limits = (
+        SoftStateLimit(state_index=1, limit=TILT_LIMIT, terminal_limit=TERMINAL_TILT_LIMIT),
+        SoftStateLimit(state_index=2, limit=TILT_LIMIT, terminal_limit=TERMINAL_TILT_LIMIT),
+    )
+    # The states the yaw-step task visits: yaw errors of ±π/2 right after a step (with some
+    # overshoot), the lean the turn needs, wheel speeds of driving a few wheel turns. q_R is
+    # cyclic and not in the cost, so u* does not depend on it; a small range suffices.
+    default_region = SamplingRegion(
+        lower=(-2.0, -0.15, -0.15, -1.0, -1.5, -1.5, -3.0, -10.0, -20.0, -150.0),
+        upper=(2.0, 0.15, 0.15, 1.0, 1.5, 1.5, 3.0, 10.0, 20.0, 150.0),
+    )
+    # 60 × 20 ms as in the paper; Radau IIA collocation because the yaw-friction pole
+    # (≈ −816 s⁻¹) makes explicit RK4 at 20 ms unstable (|hλ| ≈ 16 > 2.8).
+    ocp_settings = OcpSettings(
+        dt=0.02, horizon=60, integrator="collocation", collocation_degree=2, starts=3, max_iter=150
+    )
+    angle_states = ()  # ψ − ψ_ref is not wrapped (as on the robot); φ, θ stay small
+    plant_integrator = "cvodes"
+
+    # Q: yaw error dominates (the task), tilt next; wheel angle keeps the robot in place;
+    # wheel speeds lightly, so that the reaction wheel does not spin up without bound.
+    q_weights = (2.0, 1.0, 1.0, 0.01, 0.02, 0.02, 0.05, 0.0, 1e-3, 1e-6)
+    r_weights = (20.0, 20.0)
+    terminal_yaw_factor = 5.0
+    """Terminal yaw weight = this × Q_ψ [per rad²]: the turn must be (nearly) done in 1.2 s."""
+
+    def dynamics(self, x: ca.SX, u: ca.SX, theta: ca.SX) -> ca.SX:
+        mass, bias, gravity, friction = model_terms(x, u, theta)
+        qdd = -ca.solve(mass, bias + gravity + friction)
+        return ca.vertcat(x[3], x[4], x[5], qdd[0], qdd[1], qdd[2], x[8], x[9], qdd[3], qdd[4])
+
+    def stage_cost(self, x: ca.SX, u: ca.SX) -> ca.SX:
+        q, r = np.asarray(self.q_weights), np.asarray(self.r_weights)
+        return self.ocp_settings.dt * (ca.dot(q, x**2) + ca.dot(r, u**2))
+
+    @cached_property
+    def balance_states(self) -> np.ndarray:
+        """Indices of the states of the balancing subsystem: (φ, θ, φ̇, θ̇, q_W, ω_W, ω_R).
+        At upright ψ, ψ̇ and q_R do not enter their linearised dynamics."""
+        return np.array([1, 2, 4, 5, 6, 8, 9])
+
+    def linearisation(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(A (10, 10), B (10, 2)) of ẋ = f(x, u; θ) at upright rest, θ default θ_nom."""
+        x, u, th = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu), ca.SX.sym("t", self.n_theta)
+        f = self.dynamics(x, u, th)
+        jac = ca.Function("linearisation", [x, u, th], [ca.jacobian(f, x), ca.jacobian(f, u)])
+        a, b = jac(np.zeros(self.nx), np.zeros(self.nu), self.theta_nominal if theta is None else theta)
+        return np.asarray(a), np.asarray(b)
+
+    @cached_property
+    def lqr(self) -> tuple[np.ndarray, np.ndarray]:
+        """(P (7, 7), K (2, 7)) of the continuous-time LQR of the balancing subsystem at θ_nom
+        with the OCP's Q and R: cost-to-go eᵀPe and feedback u = −K e on :attr:`balance_states`."""
+        a, b = self.linearisation()
+        idx = self.balance_states
+        a_s, b_s = a[np.ix_(idx, idx)], b[idx]
+        q = np.diag(np.asarray(self.q_weights)[idx])
+        r = np.diag(self.r_weights)
+        p = sla.solve_continuous_are(a_s, b_s, q, r)
+        return p, np.linalg.solve(r, b_s.T @ p)
+
+    def terminal_cost(self, x: ca.SX) -> ca.SX:
+        p, _ = self.lqr
+        xb = ca.vertcat(*[x[int(i)] for i in self.balance_states])
+        return ca.bilin(p, xb, xb) + self.terminal_yaw_factor * self.q_weights[0] * x[0] ** 2
+
+    def lqr_input(self, x: np.ndarray) -> np.ndarray:
+        """u = −K e of the balancing LQR, clipped to the torque limits: (2,) N·m."""
+        _, k = self.lqr
+        return np.clip(-k @ np.asarray(x)[self.balance_states], self.u_min, self.u_max)
+
+    def deployed_lqr_input(self, x: np.ndarray) -> np.ndarray:
+        """The robot's decoupled feedback of §5.2 (default.json gains) on the model state: (2,) N·m."""
+        x = np.asarray(x)
+        tau_w = -DEPLOYED_K_PITCH @ x[[2, 5, 6, 8]]
+        tau_r = -DEPLOYED_K_ROLL @ x[[1, 4, 7, 9]]
+        return np.clip(np.array([tau_w, tau_r]), self.u_min, self.u_max)
+
+    def initial_guesses(
+        self,
+        x0: np.ndarray,
+        rng: np.random.Generator,
+        count: int,
+        step: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    ) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """Rollouts of stabilising feedbacks first (they keep the predicted robot upright, which
+        a zero-input rollout from a tilt does not), then zero input, then the LQR rollout with
+        seeded input noise. The yaw cannot be steered linearly, so every start leaves the turn
+        to IPOPT; the starts differ in the balancing manoeuvre they begin from."""
+        n = self.ocp_settings.horizon
+
+        def rollout(law: Callable[[np.ndarray], np.ndarray], noise: float) -> tuple[np.ndarray, np.ndarray]:
+            xs, us = [np.asarray(x0, dtype=float)], []
+            for _ in range(n):
+                u = law(xs[-1]) + noise * rng.uniform(-TORQUE_LIMIT, TORQUE_LIMIT, size=self.nu)
+                u = np.clip(u, self.u_min, self.u_max)
+                x_next = np.asarray(step(xs[-1], u)).ravel()
+                if not np.all(np.isfinite(x_next)):
+                    return np.array(us + [u] * (n - len(us))), None  # type: ignore[return-value]
+                us.append(u)
+                xs.append(x_next)
+            return np.array(us), np.array(xs)
+
+        guesses: list[tuple[np.ndarray, np.ndarray | None]] = [
+            rollout(self.lqr_input, 0.0),
+            rollout(self.deployed_lqr_input, 0.0),
+            (np.zeros((n, self.nu)), None),
+        ]
+        while len(guesses) < count:
+            guesses.append(rollout(self.lqr_input, 0.3))
+        return guesses[:count]
