@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request, Response
-from fastapi.responses import FileResponse, HTMLResponse
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
 
 import workers
 from api.auth import authorize, install_body_limit
@@ -28,6 +29,7 @@ from services.job_store import as_utc
 from services.model_store import load_model_description
 from services.models import JobRow
 from services.service import ServiceSettings, SynthesisService
+from workers.systems import get_system, system_names
 
 ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}}
 
@@ -129,6 +131,14 @@ def get_dataset(dataset_id: str, service: Service) -> DatasetOut:
     return DatasetOut(**service.dataset_summary(dataset_id))
 
 
+@datasets.get("/{dataset_id}/histograms")
+def get_dataset_histograms(
+    dataset_id: str, service: Service, bins: Annotated[int, Query(ge=2, le=200)] = 20
+) -> dict[str, Any]:
+    """Histograms of the sampled states (all rows) and of IPOPT iterations and solve time (ok rows)."""
+    return service.dataset_histograms(dataset_id, bins)
+
+
 @datasets.get("/{dataset_id}/shards/{index}", response_class=FileResponse)
 def download_shard(dataset_id: str, index: int, service: Service) -> FileResponse:
     """The committed Parquet file of one shard."""
@@ -222,12 +232,20 @@ def get_model(model_id: str, service: Service) -> ModelOut:
     return model_out(service, service.trainings.get_model(model_id))
 
 
+@models.get("/{model_id}/history")
+def get_model_history(model_id: str, service: Service) -> list[dict[str, Any]]:
+    """Training curves: one record per epoch and network (network, epoch, train_loss, val_loss)."""
+    return service.model_history(model_id)
+
+
 @models.get("/{model_id}/artifacts/{fmt}", response_class=FileResponse)
 def get_artifact(model_id: str, fmt: str, service: Service) -> FileResponse:
     """json (description with weights: what the robot client loads), pytorch, c-source, c-header."""
     path, media = service.model_artifact(model_id, fmt)
     return FileResponse(path, media_type=media, filename=path.name)
 
+
+STATIC_DIR = Path(__file__).parent / "static"
 
 MAX_BODY_BYTES = 1 << 20
 """Largest request body accepted (1 MiB): every legitimate body is a few kB."""
@@ -269,13 +287,18 @@ def create_app(
     def health() -> dict[str, str]:
         return {"status": "ok", "version": workers.__version__}
 
+    @api.get("/systems", tags=["meta"])
+    def systems() -> list[dict[str, Any]]:
+        """The registered systems with their states, inputs and MPC parameters."""
+        return [get_system(name).metadata() for name in system_names()]
+
     app.include_router(api)
 
-    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
-    def index() -> str:
-        return (
-            "<!doctype html><title>paampc</title><h1>paampc</h1>"
-            "<p>Jobs: <a href='/api/v1/jobs'>/api/v1/jobs</a> · API docs: <a href='/docs'>/docs</a></p>"
-        )
+    # the dashboard: static files, no build step; it reads the same /api/v1 as every client
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
     return app

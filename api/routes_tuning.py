@@ -6,12 +6,13 @@ import csv
 import io
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, Header, Request, Response
+from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.responses import PlainTextResponse
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from services.job_store import as_utc
 from services.tuning import TuningEngine
+from workers.systems import get_system, system_names
 
 router = APIRouter(prefix="/studies", tags=["studies"])
 
@@ -35,7 +36,7 @@ class StudyCreate(BaseModel):
     """A tuning study; parameters default to every MPC parameter within the paper's bounds."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    system: Literal["cartpole"] = "cartpole"
+    system: str = Field("cartpole", description="registered system name")
     model_id: str | None = Field(None, description="the model whose θ is tuned (informational)")
     parameters: list[ParameterIn] | None = Field(None, min_length=1, max_length=64)
     strategy: Literal["turbo", "sobol"] = "turbo"
@@ -47,6 +48,13 @@ class StudyCreate(BaseModel):
     failure_reward: float = Field(0.0, description="reward recorded for a crashed episode")
     lease_s: float = Field(600.0, gt=0, le=86_400, description="a pending trial is abandoned after this")
     grace_s: float = Field(300.0, ge=0, le=86_400, description="an abandoned trial still accepts a tell this long")
+
+    @field_validator("system")
+    @classmethod
+    def _known_system(cls, value: str) -> str:
+        if value not in system_names():
+            raise ValueError(f"unknown system {value!r}; known systems: {', '.join(system_names())}")
+        return value
 
     def store_spec(self) -> dict[str, Any]:
         spec = self.model_dump(exclude={"length_init", "success_tolerance", "failure_tolerance", "noise_max"})
@@ -92,10 +100,32 @@ def trial_out(t) -> dict[str, Any]:
     }
 
 
+def _best(trials) -> Any:
+    told = [t for t in trials if t.status in ("completed", "failed")]
+    return max(told, key=lambda t: t.reward, default=None)
+
+
+def study_summary(eng: TuningEngine, study) -> dict[str, Any]:
+    trials = eng.trials(study.id)
+    best = _best(trials)
+    return {
+        "id": study.id,
+        "system": study.system,
+        "model_id": study.model_id,
+        "strategy": study.strategy,
+        "state": study.state,
+        "created_at": as_utc(study.created_at),
+        "trials": len(trials),
+        "told": sum(t.status in ("completed", "failed") for t in trials),
+        "failed": sum(t.status == "failed" for t in trials),
+        "best_reward": None if best is None else best.reward,
+    }
+
+
 def study_out(eng: TuningEngine, study) -> dict[str, Any]:
     trials = eng.trials(study.id)
-    told = [t for t in trials if t.status in ("completed", "failed")]
-    best = max(told, key=lambda t: t.reward, default=None)
+    best = _best(trials)
+    system = get_system(study.system)
     return {
         "id": study.id,
         "system": study.system,
@@ -106,6 +136,7 @@ def study_out(eng: TuningEngine, study) -> dict[str, Any]:
         "parameters": study.parameters,
         "settings": study.settings,
         "failure_reward": study.failure_reward,
+        "nominal": {p.name: p.nominal for p in system.parameters},
         "trust_region": study.turbo_state,
         "best": None if best is None else {"trial_id": best.number, "theta": best.theta, "reward": best.reward},
         "trials": [trial_out(t) for t in trials],
@@ -123,6 +154,15 @@ def create_study(
     if not created:
         response.status_code = 200
     return study_out(eng, study)
+
+
+@router.get("")
+def list_studies(
+    eng: Engine, limit: Annotated[int, Query(ge=1, le=500)] = 50, offset: Annotated[int, Query(ge=0)] = 0
+) -> dict[str, Any]:
+    """Studies, newest first, with their trial counts and best reward."""
+    rows, total = eng.list_studies(limit, offset)
+    return {"items": [study_summary(eng, r) for r in rows], "total": total, "limit": limit, "offset": offset}
 
 
 @router.get("/{study_id}")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from services.dataset_stats import dataset_histograms
 from services.dataset_store import Dataset
 from services.job_store import JobStore
 from services.models import JobRow
@@ -132,6 +133,16 @@ class SynthesisService:
             "arrow_schema": schema_fields,
             "metadata": metadata,
         }
+
+    def dataset_histograms(self, dataset_id: str, bins: int) -> dict:
+        _, ds = self.dataset(dataset_id)
+        return {"id": dataset_id, **dataset_histograms(ds, bins)}
+
+    def model_history(self, model_id: str) -> list[dict]:
+        """Per-epoch train/validation losses of both networks, as stored in model.json."""
+        model = self.trainings.get_model(model_id)
+        doc = json.loads((Path(model.path) / "model.json").read_text())
+        return doc.get("history", [])
 
     ARTIFACTS = {  # noqa: RUF012 - a constant table
         "json": ("model.json", "application/json"),

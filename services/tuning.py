@@ -133,6 +133,13 @@ class TuningEngine:
                 raise NotFoundError("study", study_id)
             return study
 
+    def list_studies(self, limit: int = 50, offset: int = 0) -> tuple[list[StudyRow], int]:
+        """Studies, newest first, and how many there are."""
+        with self.session() as s:
+            total = s.scalar(select(func.count()).select_from(StudyRow)) or 0
+            rows = s.scalars(select(StudyRow).order_by(StudyRow.seq.desc()).limit(limit).offset(offset))
+            return list(rows), total
+
     def trials(self, study_id: str) -> list[TrialRow]:
         with self.session() as s:
             return list(s.scalars(select(TrialRow).where(TrialRow.study_id == study_id).order_by(TrialRow.number)))

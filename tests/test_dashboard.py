@@ -1,0 +1,219 @@
+"""The dashboard in a real browser: Debian's headless Chromium driven by Selenium through
+/usr/bin/chromedriver, against the service over real HTTP with auth on. The page signs in
+with an admin token, submits a job from its form, shows it progressing to succeeded, cancels
+another job from its button, and draws dataset, model and study pages. Screenshots are saved
+under test-artifacts/ for people to look at."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+from selenium import webdriver
+from selenium.webdriver.chrome.service import Service as DriverService
+from selenium.webdriver.common.by import By
+from selenium.webdriver.support.ui import Select, WebDriverWait
+
+from api.app import create_app
+from services.service import ServiceSettings, SynthesisService
+
+ROOT = Path(__file__).resolve().parents[1]
+ARTIFACTS = ROOT / "test-artifacts"
+CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
+FLAGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--window-size=1400,1000",
+]
+
+
+@pytest.fixture(scope="module")
+def server(ray_cluster, tmp_path_factory):
+    data = tmp_path_factory.mktemp("dashboard")
+    service = SynthesisService(ServiceSettings(data_dir=data, max_in_flight=2))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    srv = uvicorn.Server(
+        uvicorn.Config(create_app(service=service, auth_required=True), port=port, log_level="warning")
+    )
+    thread = threading.Thread(target=srv.run, daemon=True)
+    thread.start()
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            httpx.get(f"{base}/api/v1/health")
+            break
+        except httpx.HTTPError:
+            time.sleep(0.05)
+    _, admin = service.tokens.create("admin", "dashboard-test")
+    yield base, service, admin
+    srv.should_exit = True
+    thread.join(10)
+    service.close()
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    if not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)):
+        pytest.fail("Debian's chromium and chromium-driver are needed: apt-get install chromium chromium-driver")
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in [*FLAGS, f"--user-data-dir={tmp_path_factory.mktemp('chromium')}"]:
+        options.add_argument(flag)
+    driver = webdriver.Chrome(service=DriverService(executable_path=CHROMEDRIVER), options=options)
+    driver.set_page_load_timeout(30)
+    ARTIFACTS.mkdir(exist_ok=True)
+    yield driver
+    driver.quit()
+
+
+def wait_until(driver, predicate, timeout: float = 180.0, what: str = "condition"):
+    return WebDriverWait(driver, timeout, poll_frequency=0.25).until(
+        lambda d: predicate(d), message=f"timed out waiting for {what}"
+    )
+
+
+def header_state(driver) -> str:
+    return driver.find_element(By.CSS_SELECTOR, "#view h2 .state").text
+
+
+def sign_in(driver, base: str, token: str) -> None:
+    driver.get(f"{base}/#/jobs")
+    wait_until(driver, lambda d: d.find_element(By.ID, "auth").is_displayed(), 30, "the sign-in form")
+    field = driver.find_element(By.ID, "token-input")
+    field.clear()
+    field.send_keys(token)
+    driver.find_element(By.CSS_SELECTOR, "#token-form button").click()
+    wait_until(driver, lambda d: d.find_elements(By.ID, "job-form"), 30, "the job form after sign-in")
+
+
+def test_wrong_token_is_refused_on_the_page(server, browser):
+    base, _, _ = server
+    sign_in_page = f"{base}/#/studies"
+    browser.get(sign_in_page)
+    browser.execute_script("sessionStorage.clear()")
+    browser.refresh()
+    wait_until(browser, lambda d: d.find_element(By.ID, "auth").is_displayed(), 30, "the sign-in form")
+    browser.find_element(By.ID, "token-input").send_keys("not-a-token")
+    browser.find_element(By.CSS_SELECTOR, "#token-form button").click()
+    wait_until(browser, lambda d: "refused" in d.find_element(By.ID, "error").text, 30, "the refusal")
+    assert browser.find_element(By.ID, "auth").is_displayed()
+
+
+def test_submit_from_the_page_watch_it_succeed_and_browse_its_dataset(server, browser):
+    base, service, admin = server
+    sign_in(browser, base, admin)
+    form = browser.find_element(By.ID, "job-form")
+    Select(form.find_element(By.NAME, "system")).select_by_value("cartpole")
+    for name, value in {"samples": "16", "shard_size": "4", "seed": "3"}.items():
+        field = form.find_element(By.NAME, name)
+        field.clear()
+        field.send_keys(value)
+    form.find_element(By.CSS_SELECTOR, "button[type=submit]").click()
+    wait_until(browser, lambda d: "#/jobs/" in d.current_url, 30, "the job page")
+    job_id = browser.current_url.rsplit("/", 1)[1]
+    assert service.jobs.get_job(job_id).samples == 16  # the page's form reached the durable store
+    seen = set()
+
+    def finished(d) -> bool:
+        seen.add(header_state(d))
+        return seen & {"succeeded", "failed"}
+
+    wait_until(browser, finished, what="the job to finish on the page")
+    assert "succeeded" in seen, seen
+    assert seen & {"queued", "running"}, f"the page never showed the job in progress: {seen}"
+    rows = browser.find_elements(By.CSS_SELECTOR, "#shards-table tbody tr")
+    assert len(rows) == 4 and all(r.find_element(By.CSS_SELECTOR, ".state").text == "succeeded" for r in rows)
+    status_rows = browser.find_elements(By.CSS_SELECTOR, "#status-table tbody tr")
+    assert sum(int(r.find_elements(By.TAG_NAME, "td")[1].text) for r in status_rows) == 16
+    assert not browser.find_element(By.ID, "cancel-job").is_enabled()
+    browser.save_screenshot(str(ARTIFACTS / "dashboard-job.png"))
+
+    browser.get(f"{base}/#/jobs")
+    wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, f"tr[data-job='{job_id}']"), 30, "the jobs list")
+    row = browser.find_element(By.CSS_SELECTOR, f"tr[data-job='{job_id}']")
+    assert row.find_element(By.CSS_SELECTOR, ".bar").get_attribute("data-done") == "16"
+
+    browser.get(f"{base}/#/datasets/{job_id}")
+    wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#state-histograms svg"), 30, "the histograms")
+    assert len(browser.find_elements(By.CSS_SELECTOR, "#state-histograms .chart")) == 4  # x, θ, ẋ, θ̇
+    assert browser.find_elements(By.CSS_SELECTOR, "#state-histograms rect")
+    assert len(browser.find_elements(By.CSS_SELECTOR, "#solve-histograms .chart")) == 2
+    browser.save_screenshot(str(ARTIFACTS / "dashboard-dataset.png"))
+
+
+def test_cancel_from_the_page(server, browser):
+    base, service, admin = server
+    h = {"Authorization": f"Bearer {admin}"}
+    job = httpx.post(
+        f"{base}/api/v1/jobs",
+        json={"system": "cartpole", "samples": 400, "shard_size": 2, "seed": 11, "check_fraction": 0.0},
+        headers=h,
+    ).json()
+    browser.get(f"{base}/#/jobs/{job['id']}")
+    button = wait_until(
+        browser,
+        lambda d: (b := d.find_elements(By.ID, "cancel-job")) and b[0].is_enabled() and b[0],
+        30,
+        "an enabled cancel button",
+    )
+    button.click()
+    wait_until(browser, lambda d: header_state(d) == "cancelled", 120, "the page to show cancelled")
+    assert httpx.get(f"{base}/api/v1/jobs/{job['id']}", headers=h).json()["state"] == "cancelled"
+    assert service.jobs.get_job(job["id"]).cancel_requested
+
+
+def test_model_and_study_pages(server, browser):
+    base, _, admin = server
+    h = {"Authorization": f"Bearer {admin}"}
+    jobs = httpx.get(f"{base}/api/v1/jobs", params={"state": "succeeded"}, headers=h).json()["items"]
+    tiny = {"action_hidden": [8], "sensitivity_hidden": [8], "epochs": 5, "batch_size": 4, "validation_instances": 1}
+    training = httpx.post(
+        f"{base}/api/v1/trainings", json={"dataset_id": jobs[0]["id"], **tiny, "validation_states": 1}, headers=h
+    ).json()
+    deadline = time.monotonic() + 240
+    while (row := httpx.get(f"{base}/api/v1/trainings/{training['id']}", headers=h).json())["state"] not in (
+        "succeeded",
+        "failed",
+    ):
+        assert time.monotonic() < deadline, row
+        time.sleep(0.5)
+    assert row["state"] == "succeeded", row["error"]
+    browser.get(f"{base}/#/models/{row['model_id']}")
+    wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#training-curves path"), 30, "training curves")
+    assert len(browser.find_elements(By.CSS_SELECTOR, "#training-curves .chart")) == 2
+    assert browser.find_elements(By.CSS_SELECTOR, "#validation-table tbody tr")
+    browser.save_screenshot(str(ARTIFACTS / "dashboard-model.png"))
+
+    study = httpx.post(f"{base}/api/v1/studies", json={"seed": 2, "strategy": "sobol"}, headers=h).json()
+    for k in range(6):
+        trial = httpx.post(f"{base}/api/v1/studies/{study['id']}/ask", json={"client_id": "bench"}, headers=h).json()
+        tell = {"failed": True, "reason": "crash"} if k == 2 else {"reward": 0.1 * k}
+        res = httpx.post(f"{base}/api/v1/studies/{study['id']}/trials/{trial['trial_id']}/tell", json=tell, headers=h)
+        assert res.status_code == 200, res.text
+    browser.get(f"{base}/#/studies/{study['id']}")
+    wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#study-charts circle"), 30, "the reward plot")
+    # five completed episodes in blue, one crash in red, and the best-so-far line
+    assert len(browser.find_elements(By.CSS_SELECTOR, "#study-charts circle[fill='#2563eb']")) == 5
+    assert len(browser.find_elements(By.CSS_SELECTOR, "#study-charts circle[fill='#dc2626']")) == 1
+    assert browser.find_elements(By.CSS_SELECTOR, "#study-charts path")
+    best = browser.find_elements(By.CSS_SELECTOR, "#best-theta tbody tr")
+    assert [r.find_element(By.TAG_NAME, "td").text for r in best] == ["m_add", "M", "C1", "C2", "C3"]
+    browser.save_screenshot(str(ARTIFACTS / "dashboard-study.png"))
+    browser.get(f"{base}/#/studies")
+    wait_until(browser, lambda d: study["id"] in d.find_element(By.ID, "view").text, 30, "the studies list")
+    browser.save_screenshot(str(ARTIFACTS / "dashboard-studies.png"))
