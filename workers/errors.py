@@ -7,11 +7,23 @@ context as attributes so the edges (HTTP, CLI) can render them without parsing m
 from __future__ import annotations
 
 
+def _rebuild(cls: type[PaampcError], args: tuple, state: dict) -> PaampcError:
+    err = cls.__new__(cls)
+    Exception.__init__(err, *args)
+    err.__dict__.update(state)
+    return err
+
+
 class PaampcError(Exception):
     """Root of every deliberate paampc error."""
 
     retryable: bool = False
     """Whether repeating the same operation may succeed (a lost worker, a busy store)."""
+
+    def __reduce__(self):
+        # subclasses take their context as constructor arguments, not the message, so the
+        # default pickling (cls(*args)) would fail when Ray ships an error back from a worker
+        return _rebuild, (type(self), self.args, self.__dict__)
 
 
 class InvalidInputError(PaampcError, ValueError):
