@@ -1,5 +1,6 @@
 # paampc on a Ray cluster with PostgreSQL, from one image:
-#   POSTGRES_PASSWORD=... docker compose up --scale ray-worker=4
+#   cp deploy/env/paampc.env.example .env   # then set POSTGRES_PASSWORD in it
+#   docker compose up --scale ray-worker=4
 #   docker compose exec api paampc token create --scope admin \
 #       --database-url postgresql+psycopg://paampc:$POSTGRES_PASSWORD@postgres:5432/paampc
 # Shards are written by the Ray workers themselves: every node mounts the same data volume.
@@ -37,15 +38,31 @@ services:
     depends_on:
       ray-head: {condition: service_healthy}
 
+  # REST API, dashboard, tuning (ask/tell) and the synthesis scheduler; trainings are left to
+  # the training service below
   api:
     <<: *paampc
-    command: ["paampc", "serve", "--host", "0.0.0.0", "--port", "8000", "--auth", "--data-dir", "/data",
-              "--store", "/data/datasets", "--ray-address", "ray-head:6379",
+    command: ["paampc", "serve", "--host", "0.0.0.0", "--port", "8000", "--auth", "--no-training",
+              "--data-dir", "/data", "--store", "/data/datasets", "--ray-address", "ray-head:6379",
               "--database-url", "postgresql+psycopg://paampc:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/paampc"]
     ports: ["8000:8000"]
     depends_on:
       postgres: {condition: service_healthy}
       ray-head: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/v1/health')"]
+      interval: 5s
+      retries: 24
+
+  # consumes queued trainings from the same database and runs them as Ray tasks (one per deployment)
+  training:
+    <<: *paampc
+    command: ["paampc", "training-service", "--data-dir", "/data", "--ray-address", "ray-head:6379",
+              "--database-url", "postgresql+psycopg://paampc:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/paampc"]
+    depends_on:
+      postgres: {condition: service_healthy}
+      ray-head: {condition: service_healthy}
+      api: {condition: service_healthy}
 
 volumes:
   paampc-data:

@@ -158,12 +158,26 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of the local Ray instance")
     serve.add_argument("--max-in-flight", type=_positive_int, default=None, help="shards at once (default: CPUs)")
     serve.add_argument("--max-attempts", type=_positive_int, default=3, help="attempts per shard")
+    serve.add_argument(
+        "--no-training",
+        action="store_true",
+        help="leave queued trainings to a separate `paampc training-service` on the same database",
+    )
     serve.add_argument("--demo", action="store_true", help="submit a small cartpole demo job at start-up (once)")
     serve.add_argument(
         "--auth",
         action="store_true",
         help="require bearer tokens (needed on any address but loopback; see `paampc token create`)",
     )
+
+    trainer = sub.add_parser(
+        "training-service", help="run queued trainings from the job store as Ray tasks (no HTTP; one per deployment)"
+    )
+    trainer.add_argument("--data-dir", type=Path, default=Path("./paampc-data"))
+    trainer.add_argument("--database-url", default=None, help="the API's job store (default: SQLite under --data-dir)")
+    trainer.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
+    trainer.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of a local Ray instance")
+    trainer.add_argument("--max-attempts", type=_positive_int, default=2, help="attempts per training")
 
     token = sub.add_parser("token", help="manage access tokens")
     token_sub = token.add_subparsers(dest="token_command", required=True, parser_class=_Parser)
@@ -398,6 +412,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         num_cpus=args.num_cpus,
         max_in_flight=args.max_in_flight,
         max_attempts=args.max_attempts,
+        run_training=not args.no_training,
     )
     _ = settings.store_root  # reject an unsupported store before starting anything
     if args.host not in LOOPBACK and not args.auth:
@@ -432,6 +447,34 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_training_service(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    from services.job_store import JobStore
+    from services.service import ServiceSettings
+    from services.synthesis import init_ray
+    from services.training_service import TrainingRunner, TrainingStore
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    log = logging.getLogger("paampc.training-service")
+    settings = ServiceSettings(data_dir=args.data_dir, database_url=args.database_url, ray_address=args.ray_address)
+    jobs = JobStore(settings.resolved_database_url)
+    init_ray(settings.ray_address, num_cpus=args.num_cpus)
+    runner = TrainingRunner(TrainingStore(jobs), max_attempts=args.max_attempts)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    runner.start()
+    log.info("training service on %s; ray: %s", settings.resolved_database_url, settings.ray_address or "local")
+    stop.wait()
+    runner.stop()
+    jobs.engine.dispose()
+    log.info("stopped; a running training was queued again")
+    return 0
+
+
 def _usage_error(message: str) -> int:
     print(f"paampc: error: {message}", file=sys.stderr)
     return 2
@@ -452,6 +495,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_token(args)
         if args.command == "serve":
             return _cmd_serve(args)
+        if args.command == "training-service":
+            return _cmd_training_service(args)
     except PaampcError as exc:
         if isinstance(exc, ValueError):  # invalid input: a usage error
             return _usage_error(str(exc))

@@ -1,12 +1,11 @@
 # One image for every paampc role (Ray head, Ray worker, API/tuning/training service).
 FROM python:3.11-slim
 ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
-# CPU PyTorch: set PIP_EXTRA_INDEX_URL to a CPU wheel index at build time
-# (docker build --build-arg PIP_EXTRA_INDEX_URL=...), otherwise pip may choose a CUDA build.
-ARG PIP_EXTRA_INDEX_URL
-ENV PIP_EXTRA_INDEX_URL=${PIP_EXTRA_INDEX_URL}
+# CPU PyTorch from PyTorch's CPU wheel index (PyPI's default build is CUDA, several GB); point
+# TORCH_INDEX_URL at a mirror where the cluster has no internet access.
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 WORKDIR /app
-RUN pip install "torch==2.13.0"
+RUN pip install "torch==2.13.0" --index-url "${TORCH_INDEX_URL}"
 COPY pyproject.toml README.md ./
 COPY workers ./workers
 COPY services ./services

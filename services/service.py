@@ -42,6 +42,9 @@ class ServiceSettings:
     """Shards running at once; default one per CPU of the cluster."""
     max_attempts: int = 3
     """Attempts per shard before it and its job fail."""
+    run_training: bool = True
+    """Run queued trainings in this process; False where a separate ``paampc training-service``
+    (one per deployment) consumes them from the same database."""
 
     @property
     def resolved_database_url(self) -> str:
@@ -77,8 +80,9 @@ class SynthesisService:
             init_ray(settings.ray_address, num_cpus=settings.num_cpus)
             self.scheduler = Scheduler(self.jobs, settings.max_in_flight, settings.max_attempts)
             self.scheduler.start()
-            self.training_runner = TrainingRunner(self.trainings)
-            self.training_runner.start()
+            if settings.run_training:
+                self.training_runner = TrainingRunner(self.trainings)
+                self.training_runner.start()
 
     def close(self) -> None:
         self.tuning.close()

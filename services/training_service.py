@@ -191,6 +191,19 @@ class TrainingStore:
                 self._set(row.id, state=TrainingState.SUCCEEDED.value, finished_at=utcnow())
         return None
 
+    def claim(self, row: TrainingRow) -> bool:
+        """Mark a queued training running, atomically: False when it is no longer queued."""
+        with self.session() as s:
+            res = s.execute(
+                update(TrainingRow)
+                .where(TrainingRow.id == row.id, TrainingRow.state == TrainingState.QUEUED.value)
+                .values(
+                    state=TrainingState.RUNNING.value, attempts=row.attempts + 1, started_at=row.started_at or utcnow()
+                )
+            )
+            s.commit()
+            return res.rowcount == 1
+
     def requeue_running(self) -> int:
         with self.session() as s:
             res = s.execute(
@@ -286,12 +299,8 @@ class TrainingRunner:
                 self._stop.wait(self.poll_s)
                 return
             job = self.store.jobs.get_job(row.dataset_id)
-            self.store._set(
-                row.id,
-                state=TrainingState.RUNNING.value,
-                attempts=row.attempts + 1,
-                started_at=row.started_at or utcnow(),
-            )
+            if not self.store.claim(row):
+                return  # another runner took it first
             ref = training_task.remote(job.dataset_uri, row.options, self.store.round_dir(row, row.rounds + 1))
             self._current = (ref, row.id)
             return

@@ -23,7 +23,7 @@ def test_paampc_commands_are_real_subcommands_with_accepted_options():
     assert commands, "the compose file runs paampc somewhere"
     for cmd in commands:
         args = build_parser().parse_args([re.sub(r"\$\{[^}]+\}", "secret", a) for a in cmd[1:]])
-        assert args.command in ("serve", "synth", "train", "token", "robot-sim")
+        assert args.command in ("serve", "training-service", "synth", "train", "token", "robot-sim")
 
 
 def test_images_volumes_and_dependencies_are_consistent():
@@ -38,11 +38,17 @@ def test_images_volumes_and_dependencies_are_consistent():
             assert dep in services, f"{name} depends on unknown service {dep}"
     built = {s["image"] for s in services.values() if "build" in s}
     assert built == {"paampc:latest"}
-    for name in ("ray-head", "ray-worker", "api"):
+    for name in ("ray-head", "ray-worker", "api", "training"):
         assert services[name]["image"] == "paampc:latest"
         assert "paampc-data:/data" in services[name]["volumes"]  # shards are written on every node
     assert "healthcheck" in services["postgres"]
     assert services["api"]["depends_on"]["postgres"]["condition"] == "service_healthy"
+    # one database and one Ray cluster for the API and the training service; the API leaves
+    # trainings to the training service
+    api, training = services["api"]["command"], services["training"]["command"]
+    assert "--no-training" in api and training[1] == "training-service"
+    for flag in ("--database-url", "--ray-address", "--data-dir"):
+        assert api[api.index(flag) + 1] == training[training.index(flag) + 1], flag
 
 
 def test_no_secret_has_a_default():
@@ -50,3 +56,65 @@ def test_no_secret_has_a_default():
     for ref in re.findall(r"\$\{([^}]+)\}", text):
         assert ":?" in ref, f"${{{ref}}} must fail when unset, not fall back to a default"
     assert "${POSTGRES_PASSWORD" in text
+
+
+def test_env_template_names_every_variable_compose_needs():
+    text = (ROOT / "docker-compose.yml").read_text()
+    needed = {ref.split(":?")[0] for ref in re.findall(r"\$\{([^}]+)\}", text)}
+    template = (ROOT / "deploy" / "env" / "paampc.env.example").read_text()
+    given = dict(line.split("=", 1) for line in template.splitlines() if line and not line.startswith("#"))
+    assert needed <= set(given), needed - set(given)
+    assert all(value == "" for value in given.values()), "a template must not carry a secret value"
+
+
+def _kube_docs() -> list[dict]:
+    docs = []
+    for name in ("raycluster.yaml", "paampc.yaml"):
+        docs += [d for d in yaml.safe_load_all((ROOT / "deploy" / "kuberay" / name).read_text()) if d]
+    return docs
+
+
+def _pod_specs(doc: dict) -> list[dict]:
+    if doc["kind"] == "RayCluster":
+        spec = doc["spec"]
+        return [spec["headGroupSpec"]["template"]["spec"]] + [g["template"]["spec"] for g in spec["workerGroupSpecs"]]
+    if doc["kind"] == "Deployment":
+        return [doc["spec"]["template"]["spec"]]
+    return []
+
+
+def test_kuberay_manifests_are_consistent_and_run_real_commands():
+    docs = _kube_docs()
+    kinds = {d["kind"] for d in docs}
+    assert {"RayCluster", "Deployment", "Service", "PersistentVolumeClaim"} <= kinds
+    claims = {d["metadata"]["name"] for d in docs if d["kind"] == "PersistentVolumeClaim"}
+    cluster = next(d for d in docs if d["kind"] == "RayCluster")["metadata"]["name"]
+    images, commands = set(), []
+    for doc in docs:
+        for pod in _pod_specs(doc):
+            volumes = {v["name"]: v for v in pod.get("volumes", [])}
+            for c in pod["containers"]:
+                images.add(c["image"])
+                for m in c.get("volumeMounts", []):
+                    assert volumes[m["name"]]["persistentVolumeClaim"]["claimName"] in claims
+                    assert m["mountPath"] == "/data"
+                env = {e["name"] for e in c.get("env", [])}
+                if c.get("command", [""])[0] == "paampc":
+                    for ref in re.findall(r"\$\(([A-Z_]+)\)", " ".join(c["command"])):
+                        assert ref in env, f"{c['name']} uses $({ref}) without defining it"
+                    commands.append(c["command"])
+                for e in c.get("env", []):
+                    assert "value" not in e or "postgres" not in e["value"], "credentials come from a Secret"
+    assert len(images) == 1, images  # one image for every role
+    assert len(commands) == 2
+    for cmd in commands:
+        args = build_parser().parse_args([re.sub(r"\$\([A-Z_]+\)", "secret", a) for a in cmd[1:]])
+        assert args.ray_address == f"{cluster}-head-svc:6379"  # KubeRay's name for the head service
+    api = next(c for c in commands if c[1] == "serve")
+    assert "--auth" in api and "--no-training" in api
+
+
+def test_ray_cluster_launcher_config_parses():
+    cfg = yaml.safe_load((ROOT / "deploy" / "ray-cluster.yaml").read_text())
+    assert cfg["provider"]["type"] == "local" and cfg["max_workers"] == len(cfg["provider"]["worker_ips"])
+    assert any("--num-cpus=0" in c for c in cfg["head_start_ray_commands"])
