@@ -185,8 +185,12 @@ def build_parser() -> argparse.ArgumentParser:
     create.add_argument("--scope", choices=["admin", "robot"], required=True)
     create.add_argument("--study", default=None, help="the study a robot token may ask and tell on")
     create.add_argument("--name", default="", help="a label (who or which robot)")
-    create.add_argument("--data-dir", type=Path, default=Path("./paampc-data"))
-    create.add_argument("--database-url", default=None)
+    listing = token_sub.add_parser("list", help="list tokens (ids, names, scopes; never the tokens)")
+    revoke = token_sub.add_parser("revoke", help="revoke a token by its id; refused from the next request on")
+    revoke.add_argument("token_id")
+    for p in (create, listing, revoke):
+        p.add_argument("--data-dir", type=Path, default=Path("./paampc-data"))
+        p.add_argument("--database-url", default=None)
     return parser
 
 
@@ -368,8 +372,19 @@ def _cmd_token(args: argparse.Namespace) -> int:
     settings = ServiceSettings(data_dir=args.data_dir, database_url=args.database_url)
     args.data_dir.mkdir(parents=True, exist_ok=True)
     jobs = JobStore(settings.resolved_database_url)
+    store = TokenStore(jobs)
     try:
-        row, token = TokenStore(jobs).create(args.scope, args.name, args.study)
+        if args.token_command == "list":
+            for row in store.list():
+                scope = row.scope + (f":{row.study_id}" if row.study_id else "")
+                state = f"revoked {row.revoked_at:%Y-%m-%d %H:%M}" if row.revoked_at else "active"
+                print(f"{row.id}  {scope:<24}  {state:<24}  {row.name}")
+            return 0
+        if args.token_command == "revoke":
+            row = store.revoke(args.token_id)
+            print(f"token {row.id} ({row.name}) revoked", file=sys.stderr)
+            return 0
+        row, token = store.create(args.scope, args.name, args.study)
     finally:
         jobs.engine.dispose()
     print(token)

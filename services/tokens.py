@@ -56,6 +56,22 @@ class TokenStore:
             return None
         return row
 
+    def list(self) -> list[TokenRow]:
+        """Every token record (hashes only), oldest first."""
+        with self.session() as s:
+            return list(s.scalars(select(TokenRow).order_by(TokenRow.created_at)))
+
+    def revoke(self, token_id: str) -> TokenRow:
+        """Revoke a token by its id; it is refused from the next request on. Idempotent."""
+        with self.session() as s:
+            row = s.get(TokenRow, token_id)
+            if row is None:
+                raise NotFoundError("token", token_id)
+            if row.revoked_at is None:
+                row.revoked_at = utcnow()
+                s.commit()
+            return row
+
     def count_admin(self) -> int:
         with self.session() as s:
             return int(

@@ -129,3 +129,33 @@ def test_serve_refuses_other_addresses_without_auth(tmp_path):
         timeout=60,
     )
     assert bad.returncode == 1 and "not found" in bad.stderr
+
+
+def test_a_revoked_token_is_refused_from_the_next_request(server, tmp_path):
+    base, service = server
+    row, admin = service.tokens.create("admin", "leaving")
+    a = {"Authorization": f"Bearer {admin}"}
+    assert httpx.get(f"{base}/jobs", headers=a).status_code == 200
+    service.tokens.revoke(row.id)
+    assert httpx.get(f"{base}/jobs", headers=a).status_code == 401
+
+
+def test_token_list_and_revoke_on_the_command_line(tmp_path):
+    def cli(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "api.cli", "token", *args, "--data-dir", str(tmp_path)],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+
+    made = cli("create", "--scope", "admin", "--name", "ops")
+    token_id = made.stderr.split()[1]
+    listed = cli("list")
+    assert listed.returncode == 0 and token_id in listed.stdout and "active" in listed.stdout
+    assert made.stdout.strip() not in listed.stdout  # never the token itself
+    assert cli("revoke", token_id).returncode == 0
+    assert "revoked" in cli("list").stdout
+    missing = cli("revoke", "nope")
+    assert missing.returncode == 1 and "not found" in missing.stderr
