@@ -448,7 +448,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         demo = JobCreate(system="cartpole", samples=100, shard_size=10, seed=0)
         job, _ = service.jobs.create_job(demo.store_spec(), str(service.store_root), "paampc-demo-v1")
         log.info("demo job %s: %s/api/v1/jobs/%s", job.id, url, job.id)
-    log.info("API on %s (docs %s/docs); Ctrl-C stops and re-queues running shards", url, url)
+    log.info("dashboard %s/ · API %s/api/v1 (docs %s/docs); Ctrl-C stops and re-queues running shards", url, url, url)
     try:
         if not args.auth:
             log.warning("running open, without authentication, for a single user on %s", args.host)
