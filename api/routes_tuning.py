@@ -11,7 +11,7 @@ from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from services.job_store import as_utc
-from services.tuning import TuningEngine
+from services.tuning import TuningEngine, study_defaults
 from workers.systems import get_system, system_names
 
 router = APIRouter(prefix="/studies", tags=["studies"])
@@ -41,11 +41,20 @@ class StudyCreate(BaseModel):
     parameters: list[ParameterIn] | None = Field(None, min_length=1, max_length=64)
     strategy: Literal["turbo", "sobol"] = "turbo"
     seed: int = Field(0, ge=0, lt=2**31)
-    length_init: float = Field(0.4, gt=0, le=1.6, description="TuRBO's initial base length (paper, cartpole: 0.4)")
+    length_init: float | None = Field(
+        None,
+        gt=0,
+        le=1.6,
+        description="TuRBO's initial base length; default: the paper's for the system (cartpole 0.4)",
+    )
     success_tolerance: int = Field(3, ge=1, le=100)
-    failure_tolerance: int | None = Field(None, ge=1, le=100)
+    failure_tolerance: int | None = Field(
+        None, ge=1, le=100, description="default: the paper's for the system (wheelbot 3), else ceil(max(4, d))"
+    )
     noise_max: float = Field(0.1, gt=0, le=10)
-    failure_reward: float = Field(0.0, description="reward recorded for a crashed episode")
+    failure_reward: float | None = Field(
+        None, description="reward recorded for a crashed episode; default: the system's (cartpole 0, wheelbot −1)"
+    )
     lease_s: float = Field(600.0, gt=0, le=86_400, description="a pending trial is abandoned after this")
     grace_s: float = Field(300.0, ge=0, le=86_400, description="an abandoned trial still accepts a tell this long")
 
@@ -57,12 +66,17 @@ class StudyCreate(BaseModel):
         return value
 
     def store_spec(self) -> dict[str, Any]:
+        defaults = study_defaults(self.system)
         spec = self.model_dump(exclude={"length_init", "success_tolerance", "failure_tolerance", "noise_max"})
+        if spec["failure_reward"] is None:
+            spec["failure_reward"] = defaults.failure_reward
         spec["parameters"] = None if self.parameters is None else [p.model_dump() for p in self.parameters]
         spec["settings"] = {
-            "length_init": self.length_init,
+            "length_init": self.length_init if self.length_init is not None else defaults.length_init,
             "success_tolerance": self.success_tolerance,
-            "failure_tolerance": self.failure_tolerance,
+            "failure_tolerance": self.failure_tolerance
+            if self.failure_tolerance is not None
+            else defaults.failure_tolerance,
             "noise_max": self.noise_max,
         }
         return spec

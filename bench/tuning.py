@@ -3,7 +3,7 @@
 TuRBO step (GP fit + Thompson sampling on Sobol candidates) for d = 5 and d = 11 with 20, 100
 and 300 observations; over real HTTP (uvicorn on loopback), tell latency and ask latency once
 the background precomputation has caught up (the normal case: a robot takes seconds to run an
-episode) and when it has not (ask right after tell), for d = 5 cartpole studies.
+episode) and when it has not (ask right after tell), for d = 5 cartpole and d = 11 Mini Wheelbot studies.
 
     .venv/bin/python bench/tuning.py
 """
@@ -25,6 +25,7 @@ from api.app import create_app
 from services.models import StudyRow, TrialRow, utcnow
 from services.service import ServiceSettings, SynthesisService
 from services.tuning import COMPLETED
+from workers.systems import get_system
 from workers.turbo import TurboSettings, replay, turbo_suggest
 
 
@@ -72,7 +73,7 @@ def _seed_study(service: SynthesisService, study_id: str, n: int) -> None:
         s.commit()
 
 
-def http_latencies(n: int, rounds: int = 8) -> dict[str, float]:
+def http_latencies(n: int, system: str = "cartpole", rounds: int = 8) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         service = SynthesisService(ServiceSettings(data_dir=Path(tmp)), start_scheduler=False)
         with socket.socket() as sock:
@@ -88,7 +89,7 @@ def http_latencies(n: int, rounds: int = 8) -> dict[str, float]:
                     break
                 except httpx.HTTPError:
                     time.sleep(0.05)
-            sid = c.post(f"{base}/studies", json={"seed": 0}).json()["id"]
+            sid = c.post(f"{base}/studies", json={"seed": 0, "system": system}).json()["id"]
             _seed_study(service, sid, n)
             warm_ask, cold_ask, tells = [], [], []
             for i in range(rounds):
@@ -122,18 +123,17 @@ def main() -> None:
     for dim in (5, 11):
         for n in (20, 100, 300):
             print(f"d = {dim:2d}, {n:3d} observations: {turbo_step_time(dim, n):.2f} s")
-    print("== HTTP ask/tell, d = 5 cartpole study (8 rounds each) ==")
-    for n in (20, 100, 300):
-        r = http_latencies(n)
-        print(
-            f"{n:3d} trials: ask p50 {r['ask_p50']:.1f} ms p99 {r['ask_p99']:.1f} ms (precomputed); "
-            f"ask right after a tell p50 {r['cold_ask_p50']:.0f} ms; tell p50 {r['tell_p50']:.1f} ms "
-            f"p99 {r['tell_p99']:.1f} ms"
-        )
-    print(
-        "target: ask p50 <= 50 ms for d = 11 with 100 trials (d = 11 needs the Mini Wheelbot's parameters;"
-        " the precomputed path does not depend on d)"
-    )
+    for system in ("cartpole", "wheelbot"):
+        dim = get_system(system).n_theta
+        print(f"== HTTP ask/tell, d = {dim} {system} study (8 rounds each) ==")
+        for n in (20, 100, 300):
+            r = http_latencies(n, system)
+            print(
+                f"{n:3d} trials: ask p50 {r['ask_p50']:.1f} ms p99 {r['ask_p99']:.1f} ms (precomputed); "
+                f"ask right after a tell p50 {r['cold_ask_p50']:.0f} ms; tell p50 {r['tell_p50']:.1f} ms "
+                f"p99 {r['tell_p99']:.1f} ms"
+            )
+    print("target: ask p50 <= 50 ms for d = 11 with 100 trials")
 
 
 if __name__ == "__main__":

@@ -165,3 +165,25 @@ def test_http_ask_tell_and_errors(client):
     assert csv_text.splitlines()[0].startswith("trial_id,status,reward,client_id,m_add")
     assert client.post(f"/api/v1/studies/{sid}/close").json()["state"] == "closed"
     assert client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "r"}).status_code == 409
+
+
+def test_study_defaults_follow_the_paper_per_system(client):
+    cart = client.post("/api/v1/studies", json={"seed": 3}).json()
+    assert cart["settings"]["length_init"] == 0.4 and cart["failure_reward"] == 0.0
+    wheel = client.post("/api/v1/studies", json={"seed": 3, "system": "wheelbot"}).json()
+    assert wheel["settings"]["failure_tolerance"] == 3 and wheel["failure_reward"] == -1.0
+    assert [p["name"] for p in wheel["parameters"]][:2] == ["m_WR", "m_B"] and len(wheel["parameters"]) == 11
+    for p in wheel["parameters"]:  # the first trial is θ_nom, inside the paper's bounds
+        assert p["lower"] < wheel["nominal"][p["name"]] == p["initial"] < p["upper"]
+    crash = client.post(f"/api/v1/studies/{wheel['id']}/ask", json={"client_id": "wb"}).json()
+    told = client.post(
+        f"/api/v1/studies/{wheel['id']}/trials/{crash['trial_id']}/tell",
+        json={"failed": True, "reason": "|roll| > 0.8"},
+    ).json()
+    assert told["status"] == "failed" and told["reward"] == -1.0
+    explicit = client.post("/api/v1/studies", json={"system": "wheelbot", "failure_tolerance": 5}).json()
+    assert explicit["settings"]["failure_tolerance"] == 5
+    assert client.post("/api/v1/studies", json={"system": "segway"}).status_code == 422
+    listed = client.get("/api/v1/studies").json()
+    assert {cart["id"], wheel["id"]} <= {s["id"] for s in listed["items"]}
+    assert next(s for s in listed["items"] if s["id"] == wheel["id"])["failed"] == 1
