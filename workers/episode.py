@@ -10,18 +10,31 @@ import casadi as ca
 import numpy as np
 
 from workers.ocp import ParametricOcp, rk4_step
-from workers.solve import OcpSolution, call_solver, solve_ocp
+from workers.solve import SUCCESS_STATUSES, OcpSolution, call_solver, solve_along, solve_ocp
 from workers.systems.base import System
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """state (nx,) → input (nu,)."""
 
 
+def cvodes_step(system: System, dt: float, rtol: float = 1e-9, atol: float = 1e-10) -> ca.Function:
+    """F(x, u, θ) → x⁺: SUNDIALS CVODES (adaptive BDF with Newton iterations) over ``dt``
+    with u held constant; stiff-safe where a fixed explicit step is not."""
+    x = ca.SX.sym("x", system.nx)
+    u = ca.SX.sym("u", system.nu)
+    th = ca.SX.sym("theta", system.n_theta)
+    dae = {"x": x, "u": u, "p": th, "ode": system.dynamics(x, u, th)}
+    integ = ca.integrator("plant", "cvodes", dae, 0.0, dt, {"reltol": rtol, "abstol": atol})
+    xm, um, tm = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu), ca.MX.sym("theta", system.n_theta)
+    return ca.Function("F", [xm, um, tm], [integ(x0=xm, u=um, p=tm)["xf"]], ["x", "u", "theta"], ["x_next"])
+
+
 class Plant:
     """Numerical simulator of a system instance with true parameters θ_true.
 
-    Integrates ẋ = f(x, u; θ_true) with RK4 at ``sim_dt`` under a zero-order-hold input; the
-    parameters are clipped to physical values first (see :meth:`System.physical_theta`).
+    Integrates ẋ = f(x, u; θ_true) under a zero-order-hold input, with RK4 at ``sim_dt`` or, for
+    a system whose ``plant_integrator`` is ``cvodes`` (stiff dynamics), adaptively with CVODES;
+    the parameters are clipped to physical values first (see :meth:`System.physical_theta`).
     """
 
     def __init__(
@@ -34,8 +47,10 @@ class Plant:
         self.system = system
         self.theta = system.physical_theta(system.theta_nominal if theta_true is None else np.asarray(theta_true))
         self.control_dt = control_dt or system.ocp_settings.dt
-        substeps = max(1, round(self.control_dt / sim_dt))
-        self._step: ca.Function = rk4_step(system, self.control_dt, substeps)
+        if system.plant_integrator == "cvodes":
+            self._step: ca.Function = cvodes_step(system, self.control_dt)
+        else:
+            self._step = rk4_step(system, self.control_dt, max(1, round(self.control_dt / sim_dt)))
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """State after one control interval from x under input u held constant."""
@@ -74,7 +89,9 @@ class MpcPolicy:
     """The receding-horizon MPC at a given θ: the exact controller the networks approximate.
 
     Each call starts IPOPT from the previous solution shifted by one interval (the standard
-    real-time continuation) and falls back to the full multi-start if that start fails.
+    real-time continuation); if that start fails, it follows the system's homotopy
+    (:meth:`System.homotopy`) from the same start, and only then falls back to the full
+    multi-start.
     """
 
     def __init__(self, ocp: ParametricOcp, theta: np.ndarray | None = None, seed: int = 0) -> None:
@@ -87,20 +104,25 @@ class MpcPolicy:
 
     def _shifted_start(self, x0: np.ndarray) -> np.ndarray:
         lay = self.ocp.layout
-        xs, us, ss = lay.split(self.previous.w)  # type: ignore[union-attr]
+        w = self.previous.w  # type: ignore[union-attr]
+        xs, us, ss = lay.split(w)
         us = np.vstack([us[1:], us[-1:]])
         xs = np.vstack([xs[1:], xs[-1:]])
         xs[0] = x0
         ss = np.vstack([ss[1:], ss[-1:]])
-        return lay.join(xs, us, ss)
+        cs = lay.stages(w)
+        return lay.join(xs, us, ss, np.concatenate([cs[1:], cs[-1:]]) if lay.n_stages else None)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         ocp = self.ocp
         sol = None
         if self.previous is not None:
-            p = ocp.parameter_vector(x, self.theta)
-            out, stats, _ = call_solver(ocp.solver, ocp, p, self._shifted_start(x))
-            if stats.get("return_status") == "Solve_Succeeded":
+            w0 = self._shifted_start(x)
+            out, stats, _ = call_solver(ocp.solver, ocp, ocp.parameter_vector(x, self.theta), w0)
+            path = ocp.system.homotopy(self.theta)
+            if stats.get("return_status") not in SUCCESS_STATUSES and len(path) > 1:
+                out, stats, _, _ = solve_along(ocp, x, path, w0)
+            if stats.get("return_status") in SUCCESS_STATUSES:
                 sol = out
         if sol is None:
             self.fallbacks += self.previous is not None

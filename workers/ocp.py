@@ -1,8 +1,11 @@
-"""The parametric OCP of a system as one CasADi NLP: multiple shooting with RK4, soft state
-limits with slacks, the initial state and θ as NLP parameters.
+"""The parametric OCP of a system as one CasADi NLP: multiple shooting with RK4 or Radau IIA
+direct collocation, soft state limits with slacks, the initial state and θ as NLP parameters.
 
-Decision vector w = [X (N+1)·nx | U N·nu | S N·n_soft] (states, inputs, slacks, each row-major
-by node); parameter vector p = [x0 (nx) | θ (n_theta)].
+Decision vector w = [X (N+1)·nx | U N·nu | S N·n_soft | Z N·(d−1)·nx] (node states, inputs,
+slacks, and, with collocation of degree d, the interior stage states of every interval; each
+block row-major by node). With Radau points the last stage sits at the end of the interval, so
+it is the next node state X_{k+1} itself and only d − 1 stages per interval are extra variables.
+The RK4 discretisation has no Z block. Parameter vector p = [x0 (nx) | θ (n_theta)].
 """
 
 from __future__ import annotations
@@ -13,7 +16,10 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
+from workers.errors import InvalidInputError
 from workers.systems.base import OcpSettings, System
+
+INTEGRATORS = ("rk4", "collocation")
 
 
 def rk4_step(system: System, dt: float, substeps: int) -> ca.Function:
@@ -32,6 +38,61 @@ def rk4_step(system: System, dt: float, substeps: int) -> ca.Function:
     return ca.Function("F", [x, u, th], [xk], ["x", "u", "theta"], ["x_next"])
 
 
+def radau_coefficients(degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """(τ (d,), C (d+1, d)) of Radau IIA collocation of degree d on [0, 1].
+
+    τ_1 < … < τ_d = 1 are the Radau points; with τ_0 = 0, C[r, j] = ℓ_r'(τ_{j+1}) is the
+    derivative of the r-th Lagrange basis polynomial on (τ_0, …, τ_d) at collocation point j.
+    The collocation equations of one interval of length h are Σ_r C[r, j] X_r = h f(X_{j+1}).
+    """
+    tau = np.array([0.0, *ca.collocation_points(degree, "radau")])
+    c = np.zeros((degree + 1, degree))
+    for r in range(degree + 1):
+        basis = np.poly1d([1.0])
+        for q in range(degree + 1):
+            if q != r:
+                basis *= np.poly1d([1.0, -tau[q]]) / (tau[r] - tau[q])
+        c[r] = np.polyder(basis)(tau[1:])
+    return tau[1:], c
+
+
+def collocation_residual(system: System, dt: float, degree: int) -> ca.Function:
+    """R(x, stages, u, θ) → dt · r(X_j, Σ_r C[r, j] X_r / dt, u; θ) for j = 1..d, stacked (d·nx,).
+
+    r is the system's implicit dynamics (ẋ − f(x, u; θ) by default), so the equations say
+    that the collocation polynomial's slope at each stage satisfies the ODE. x: (nx,) state at
+    the start of the interval; stages: (nx, d) the stage states, the last of which is the state
+    at its end.
+    """
+    _, c = radau_coefficients(degree)
+    x = ca.SX.sym("x", system.nx)
+    z = ca.SX.sym("stages", system.nx, degree)
+    u = ca.SX.sym("u", system.nu)
+    th = ca.SX.sym("theta", system.n_theta)
+    points = [x] + [z[:, j] for j in range(degree)]
+    res = []
+    for j in range(degree):
+        slope = sum(c[r, j] * points[r] for r in range(degree + 1))
+        res.append(dt * system.implicit_dynamics(points[j + 1], slope / dt, u, th))
+    return ca.Function("collocation", [x, z, u, th], [ca.vertcat(*res)], ["x", "stages", "u", "theta"], ["res"])
+
+
+def radau_step(system: System, dt: float, degree: int) -> ca.Function:
+    """F(x, u, θ) → x⁺: one Radau IIA step over dt (the OCP's collocation equations solved by
+    Newton's method), for rollouts of guesses on the same discrete model the OCP uses."""
+    res = collocation_residual(system, dt, degree)
+    nx = system.nx
+    zv = ca.SX.sym("stages", nx * degree)
+    x = ca.SX.sym("x", nx)
+    u = ca.SX.sym("u", system.nu)
+    th = ca.SX.sym("theta", system.n_theta)
+    g = ca.Function("g", [zv, x, u, th], [res(x, ca.reshape(zv, nx, degree), u, th)])
+    newton = ca.rootfinder("radau_newton", "newton", g, {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False})
+    xm, um, tm = ca.MX.sym("x", nx), ca.MX.sym("u", system.nu), ca.MX.sym("theta", system.n_theta)
+    stages = newton(ca.repmat(xm, degree, 1), xm, um, tm)
+    return ca.Function("F", [xm, um, tm], [stages[-nx:]], ["x", "u", "theta"], ["x_next"])
+
+
 @dataclass(frozen=True)
 class VariableLayout:
     """Index ranges of the blocks of w and p."""
@@ -41,10 +102,12 @@ class VariableLayout:
     n_theta: int
     horizon: int
     n_soft: int
+    n_stages: int = 0
+    """Interior collocation stages per interval (d − 1; 0 for RK4)."""
 
     @property
     def n_w(self) -> int:
-        return (self.horizon + 1) * self.nx + self.horizon * self.nu + self.horizon * self.n_soft
+        return self.c_slice.stop
 
     @property
     def x_slice(self) -> slice:
@@ -61,6 +124,11 @@ class VariableLayout:
         return slice(start, start + self.horizon * self.n_soft)
 
     @property
+    def c_slice(self) -> slice:
+        start = self.s_slice.stop
+        return slice(start, start + self.horizon * self.n_stages * self.nx)
+
+    @property
     def theta_slice(self) -> slice:
         return slice(self.nx, self.nx + self.n_theta)
 
@@ -73,8 +141,16 @@ class VariableLayout:
             w[self.s_slice].reshape(self.horizon, self.n_soft),
         )
 
-    def join(self, x: np.ndarray, u: np.ndarray, s: np.ndarray) -> np.ndarray:
-        return np.concatenate([np.ravel(x), np.ravel(u), np.ravel(s)])
+    def stages(self, w: np.ndarray) -> np.ndarray:
+        """The interior collocation stage states (N, n_stages, nx) of a decision vector."""
+        return np.asarray(w).ravel()[self.c_slice].reshape(self.horizon, self.n_stages, self.nx)
+
+    def join(self, x: np.ndarray, u: np.ndarray, s: np.ndarray, c: np.ndarray | None = None) -> np.ndarray:
+        """w from its blocks; c (N, n_stages, nx) is required when the layout has stages."""
+        if c is None and self.n_stages:
+            raise ValueError("this layout has collocation stages: pass c")
+        blocks = [np.ravel(x), np.ravel(u), np.ravel(s)]
+        return np.concatenate(blocks if c is None else [*blocks, np.ravel(c)])
 
 
 class ParametricOcp:
@@ -88,8 +164,22 @@ class ParametricOcp:
         self.system = system
         self.settings = settings or system.ocp_settings
         st = self.settings
-        self.layout = VariableLayout(system.nx, system.nu, system.n_theta, st.horizon, len(system.soft_limits))
-        self.step = rk4_step(system, st.dt, st.substeps)
+        if st.integrator not in INTEGRATORS:
+            raise InvalidInputError("options.integrator", f"must be one of {', '.join(INTEGRATORS)}")
+        collocation = st.integrator == "collocation"
+        if collocation and int(st.collocation_degree) < 1:
+            raise InvalidInputError("options.collocation_degree", "must be at least 1")
+        degree = int(st.collocation_degree)
+        n_stages = degree - 1 if collocation else 0
+        self.layout = VariableLayout(
+            system.nx, system.nu, system.n_theta, st.horizon, len(system.soft_limits), n_stages
+        )
+        if collocation:
+            self.collocation_tau = radau_coefficients(degree)[0]
+            self.step = radau_step(system, st.dt, degree)
+        else:
+            self.collocation_tau = np.zeros(0)
+            self.step = rk4_step(system, st.dt, st.substeps)
         self._build()
 
     def _build(self) -> None:
@@ -102,10 +192,20 @@ class ParametricOcp:
         s = ca.reshape(w[lay.s_slice], lay.n_soft, n) if lay.n_soft else None
         x0, th = p[: sys.nx], p[sys.nx :]
 
-        x_next = self.step.map(n)(x[:, :n], u, ca.repmat(th, 1, n))
-        g = [x[:, 0] - x0, ca.vec(x[:, 1:] - x_next)]
-        lbg = [np.zeros(sys.nx), np.zeros(n * sys.nx)]
-        ubg = [np.zeros(sys.nx), np.zeros(n * sys.nx)]
+        g = [x[:, 0] - x0]
+        if st.integrator == "collocation":
+            res = collocation_residual(sys, st.dt, int(st.collocation_degree))
+            z = ca.reshape(w[lay.c_slice], sys.nx, n * lay.n_stages)
+            for k in range(n):
+                stages = ca.horzcat(z[:, k * lay.n_stages : (k + 1) * lay.n_stages], x[:, k + 1])
+                g.append(res(x[:, k], stages, u[:, k], th))
+            n_dyn = n * (lay.n_stages + 1) * sys.nx
+        else:
+            x_next = self.step.map(n)(x[:, :n], u, ca.repmat(th, 1, n))
+            g.append(ca.vec(x[:, 1:] - x_next))
+            n_dyn = n * sys.nx
+        lbg = [np.zeros(sys.nx), np.zeros(n_dyn)]
+        ubg = [np.zeros(sys.nx), np.zeros(n_dyn)]
         cost = 0
         for k in range(n):
             cost += sys.stage_cost(x[:, k], u[:, k])
@@ -116,7 +216,10 @@ class ParametricOcp:
             sj = s[j, :].T
             g += [xi - sj, -xi - sj]
             lbg += [np.full(n, -np.inf)] * 2
-            ubg += [np.full(n, lim.limit)] * 2
+            limits = np.full(n, lim.limit)
+            if lim.terminal_limit is not None:
+                limits[-1] = lim.terminal_limit
+            ubg += [limits] * 2
             cost += st.slack_l1 * ca.sum1(sj) + st.slack_l2 * ca.sumsqr(sj)
 
         self.w_sym, self.p_sym = w, p
@@ -206,8 +309,19 @@ class ParametricOcp:
             xs = np.repeat(np.asarray(x0, dtype=float)[None, :], u.shape[0] + 1, axis=0)
         slacks = np.zeros((u.shape[0], self.layout.n_soft))
         for j, lim in enumerate(self.system.soft_limits):
-            slacks[:, j] = np.maximum(np.abs(xs[1:, lim.state_index]) - lim.limit, 0.0)
-        return self.layout.join(xs, u, slacks)
+            limits = np.full(u.shape[0], lim.limit)
+            if lim.terminal_limit is not None:
+                limits[-1] = lim.terminal_limit
+            slacks[:, j] = np.maximum(np.abs(xs[1:, lim.state_index]) - limits, 0.0)
+        return self.layout.join(xs, u, slacks, self.interpolated_stages(xs))
+
+    def interpolated_stages(self, xs: np.ndarray) -> np.ndarray | None:
+        """Stage states (N, n_stages, nx) on the straight line between consecutive node states
+        (None without collocation): a start for the collocation variables from node states."""
+        if not self.layout.n_stages:
+            return None
+        tau = self.collocation_tau[: self.layout.n_stages]
+        return xs[:-1, None, :] + tau[None, :, None] * (xs[1:, None, :] - xs[:-1, None, :])
 
     def parameter_vector(self, x0: np.ndarray, theta: np.ndarray) -> np.ndarray:
         return np.concatenate([np.asarray(x0, dtype=float), np.asarray(theta, dtype=float)])

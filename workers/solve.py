@@ -64,6 +64,25 @@ def call_solver(solver, ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam_g
     return out, stats, elapsed
 
 
+def solve_along(ocp: ParametricOcp, x0: np.ndarray, path: list[np.ndarray], w0: np.ndarray):
+    """Cold solve at path[0] from the primal start w0, then warm-started solves along the rest
+    of the path (a homotopy whose last θ is the one wanted); stops at the first failure.
+
+    Returns (outputs, stats, iterations of all solves, wall time [s]) of the last solve made.
+    """
+    out, stats, elapsed = call_solver(ocp.solver, ocp, ocp.parameter_vector(x0, path[0]), w0)
+    iterations = int(stats.get("iter_count", -1))
+    for theta_k in path[1:]:
+        if stats.get("return_status") not in SUCCESS_STATUSES:
+            break
+        lam_g, lam_x = np.asarray(out["lam_g"]).ravel(), np.asarray(out["lam_x"]).ravel()
+        w_k = np.asarray(out["x"]).ravel()
+        out, stats, dt_k = call_solver(ocp.warm_solver, ocp, ocp.parameter_vector(x0, theta_k), w_k, lam_g, lam_x)
+        iterations += int(stats.get("iter_count", -1))
+        elapsed += dt_k
+    return out, stats, iterations, elapsed
+
+
 def solve_ocp(
     ocp: ParametricOcp,
     x0: np.ndarray,
@@ -73,7 +92,8 @@ def solve_ocp(
 ) -> OcpSolution:
     """Solve the OCP from x0 at θ by deterministic multi-start and keep the lowest cost.
 
-    The system's structured guesses come first, seeded random ones after. Multi-start stops
+    The system's structured guesses come first, seeded random ones after. From each guess the
+    system's homotopy (:meth:`System.homotopy`) is followed to θ; its last OCP is the one at θ. Multi-start stops
     early once ``min_agreeing`` converged starts reach the best cost within ``agree_tol``.
     x0: (nx,) initial state; theta: (n_theta,) MPC parameters.
     """
@@ -84,15 +104,16 @@ def solve_ocp(
     guesses = ocp.system.initial_guesses(
         np.asarray(x0), rng, max_starts, lambda x, u: np.asarray(ocp.step(x, u, nominal)).ravel()
     )
-    p = ocp.parameter_vector(x0, theta)
     records: list[StartRecord] = []
     best = None
     t_all = time.perf_counter()
+    path = ocp.system.homotopy(theta)
     for i, (u_guess, x_guess) in enumerate(guesses):
-        out, stats, elapsed = call_solver(ocp.solver, ocp, p, ocp.initial_point(x0, u_guess, theta, x_guess))
+        w0 = ocp.initial_point(x0, u_guess, path[0], x_guess)
+        out, stats, iterations, elapsed = solve_along(ocp, x0, path, w0)
         status = str(stats.get("return_status", "unknown"))
         cost = float(out["f"])
-        records.append(StartRecord(i, status, int(stats.get("iter_count", -1)), cost, elapsed))
+        records.append(StartRecord(i, status, iterations, cost, elapsed))
         if status in SUCCESS_STATUSES and np.isfinite(cost) and (best is None or cost < best[0]):
             best = (cost, out, stats, status)
         if best is not None:

@@ -162,6 +162,13 @@ class System(ABC):
     def dynamics(self, x: ca.SX, u: ca.SX, theta: ca.SX) -> ca.SX:
         """Continuous-time ẋ = f(x, u; θ) as CasADi symbols: (nx,) expression."""
 
+    def implicit_dynamics(self, x: ca.SX, xdot: ca.SX, u: ca.SX, theta: ca.SX) -> ca.SX:
+        """r(x, ẋ, u; θ) = 0 exactly when ẋ = f(x, u; θ): (nx,) expression, used by collocation.
+
+        The default is ẋ − f. A mechanical system can return its equations of motion in
+        implicit form instead, M(q) q̈ + h(q, q̇, u) (scaled), which avoids the symbolic M⁻¹."""
+        return xdot - self.dynamics(x, u, theta)
+
     @abstractmethod
     def stage_cost(self, x: ca.SX, u: ca.SX) -> ca.SX:
         """OCP stage cost ℓ(x, u) per control interval (scalar expression)."""
@@ -189,6 +196,12 @@ class System(ABC):
         while len(guesses) < count:
             guesses.append((rng.uniform(0.5 * lo, 0.5 * hi, size=(n, self.nu)), None))
         return guesses[:count]
+
+    def homotopy(self, theta: np.ndarray) -> list[np.ndarray]:
+        """Parameter vectors of ever harder OCPs that end at θ: the solver solves the first from
+        each initial guess and every next one warm-started from the last solution (a
+        continuation). The default, [θ], solves the OCP at θ directly."""
+        return [np.asarray(theta, dtype=float)]
 
     def theta_from_mapping(self, values: Mapping[str, float] | None) -> np.ndarray:
         """θ as an array from ``{name: value}`` overrides of the nominal values."""

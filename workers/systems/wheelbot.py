@@ -254,6 +254,22 @@ class Wheelbot(System):
         qdd = -ca.solve(mass, bias + gravity + friction)
         return ca.vertcat(x[3], x[4], x[5], qdd[0], qdd[1], qdd[2], x[8], x[9], qdd[3], qdd[4])
 
+    @cached_property
+    def _row_scale(self) -> np.ndarray:
+        """1 / diag M at upright for θ_nom: makes the implicit equations' rows ≈ q̈ − q̈(x, u)."""
+        x, th = ca.SX.sym("x", self.nx), ca.SX.sym("t", self.n_theta)
+        mass = ca.Function("mass", [x, th], [model_terms(x, ca.SX.zeros(self.nu), th)[0]])
+        return 1.0 / np.diag(np.asarray(mass(np.zeros(self.nx), self.theta_nominal)))
+
+    def implicit_dynamics(self, x: ca.SX, xdot: ca.SX, u: ca.SX, theta: ca.SX) -> ca.SX:
+        """[q̇-part of ẋ − (ψ̇, φ̇, θ̇, ω_W, ω_R); (M q̈ + b + g + f) / diag M(0)]: the model's own
+        implicit form (reference §2.1), without the symbolic M⁻¹ of :meth:`dynamics`."""
+        mass, bias, gravity, friction = model_terms(x, u, theta)
+        qdd = ca.vertcat(xdot[3], xdot[4], xdot[5], xdot[8], xdot[9])
+        motion = self._row_scale * (ca.mtimes(mass, qdd) + bias + gravity + friction)
+        kin = ca.vertcat(xdot[0] - x[3], xdot[1] - x[4], xdot[2] - x[5], xdot[6] - x[8], xdot[7] - x[9])
+        return ca.vertcat(kin[0], kin[1], kin[2], motion[0], motion[1], motion[2], kin[3], kin[4], motion[3], motion[4])
+
     def stage_cost(self, x: ca.SX, u: ca.SX) -> ca.SX:
         q, r = np.asarray(self.q_weights), np.asarray(self.r_weights)
         return self.ocp_settings.dt * (ca.dot(q, x**2) + ca.dot(r, u**2))
@@ -301,6 +317,22 @@ class Wheelbot(System):
         tau_r = -DEPLOYED_K_ROLL @ x[[1, 4, 7, 9]]
         return np.clip(np.array([tau_w, tau_r]), self.u_min, self.u_max)
 
+    def homotopy(self, theta: np.ndarray) -> list[np.ndarray]:
+        """θ with the friction slope f_s raised in steps 10 → 35 → f_s s/rad.
+
+        The yaw friction f_m tanh(f_s ψ̇) is nearly Coulomb at the identified f_s ≈ 120 s/rad:
+        Newton steps across its kink overshoot, and IPOPT rarely converges from a rollout
+        (measured: 2 of 6 states within 300 iterations). With f_s = 10 it converges in
+        30–170 iterations, and a few warm-started re-solves carry that solution to f_s."""
+        theta = np.asarray(theta, dtype=float)
+        path = []
+        for slope in (10.0, 35.0):
+            if slope < theta[10]:
+                easier = theta.copy()
+                easier[10] = slope
+                path.append(easier)
+        return [*path, theta]
+
     def initial_guesses(
         self,
         x0: np.ndarray,
@@ -308,9 +340,10 @@ class Wheelbot(System):
         count: int,
         step: Callable[[np.ndarray, np.ndarray], np.ndarray],
     ) -> list[tuple[np.ndarray, np.ndarray | None]]:
-        """Rollouts of stabilising feedbacks first (they keep the predicted robot upright, which
-        a zero-input rollout from a tilt does not), then zero input, then the LQR rollout with
-        seeded input noise. The yaw cannot be steered linearly, so every start leaves the turn
+        """Rollouts of stabilising feedbacks: the balancing LQR, the robot's deployed gains, then
+        the LQR with seeded input noise. A zero-input rollout from a tilt falls over and
+        IPOPT rarely recovers from it (measured: no converged zero-input start in 8 states), so
+        it is not among them. The yaw cannot be steered linearly, so every start leaves the turn
         to IPOPT; the starts differ in the balancing manoeuvre they begin from."""
         n = self.ocp_settings.horizon
 
@@ -329,7 +362,6 @@ class Wheelbot(System):
         guesses: list[tuple[np.ndarray, np.ndarray | None]] = [
             rollout(self.lqr_input, 0.0),
             rollout(self.deployed_lqr_input, 0.0),
-            (np.zeros((n, self.nu)), None),
         ]
         while len(guesses) < count:
             guesses.append(rollout(self.lqr_input, 0.3))
