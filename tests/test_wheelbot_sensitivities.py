@@ -1,0 +1,62 @@
+"""∂u*/∂θ of the wheelbot's OCP for all 11 parameters against finite differences of re-solves."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from workers.ocp import ParametricOcp
+from workers.sample import FD_TOLERANCE, SampleStatus, solve_sample
+from workers.sensitivity import compute_sensitivities, finite_difference_check
+from workers.solve import resolve_warm, solve_ocp
+from workers.systems import get_system
+
+STATES = {
+    # a yaw error with a small tilt: the turn is under way, inputs inside their limits
+    "yaw_error": np.array([-0.5, 0.05, -0.05, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+    # inside the default region, with roll, pitch and wheel rates and a spinning reaction wheel
+    "region": np.array([0.23, -0.13, 0.02, -0.81, 0.43, 1.28, -1.03, -8.24, -6.05, 35.5]),
+}
+
+
+@pytest.fixture(scope="module")
+def wheelbot():
+    return get_system("wheelbot")
+
+
+@pytest.fixture(scope="module")
+def ocp(wheelbot):
+    return ParametricOcp(wheelbot)
+
+
+@pytest.mark.parametrize("name", sorted(STATES))
+def test_sensitivities_of_all_parameters_match_finite_differences(wheelbot, ocp, name):
+    res = solve_sample(ocp, STATES[name], seed=0, check_fd=True)
+    assert res.status is SampleStatus.OK, res.ipopt_status
+    assert res.du_dtheta.shape == (60, 2, 11) and np.all(np.isfinite(res.du_dtheta))
+    assert res.kkt_residual < 1e-4
+    assert res.fd_checked and res.fd_max_rel_error <= FD_TOLERANCE  # measured: 7e-5 and 3e-6
+    # the first input depends on the parameters (the sensitivity network has something to learn)
+    assert np.max(np.abs(res.du_dtheta[0] * wheelbot.theta_bound)) > 1e-3  # N·m across a bound
+
+
+def test_a_wrong_sensitivity_is_caught_and_a_touched_bound_is_degenerate(wheelbot):
+    ocp = ParametricOcp(wheelbot)
+    sol = solve_ocp(ocp, STATES["yaw_error"], wheelbot.theta_nominal)
+    sens = compute_sensitivities(ocp, sol)
+    assert sens.regular
+    wrong = sens.du_dtheta.copy()
+    wrong[0, 0, 1] *= 1.5  # ∂τ_W,0/∂m_B off by half
+    assert finite_difference_check(ocp, sol, wrong).max_rel_error > 0.1
+    # an input bound put exactly at an interior optimum: active with a zero multiplier
+    u = ocp.layout.split(sol.w)[1]
+    k = int(np.argmax(np.abs(u[:, 0]) < 0.3))
+    idx = ocp.layout.u_slice.start + 2 * k
+    if u[k, 0] >= 0:
+        ocp.ubw[idx] = sol.w[idx]
+    else:
+        ocp.lbw[idx] = sol.w[idx]
+    touched = resolve_warm(ocp, sol, wheelbot.theta_nominal)
+    assert touched.converged
+    flagged = compute_sensitivities(ocp, touched)
+    assert not flagged.strict_complementarity and flagged.n_weakly_active >= 1 and not flagged.regular
