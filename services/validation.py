@@ -1,8 +1,9 @@
 """Closed-loop validation of a trained AMPC on the plant simulator, stored with the model.
 
-(a) the nominal plant; (b) K random plant instances (θ_true uniform in the paper's bounds) with
-the policy at θ_nom; (c) the same instances with the policy at each instance's θ_true. (c)
-beating (b) is the evidence that the sensitivity network adapts the policy.
+(a) the nominal plant, from the task's start and from random states; (b) K random plant
+instances (θ_true uniform in the paper's bounds) with the policy at θ_nom; (c) the same
+instances with the policy at each instance's θ_true. (c) beating (b) is the evidence that the
+sensitivity network adapts the policy. The episodes are the system's task (:mod:`workers.tasks`).
 """
 
 from __future__ import annotations
@@ -11,12 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workers.episode import Plant, run_episode
+from workers.episode import Episode, Plant
 from workers.policy import AmpcPolicy
 from workers.systems import get_system
-from workers.systems.cartpole import EPISODE_TRACK_LIMIT, UPRIGHT_BAND, episode_reward, wrap_angle
+from workers.tasks import CartpoleSwingUp, EpisodeTask, task_for
 
-HANGING = np.array([0.0, np.pi, 0.0, 0.0])
+HANGING = CartpoleSwingUp().initial_state()
 
 
 @dataclass(frozen=True)
@@ -26,63 +27,69 @@ class ValidationSettings:
     instances: int = 20
     """K random plant instances for (b) and (c)."""
     random_states: int = 10
-    """Random initial states (besides hanging) on the nominal plant."""
-    duration_s: float = 20.0
-    """Episode length (the paper's T)."""
-    hold_s: float = 5.0
-    """A swing-up succeeds when the pole is within ±15° for at least the last ``hold_s``."""
+    """Random initial states (besides the task's start) on the nominal plant."""
+    duration_s: float | None = None
+    """Episode length; None: the task's (the paper's T: 20 s cartpole, 22 s wheelbot)."""
     seed: int = 0
 
 
 def swing_up_succeeded(states: np.ndarray, dt: float, hold_s: float) -> bool:
-    """Upright (±15°) over the last ``hold_s`` seconds and never beyond the track limit."""
-    k = max(1, round(hold_s / dt))
-    upright = np.abs(wrap_angle(states[-k:, 1])) <= UPRIGHT_BAND
-    return bool(np.all(upright) and np.all(np.abs(states[:, 0]) <= EPISODE_TRACK_LIMIT))
+    """The cartpole's success: upright (±15°) over the last ``hold_s`` s, never off the track."""
+    return CartpoleSwingUp(hold_s).succeeded(Episode(np.asarray(states), np.zeros((0, 1)), dt, False))
 
 
-def _episodes(policy: AmpcPolicy, plant: Plant, theta, starts, st: ValidationSettings) -> list[tuple[bool, float]]:
+def _episodes(task: EpisodeTask, policy: AmpcPolicy, plant: Plant, theta, starts, duration: float) -> list[dict]:
     out = []
     for x0 in starts:
-        ep = run_episode(plant, lambda s: policy(s, theta), x0, st.duration_s)
-        ok = not ep.diverged and swing_up_succeeded(ep.states, ep.dt, st.hold_s)
-        out.append((ok, episode_reward(ep.states) if not ep.diverged else 0.0))
+        ep = task.run(plant, lambda s: policy(s, theta), x0, duration)
+        out.append({"ok": task.succeeded(ep), "reward": task.outcome(ep).reward, **task.metrics(ep)})
     return out
 
 
-def _summary(results: list[tuple[bool, float]]) -> dict:
-    succ = [r[0] for r in results]
-    rew = [r[1] for r in results]
-    return {
+def _summary(results: list[dict]) -> dict:
+    rew = [r["reward"] for r in results]
+    summary = {
         "episodes": len(results),
-        "success_rate": float(np.mean(succ)),
+        "success_rate": float(np.mean([r["ok"] for r in results])),
         "mean_reward": float(np.mean(rew)),
         "min_reward": float(np.min(rew)),
     }
+    for key in sorted(set(results[0]) - {"ok", "reward"}):
+        values = np.array([r[key] for r in results], dtype=float)
+        finite = values[np.isfinite(values)]
+        summary[f"mean_{key}"] = float(np.mean(finite)) if finite.size else None
+    return summary
 
 
 def validate_closed_loop(description: dict, settings: ValidationSettings | None = None) -> dict:
     """The (a)–(c) figures of a model description."""
     st = settings or ValidationSettings()
     system = get_system(description["system"])
+    task = task_for(system.name)
+    duration = st.duration_s or task.duration_s
     policy = AmpcPolicy(description)
     dt = float(description["control_dt"])
     rng = np.random.default_rng(st.seed)
     random_starts = [system.default_region.sample(rng) for _ in range(st.random_states)]
+    start = [task.initial_state()]
     nominal = Plant(system, control_dt=dt)
-    a_hanging = _episodes(policy, nominal, None, [HANGING], st)
-    a_random = _episodes(policy, nominal, None, random_starts, st)
+    a_start = _episodes(task, policy, nominal, None, start, duration)
+    a_random = _episodes(task, policy, nominal, None, random_starts, duration)
     instances = [system.random_instance(rng) for _ in range(st.instances)]
     b, c = [], []
     for theta_true in instances:
         plant = Plant(system, theta_true, control_dt=dt)
-        b += _episodes(policy, plant, None, [HANGING], st)
-        c += _episodes(policy, plant, plant.theta, [HANGING], st)
-    return {
-        "settings": st.__dict__,
-        "nominal_hanging": _summary(a_hanging),
-        "nominal_random_states": _summary(a_random),
-        "instances_theta_nominal": _summary(b),
-        "instances_theta_true": _summary(c),
-        "adaptation_gain": _summary(c)["mean_reward"] - _summary(b)["mean_reward"],
+        b += _episodes(task, policy, plant, None, start, duration)
+        c += _episodes(task, policy, plant, plant.theta, start, duration)
+    report = {
+        "settings": {**st.__dict__, "duration_s": duration},
+        f"nominal_{task.start_label}": _summary(a_start),
+        "nominal_random_states": _summary(a_random) if a_random else None,
     }
+    if instances:
+        report |= {
+            "instances_theta_nominal": _summary(b),
+            "instances_theta_true": _summary(c),
+            "adaptation_gain": _summary(c)["mean_reward"] - _summary(b)["mean_reward"],
+        }
+    return report

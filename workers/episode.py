@@ -53,8 +53,12 @@ class Plant:
             self._step = rk4_step(system, self.control_dt, max(1, round(self.control_dt / sim_dt)))
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """State after one control interval from x under input u held constant."""
-        return np.asarray(self._step(x, u, self.theta)).ravel()
+        """State after one control interval from x under input u held constant (all NaN if
+        the integrator gave up, which the episode runner records as a divergence)."""
+        try:
+            return np.asarray(self._step(x, u, self.theta)).ravel()
+        except RuntimeError:  # CVODES: too much work / convergence failure on a runaway state
+            return np.full(self.system.nx, np.nan)
 
 
 @dataclass
@@ -66,23 +70,50 @@ class Episode:
     dt: float
     diverged: bool
     """The state became non-finite or absurdly large and the run was stopped."""
+    references: np.ndarray | None = None
+    """(K+1, nx) setpoints at the control instants (the policy saw states − references), or
+    None for a run without setpoints."""
+    stopped: bool = False
+    """The run's stop condition (a crash) held at the last state and ended it early."""
 
 
-def run_episode(plant: Plant, policy: Policy, x0: np.ndarray, duration: float) -> Episode:
-    """Run ``policy`` on ``plant`` from x0 for ``duration`` seconds, inputs clipped to bounds."""
+def run_episode(
+    plant: Plant,
+    policy: Policy,
+    x0: np.ndarray,
+    duration: float,
+    reference: Callable[[float], np.ndarray] | None = None,
+    stop: Callable[[np.ndarray], bool] | None = None,
+) -> Episode:
+    """Run ``policy`` on ``plant`` from x0 for ``duration`` seconds, inputs clipped to bounds.
+
+    reference(t) → (nx,) setpoint at time t [s]: the policy is given x − reference(t), the
+    error state (a system's cyclic coordinates, shifted). stop(x) → True ends the run there.
+    """
     sys = plant.system
     n_steps = round(duration / plant.control_dt)
     lo, hi = np.asarray(sys.u_min), np.asarray(sys.u_max)
     xs = [np.asarray(x0, dtype=float)]
+    refs = [] if reference is None else [np.asarray(reference(0.0), dtype=float)]
     us = []
-    for _ in range(n_steps):
-        u = np.clip(np.asarray(policy(xs[-1]), dtype=float).ravel(), lo, hi)
+
+    def finish(diverged: bool, stopped: bool = False) -> Episode:
+        ref_arr = np.array(refs) if reference is not None else None
+        return Episode(np.array(xs), np.array(us), plant.control_dt, diverged, ref_arr, stopped)
+
+    for k in range(n_steps):
+        if stop is not None and stop(xs[-1]):
+            return finish(False, True)
+        seen = xs[-1] if reference is None else xs[-1] - refs[-1]
+        u = np.clip(np.asarray(policy(seen), dtype=float).ravel(), lo, hi)
         x_next = plant.step(xs[-1], u)
         us.append(u)
         xs.append(x_next)
+        if reference is not None:
+            refs.append(np.asarray(reference((k + 1) * plant.control_dt), dtype=float))
         if not np.all(np.isfinite(x_next)) or np.max(np.abs(x_next)) > 1e6:
-            return Episode(np.array(xs), np.array(us), plant.control_dt, True)
-    return Episode(np.array(xs), np.array(us), plant.control_dt, False)
+            return finish(True)
+    return finish(False, stop is not None and stop(xs[-1]))
 
 
 class MpcPolicy:

@@ -1,4 +1,5 @@
-"""A simulated robot: one plant instance that runs 20 s episodes of π(s, θ) and scores them."""
+"""A simulated robot: one plant instance that runs its system's episodes of π(s, θ) and scores
+them with the system's task (see :mod:`workers.tasks`)."""
 
 from __future__ import annotations
 
@@ -6,12 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workers.episode import Plant, run_episode
+from workers.episode import Plant
 from workers.policy import AmpcPolicy
 from workers.systems import get_system
-from workers.systems.cartpole import episode_reward
-
-HANGING = np.array([0.0, np.pi, 0.0, 0.0])
+from workers.tasks import task_for
 
 
 @dataclass(frozen=True)
@@ -22,10 +21,12 @@ class EpisodeResult:
 
 
 class SimulatedRobot:
-    """A cartpole whose true parameters are drawn in the paper's bounds from ``instance_seed``
-    (None: the nominal plant). Every episode starts hanging and lasts 20 s at the model's rate."""
+    """A robot of the model's system whose true parameters are drawn in the paper's bounds from
+    ``instance_seed`` (None: the nominal plant). Every episode is the system's task (the
+    cartpole: 20 s from hanging; the wheelbot: 22 s of yaw steps) at the model's rate;
+    ``duration_s`` overrides the task's length."""
 
-    def __init__(self, policy: AmpcPolicy, instance_seed: int | None = None, duration_s: float = 20.0) -> None:
+    def __init__(self, policy: AmpcPolicy, instance_seed: int | None = None, duration_s: float | None = None) -> None:
         system = get_system(policy.description["system"])
         theta_true = (
             system.theta_nominal
@@ -34,14 +35,14 @@ class SimulatedRobot:
         )
         self.plant = Plant(system, theta_true, control_dt=policy.description["control_dt"])
         self.policy = policy
-        self.duration_s = duration_s
+        self.task = task_for(system.name)
+        self.duration_s = duration_s or self.task.duration_s
 
     @property
     def theta_true(self) -> np.ndarray:
         return self.plant.theta
 
     def run(self, theta: dict[str, float] | np.ndarray) -> EpisodeResult:
-        ep = run_episode(self.plant, lambda s: self.policy(s, theta), HANGING, self.duration_s)
-        if ep.diverged:
-            return EpisodeResult(0.0, True, "the simulation diverged")
-        return EpisodeResult(episode_reward(ep.states), False)
+        ep = self.task.run(self.plant, lambda s: self.policy(s, theta), duration_s=self.duration_s)
+        out = self.task.outcome(ep)
+        return EpisodeResult(out.reward, out.crashed, out.reason)

@@ -366,3 +366,68 @@ class Wheelbot(System):
         while len(guesses) < count:
             guesses.append(rollout(self.lqr_input, 0.3))
         return guesses[:count]
+
+
+CRASH_ANGLE = 0.8
+"""|φ| or |θ| beyond this [rad] is a crash: the deployed controller cuts its torque there
+(reference §5.2, α_max) and the paper's reward is −1."""
+W_YAW_ROLL_PITCH = (1.0, 0.001, 0.01)
+"""w_yrp of the paper's reward, per rad², for (yaw, roll, pitch) errors."""
+W_WHEEL = 0.1
+"""w_wheel of the paper's reward, per rad², on the drive-wheel angle error q_W − q_W,ref."""
+SETPOINT_PERIOD = 5.0
+"""Seconds between yaw steps (reference §5.4: the counter switches every 5000 ms)."""
+YAW_SETPOINTS = (0.0, np.pi / 2, 0.0, -np.pi / 2, 0.0)
+"""ψ_ref of the five 5 s windows of the robot's BO experiment (reference §5.4)."""
+EPISODE_DURATION = 22.0
+"""The paper's episode length [s]: the four 90° steps at 5, 10, 15, 20 s and 2 s after the last."""
+
+
+def yaw_reference(t: float) -> float:
+    """ψ_ref(t) [rad]: 0 up to 5 s, +π/2 in (5, 10], 0 in (10, 15], −π/2 in (15, 20], then 0.
+    The steps are immediate, as on the robot (whose counter of upright milliseconds is the
+    time here, since a simulated episode starts upright)."""
+    window = int(np.clip(np.ceil(t / SETPOINT_PERIOD - 1e-9) - 1, 0, len(YAW_SETPOINTS) - 1))
+    return float(YAW_SETPOINTS[window])
+
+
+def reference_state(t: float) -> np.ndarray:
+    """The setpoint (10,) at time t: ψ_ref(t) in the yaw entry, every other entry 0 (the
+    drive-wheel angle's setpoint q_W,ref is 0 in the BO experiment)."""
+    ref = np.zeros(10)
+    ref[0] = yaw_reference(t)
+    return ref
+
+
+def crashed(states: np.ndarray) -> bool:
+    """|φ| or |θ| above 0.8 rad at any instant, or a non-finite state."""
+    states = np.asarray(states, dtype=float)
+    return bool(not np.all(np.isfinite(states)) or np.any(np.abs(states[:, 1:3]) > CRASH_ANGLE))
+
+
+def episode_reward(states: np.ndarray, references: np.ndarray) -> float:
+    """The paper's fine-tuning reward R of one wheelbot episode.
+
+    states, references: (K+1, 10) at the control instants 0, dt, …, K·dt.
+    R = −(1/K) Σ_{k=1..K} [w_yrp · (s_yrp(k) − s_yrp,ref(k))² + w_wheel · s_wheel(k)²], the mean
+    over the states the controller produced (k ≥ 1), with s_yrp = (ψ, φ, θ) and s_wheel the
+    drive-wheel angle error q_W − q_W,ref (the robot is to turn in place). R = −1 on a crash.
+    """
+    states = np.asarray(states, dtype=float)
+    if states.shape[0] < 2 or crashed(states):
+        return -1.0
+    err = states[1:] - np.asarray(references, dtype=float)[1:]
+    w = np.asarray(W_YAW_ROLL_PITCH)
+    per_step = err[:, :3] ** 2 @ w + W_WHEEL * err[:, 6] ** 2
+    return -float(np.mean(per_step))
+
+
+def settled_yaw_error(states: np.ndarray, references: np.ndarray, dt: float, window_s: float = 1.0) -> float:
+    """Mean |ψ − ψ_ref| [rad] over the last ``window_s`` before each step and before the end:
+    how well every setpoint was reached."""
+    err = np.abs(np.asarray(states)[:, 0] - np.asarray(references)[:, 0])
+    n = err.size
+    ends = [round(SETPOINT_PERIOD * (i + 1) / dt) for i in range(len(YAW_SETPOINTS))] + [n - 1]
+    k = max(1, round(window_s / dt))
+    chunks = [err[max(0, e - k + 1) : e + 1] for e in sorted(set(ends)) if e < n]
+    return float(np.mean(np.concatenate(chunks)))

@@ -1,0 +1,107 @@
+"""The wheelbot's fine-tuning task: the paper's reward on hand-made trajectories, the setpoint
+schedule, and a simulated robot that runs a wheelbot model through it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.validation import ValidationSettings, validate_closed_loop
+from workers.policy import FORMAT_VERSION, AmpcPolicy
+from workers.robot_sim import SimulatedRobot
+from workers.systems import get_system
+from workers.systems.wheelbot import episode_reward, reference_state, settled_yaw_error, yaw_reference
+from workers.tasks import task_for
+
+K = 1100  # 22 s at 20 ms
+
+
+@pytest.fixture(scope="module")
+def wheelbot():
+    return get_system("wheelbot")
+
+
+def _references() -> np.ndarray:
+    return np.array([reference_state(k * 0.02) for k in range(K + 1)])
+
+
+def test_setpoints_are_the_robots_sequence_of_four_90_degree_steps():
+    times = np.array([0.0, 5.0, 5.02, 10.0, 10.02, 15.0, 15.02, 20.0, 20.02, 22.0])
+    expected = [0, 0, np.pi / 2, np.pi / 2, 0, 0, -np.pi / 2, -np.pi / 2, 0, 0]
+    np.testing.assert_array_equal([yaw_reference(t) for t in times], expected)
+    refs = _references()
+    assert np.count_nonzero(np.diff(refs[:, 0])) == 4 and np.all(refs[:, 1:] == 0)
+
+
+def test_reward_of_hand_made_trajectories():
+    refs = _references()
+    perfect = refs.copy()
+    assert episode_reward(perfect, refs) == 0.0
+    offset = refs.copy()
+    offset[:, 0] += 0.1  # yaw 0.1 rad off all the time
+    offset[:, 2] = 0.2  # pitch 0.2 rad
+    offset[:, 6] = -1.0  # the drive wheel one radian back
+    assert episode_reward(offset, refs) == pytest.approx(-(1.0 * 0.01 + 0.01 * 0.04 + 0.1 * 1.0), rel=1e-12)
+    late = refs.copy()
+    late[1:, 0] = 0.0  # never turns: |ψ − ψ_ref| = π/2 in 500 of the 1100 steps
+    assert episode_reward(late, refs) == pytest.approx(-((np.pi / 2) ** 2) * 500 / 1100, rel=1e-12)
+    for angle in (1, 2):
+        crash = perfect.copy()
+        crash[700, angle] = -0.81
+        assert episode_reward(crash, refs) == -1.0
+    roll_only = perfect.copy()
+    roll_only[1:, 1] = 0.79  # leaning hard but within the crash limit
+    assert episode_reward(roll_only, refs) == pytest.approx(-0.001 * 0.79**2, rel=1e-12)
+    assert settled_yaw_error(offset, refs, 0.02) == pytest.approx(0.1)
+    assert settled_yaw_error(late, refs, 0.02) == pytest.approx((np.pi / 2) * 2 / 5)
+
+
+def _lqr_model(wheelbot) -> dict:
+    """A model description whose action network is the linear balancing LQR u = −K x and
+    whose sensitivity network is zero: the robot balances but cannot turn."""
+    _, gain = wheelbot.lqr
+    k_full = np.zeros((2, 10))
+    k_full[:, wheelbot.balance_states] = gain
+    nt = wheelbot.n_theta
+    return {
+        "format_version": FORMAT_VERSION,
+        "system": "wheelbot",
+        "input_names": list(wheelbot.input_names),
+        "parameter_names": list(wheelbot.parameter_names),
+        "theta_nominal": wheelbot.theta_nominal.tolist(),
+        "u_min": list(wheelbot.u_min),
+        "u_max": list(wheelbot.u_max),
+        "control_dt": 0.02,
+        "angle_states": [],
+        "normalisation": {
+            "input_mean": [0.0] * 10,
+            "input_scale": [1.0] * 10,
+            "u_mean": [0.0, 0.0],
+            "u_scale": [1.0, 1.0],
+            "g_mean": [0.0] * (2 * nt),
+            "g_scale": [1.0] * (2 * nt),
+        },
+        "action_net": {"activation": "tanh", "weights": [(-k_full).tolist()], "biases": [[0.0, 0.0]]},
+        "sensitivity_net": {
+            "activation": "tanh",
+            "weights": [np.zeros((2 * nt, 10)).tolist()],
+            "biases": [[0.0] * (2 * nt)],
+        },
+    }
+
+
+def test_simulated_wheelbot_runs_the_task_and_crash_scores_minus_one(wheelbot):
+    policy = AmpcPolicy(_lqr_model(wheelbot))
+    robot = SimulatedRobot(policy, instance_seed=None, duration_s=11.0)
+    assert robot.duration_s == 11.0 and SimulatedRobot(policy).duration_s == 22.0
+    result = robot.run({})
+    assert not result.crashed
+    # balanced through the first two windows without turning: yaw error π/2 over (5, 10] s
+    assert result.reward == pytest.approx(-((np.pi / 2) ** 2) * 250 / 550, rel=0.02)
+    tilted = task_for("wheelbot").run(robot.plant, lambda s: np.array([0.35, 0.35]), duration_s=5.0)
+    assert tilted.stopped and task_for("wheelbot").outcome(tilted).reward == -1.0
+    assert tilted.states.shape[0] < 250  # stopped at the crash, not simulated on
+    report = validate_closed_loop(policy.description, ValidationSettings(instances=1, random_states=0, duration_s=6.0))
+    assert report["nominal_upright"]["success_rate"] == 0.0  # it never reaches the +π/2 setpoint
+    assert report["nominal_upright"]["mean_settled_yaw_error"] > 0.5
+    assert report["instances_theta_true"]["episodes"] == 1
