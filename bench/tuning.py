@@ -119,6 +119,7 @@ def http_latencies(n: int, system: str = "cartpole", rounds: int = 8) -> dict[st
 def main() -> None:
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # torch.jit notices from gpytorch
     warnings.filterwarnings("ignore", category=UserWarning)
+    warnings.filterwarnings("ignore", message="A not p.d., added jitter")  # GP Cholesky jitter notices
     print("== TuRBO step (GP fit + 5000-candidate Thompson sample), median of 3 ==")
     for dim in (5, 11):
         for n in (20, 100, 300):
