@@ -5,10 +5,15 @@ sample, and one IPOPT start), mean starts per sample, the share of ok / degenera
 samples, the finite-difference agreement rate, the scaling efficiency from 1 to 2 Ray workers
 and where the time of a sample goes (IPOPT's own timers, sensitivities, the checks).
 
-    .venv/bin/python bench/synthesis.py [--samples 80] [--check-fraction 0.25]
+    .venv/bin/python bench/synthesis.py [--system cartpole] [--samples 80] [--check-fraction 0.25]
+    .venv/bin/python bench/synthesis.py --system wheelbot   (smaller defaults: a sample takes seconds)
 """
 
 from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # per-core rates: no BLAS threads in the driver either
 
 import argparse
 import tempfile
@@ -21,11 +26,25 @@ import pyarrow.compute as pc
 from services.dataset_store import Dataset
 from services.synthesis import SynthesisSpec, init_ray, run_synthesis
 from workers.ocp import ParametricOcp
+from workers.sensitivity import compute_sensitivities
+from workers.solve import SUCCESS_STATUSES, OcpSolution, call_solver
 from workers.systems import get_system
 
+TARGETS = {
+    # system: (target accepted samples per core-hour, what the comparison is, its rate)
+    "cartpole": (10_000, "predecessor's ~10/core-hour", 10.0),
+    "wheelbot": (400, "the paper's ~41/core-hour (3.5 M samples in 86,000 core-hours)", 3.5e6 / 86_000),
+}
+DEFAULTS = {
+    # system: (samples of the 1-worker phase, fd samples, shard size, samples of the IPOPT split)
+    "cartpole": (80, 60, 10, 10),
+    "wheelbot": (8, 4, 2, 4),
+}
 
-def _phase(root: Path, name: str, samples: int, workers: int, check_fraction: float, seed: int):
-    spec = SynthesisSpec(name, "cartpole", samples, shard_size=10, seed=seed, check_fraction=check_fraction)
+
+def _phase(root: Path, system: str, name: str, samples: int, workers: int, check_fraction: float, seed: int):
+    shard_size = DEFAULTS[system][2]
+    spec = SynthesisSpec(name, system, samples, shard_size=shard_size, seed=seed, check_fraction=check_fraction)
     t0 = time.perf_counter()
     progress = run_synthesis(spec, root / name, max_in_flight=workers)
     wall = time.perf_counter() - t0
@@ -33,49 +52,68 @@ def _phase(root: Path, name: str, samples: int, workers: int, check_fraction: fl
     return progress, wall, table
 
 
-def _ipopt_split(n: int) -> dict[str, float]:
-    """Mean per-sample wall time in IPOPT's timers over n cold multi-start solves."""
-    system = get_system("cartpole")
+def _ipopt_split(system_name: str, n: int) -> dict[str, float]:
+    """Mean per-sample wall time in IPOPT's timers over n cold multi-start solves, each start
+    along the system's homotopy as :func:`workers.solve.solve_ocp` does it (every start, not
+    stopping at agreement), and of the sensitivity step of the best converged start."""
+    system = get_system(system_name)
     ocp = ParametricOcp(system)
     rng = np.random.default_rng(99)
     keys = ("t_wall_nlp_hess_l", "t_wall_nlp_jac_g", "t_wall_nlp_grad_f", "t_wall_nlp_g", "t_wall_nlp_f")
-    totals = dict.fromkeys((*keys, "t_wall_total", "iterations"), 0.0)
+    totals = dict.fromkeys((*keys, "t_wall_total", "iterations", "sensitivity"), 0.0)
+    nominal = system.theta_nominal
+    path = system.homotopy(nominal)
     for i in range(n):
         x0 = system.default_region.sample(rng)
         guesses = system.initial_guesses(
             x0,
             np.random.default_rng(i),
             system.ocp_settings.starts,
-            lambda x, u: np.asarray(ocp.step(x, u, system.theta_nominal)).ravel(),
+            lambda x, u: np.asarray(ocp.step(x, u, nominal)).ravel(),
         )
+        best = None
         for u, xs in guesses:
-            p = ocp.parameter_vector(x0, system.theta_nominal)
-            w0 = ocp.initial_point(x0, u, system.theta_nominal, xs)
+            w0, lam = ocp.initial_point(x0, u, path[0], xs), None
+            for k, theta in enumerate(path):
+                solver = ocp.solver if k == 0 else ocp.warm_solver
+                out, st, elapsed = call_solver(solver, ocp, ocp.parameter_vector(x0, theta), w0, *(lam or ()))
+                for key in keys:
+                    totals[key] += st.get(key, 0.0)
+                totals["t_wall_total"] += elapsed
+                totals["iterations"] += st.get("iter_count", 0)
+                if st.get("return_status") not in SUCCESS_STATUSES:
+                    break
+                w0 = np.asarray(out["x"]).ravel()
+                lam = (np.asarray(out["lam_g"]).ravel(), np.asarray(out["lam_x"]).ravel())
+            else:
+                if best is None or float(out["f"]) < best[0]:
+                    best = (float(out["f"]), w0, *lam)
+        if best is not None:
+            sol = OcpSolution(x0, nominal, best[1], best[2], best[3], best[0], "Solve_Succeeded", 0, 0.0, 1)
             t0 = time.perf_counter()
-            ocp.solver(x0=w0, p=p, lbx=ocp.lbw, ubx=ocp.ubw, lbg=ocp.lbg, ubg=ocp.ubg)
-            elapsed = time.perf_counter() - t0
-            st = ocp.solver.stats()
-            for k in keys:
-                totals[k] += st.get(k, 0.0)
-            totals["t_wall_total"] += elapsed
-            totals["iterations"] += st.get("iter_count", 0)
+            compute_sensitivities(ocp, sol)
+            totals["sensitivity"] += time.perf_counter() - t0
     return {k: v / n for k, v in totals.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--samples", type=int, default=80, help="samples of the 1-worker phase (2-worker: twice)")
+    ap.add_argument("--system", choices=sorted(DEFAULTS), default="cartpole")
+    ap.add_argument("--samples", type=int, default=None, help="samples of the 1-worker phase (2-worker: twice)")
     ap.add_argument("--check-fraction", type=float, default=0.05, help="as in production (synth's default)")
-    ap.add_argument("--fd-samples", type=int, default=60, help="samples of the all-checked agreement phase")
+    ap.add_argument("--fd-samples", type=int, default=None, help="samples of the all-checked agreement phase")
     args = ap.parse_args()
+    name = args.system
+    samples = args.samples or DEFAULTS[name][0]
+    fd_samples = args.fd_samples or DEFAULTS[name][1]
     init_ray(num_cpus=2)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         # warm both workers (process start, OCP build) so that neither timed phase pays for it
-        _phase(root, "warmup", 4, 2, 0.0, seed=0)
-        p1, wall1, _ = _phase(root, "one", args.samples, 1, args.check_fraction, seed=1)
-        p2, wall2, table = _phase(root, "two", 2 * args.samples, 2, args.check_fraction, seed=1)
-        _, _, checked = _phase(root, "fd", args.fd_samples, 2, 1.0, seed=3)
+        _phase(root, name, "warmup", 4, 2, 0.0, seed=0)
+        p1, wall1, _ = _phase(root, name, "one", samples, 1, args.check_fraction, seed=1)
+        p2, wall2, table = _phase(root, name, "two", 2 * samples, 2, args.check_fraction, seed=1)
+        _, _, checked = _phase(root, name, "fd", fd_samples, 2, 1.0, seed=3)
     status = table.column("status").to_pylist()
     n = len(status)
     share = {s: status.count(s) / n for s in ("ok", "degenerate", "infeasible", "failed")}
@@ -88,8 +126,10 @@ def main() -> None:
     thr2 = p2.accepted / wall2
     per_core_hour_1 = thr1 * 3600
     per_core_hour_2 = thr2 * 3600 / 2
-    split = _ipopt_split(10)
-    print("== paampc synthesis benchmark (cartpole, N=40, dt=0.1 s) ==")
+    split = _ipopt_split(name, DEFAULTS[name][3])
+    settings = get_system(name).ocp_settings
+    target, versus, rate = TARGETS[name]
+    print(f"== paampc synthesis benchmark ({name}, N={settings.horizon}, dt={settings.dt} s, {settings.integrator}) ==")
     print(
         f"1 worker : {p1.samples_done} samples in {wall1:.1f} s, {p1.accepted} accepted "
         f"-> {per_core_hour_1:,.0f} accepted samples per core-hour"
@@ -100,8 +140,8 @@ def main() -> None:
     )
     print(f"scaling efficiency 1 -> 2 workers: {thr2 / thr1 / 2:.2f}  (target >= 0.85)")
     print(
-        f"target >= 10,000 accepted/core-hour: ratio {per_core_hour_2 / 10000:.2f}; "
-        f"predecessor's ~10/core-hour: x{per_core_hour_2 / 10:,.0f}"
+        f"target >= {target:,} accepted/core-hour: ratio {per_core_hour_2 / target:.2f}; "
+        f"{versus}: x{per_core_hour_2 / rate:,.1f}"
     )
     print(
         f"solve time per sample (all starts): median {np.median(solve) * 1e3:.0f} ms, "
@@ -120,13 +160,16 @@ def main() -> None:
         f"({np.median(sens) / np.median(solve):.1%} of the solve)"
     )
     tot = split["t_wall_total"]
+    n_split = DEFAULTS[name][3]
     print(
-        f"where IPOPT's time goes (mean per sample over 10, {split['iterations']:.0f} iterations, {tot * 1e3:.0f} ms):"
+        f"where IPOPT's time goes (mean per sample over {n_split}, all {settings.starts} starts, "
+        f"{split['iterations']:.0f} iterations, {tot * 1e3:.0f} ms):"
     )
     for k in ("t_wall_nlp_hess_l", "t_wall_nlp_jac_g", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_f"):
         print(f"  {k[7:]:<12} {split[k] * 1e3:7.1f} ms  {split[k] / tot:6.1%}")
     rest = tot - sum(split[k] for k in split if k.startswith("t_wall_nlp"))
     print(f"  {'ipopt+mumps':<12} {rest * 1e3:7.1f} ms  {rest / tot:6.1%}  (linear algebra, line search, overhead)")
+    print(f"  then the sensitivity step of the best start: {split['sensitivity'] * 1e3:.0f} ms per sample")
 
 
 if __name__ == "__main__":

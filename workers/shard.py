@@ -56,9 +56,16 @@ class ShardSpec:
     runs of the MPC itself (see :func:`closed_loop_states`), where its policy will be used."""
     rollout_steps: int = 40
     """closed_loop: samples per run before a fresh initial state is drawn (40 × 0.1 s = 4 s)."""
-    input_noise: float = 1.5
+    input_noise: float | None = None
     """closed_loop: std of the Gaussian noise added to the applied input [input units], so that
-    the runs visit the neighbourhood of the MPC's trajectories, not only the trajectories."""
+    the runs visit the neighbourhood of the MPC's trajectories, not only the trajectories;
+    None: a sixth of the largest input bound (1.5 V for the cartpole, 0.058 N·m for the wheelbot)."""
+
+    def noise_std(self, system: System) -> float:
+        """The input noise of closed-loop sampling for ``system`` [input units]."""
+        if self.input_noise is not None:
+            return self.input_noise
+        return float(np.max(np.abs(np.concatenate([system.u_min, system.u_max])))) / 6
 
     @property
     def shard_id(self) -> str:
@@ -156,7 +163,7 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         "horizon": n,
         "solver_options": ocp.settings.as_dict(),
         "region": {"lower": list(region.lower), "upper": list(region.upper)},
-        "sampling": {"mode": spec.sampling, "rollout_steps": spec.rollout_steps, "input_noise": spec.input_noise},
+        "sampling": {"mode": spec.sampling, "rollout_steps": spec.rollout_steps, "input_noise": spec.noise_std(sys)},
         "job_id": spec.job_id,
         "seed": spec.seed,
         "code_version": workers.__version__,
@@ -222,7 +229,7 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
         if plant is not None and i % spec.rollout_steps and results and results[-1].u_opt is not None:
             # continue the run: the plant under the previous sample's first input plus noise
             prev = results[-1]
-            u = np.clip(prev.u_opt[0] + rng.normal(0.0, spec.input_noise, size=sys.nu), lo, hi)
+            u = np.clip(prev.u_opt[0] + rng.normal(0.0, spec.noise_std(sys), size=sys.nu), lo, hi)
             x_next = plant.step(prev.x0, u)
             for a in sys.angle_states:  # the OCP is 2π-periodic in its angles: keep them in [-π, π)
                 x_next[a] = (x_next[a] + np.pi) % (2 * np.pi) - np.pi

@@ -35,6 +35,8 @@ TILT_LIMIT = 0.3
 """Soft limit of the OCP on |φ| and |θ| [rad]: well inside the 0.8 rad crash cut-off."""
 TERMINAL_TILT_LIMIT = 0.1
 """Soft terminal constraint on |φ_N| and |θ_N| [rad]: the prediction must end near upright."""
+HOMOTOPY_SLOPES = (10.0, 25.0, 50.0, 85.0)
+"""Friction slopes f_s [s/rad] of the easier OCPs solved before the one at θ (see Wheelbot.homotopy)."""
 DEPLOYED_K_PITCH = np.array([-0.4, -0.04, -0.004, -0.003])
 """Deployed pitch gains on (θ, θ̇, q_W, ω_W): τ_W = −K e (reference §5.2, default.json)."""
 DEPLOYED_K_ROLL = np.array([-1.3, -0.16, -8e-5, -4e-4])
@@ -318,15 +320,16 @@ class Wheelbot(System):
         return np.clip(np.array([tau_w, tau_r]), self.u_min, self.u_max)
 
     def homotopy(self, theta: np.ndarray) -> list[np.ndarray]:
-        """θ with the friction slope f_s raised in steps 10 → 35 → f_s s/rad.
+        """θ with the friction slope f_s raised in steps 10 → 25 → 50 → 85 → f_s s/rad.
 
         The yaw friction f_m tanh(f_s ψ̇) is nearly Coulomb at the identified f_s ≈ 120 s/rad:
         Newton steps across its kink overshoot, and IPOPT rarely converges from a rollout
         (measured: 2 of 6 states within 300 iterations). With f_s = 10 it converges in
-        30–170 iterations, and a few warm-started re-solves carry that solution to f_s."""
+        30–170 iterations, and warm-started re-solves carry that solution to f_s (measured on
+        10 region states × 3 starts: 18 converged starts with these four steps, 15 with 10 → 35)."""
         theta = np.asarray(theta, dtype=float)
         path = []
-        for slope in (10.0, 35.0):
+        for slope in HOMOTOPY_SLOPES:
             if slope < theta[10]:
                 easier = theta.copy()
                 easier[10] = slope
@@ -340,8 +343,10 @@ class Wheelbot(System):
         count: int,
         step: Callable[[np.ndarray, np.ndarray], np.ndarray],
     ) -> list[tuple[np.ndarray, np.ndarray | None]]:
-        """Rollouts of stabilising feedbacks: the balancing LQR, the robot's deployed gains, then
-        the LQR with seeded input noise. A zero-input rollout from a tilt falls over and
+        """Rollouts of stabilising feedbacks: the robot's deployed gains, the balancing LQR, then
+        the deployed gains with seeded input noise. The gentler deployed gains first: from fast
+        states the LQR saturates and its rollout falls over (measured on 10 region states: the
+        deployed-gain start converged in 5, the LQR start in 2). A zero-input rollout from a tilt falls over and
         IPOPT rarely recovers from it (measured: no converged zero-input start in 8 states), so
         it is not among them. The yaw cannot be steered linearly, so every start leaves the turn
         to IPOPT; the starts differ in the balancing manoeuvre they begin from."""
@@ -360,11 +365,11 @@ class Wheelbot(System):
             return np.array(us), np.array(xs)
 
         guesses: list[tuple[np.ndarray, np.ndarray | None]] = [
-            rollout(self.lqr_input, 0.0),
             rollout(self.deployed_lqr_input, 0.0),
+            rollout(self.lqr_input, 0.0),
         ]
         while len(guesses) < count:
-            guesses.append(rollout(self.lqr_input, 0.3))
+            guesses.append(rollout(self.deployed_lqr_input, 0.3))
         return guesses[:count]
 
 
