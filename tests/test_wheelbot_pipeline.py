@@ -1,0 +1,41 @@
+"""A tiny wheelbot synthesis job end to end: POST /jobs through the real app, scheduler and a
+local Ray instance, into Parquet shards with the wheelbot's shapes and provenance."""
+
+from __future__ import annotations
+
+import io
+
+import pyarrow.parquet as pq
+import pytest
+from fastapi.testclient import TestClient
+
+from api.app import create_app
+from services.service import ServiceSettings, SynthesisService
+from tests.test_api_jobs import wait_for
+
+JOB = {"system": "wheelbot", "samples": 2, "shard_size": 1, "seed": 7, "check_fraction": 0.0}
+
+
+@pytest.fixture(scope="module")
+def client(ray_cluster, tmp_path_factory):
+    svc = SynthesisService(ServiceSettings(data_dir=tmp_path_factory.mktemp("wb"), max_in_flight=2))
+    with TestClient(create_app(service=svc)) as c:
+        yield c
+    svc.close()
+
+
+@pytest.mark.slow
+def test_wheelbot_job_synthesises_a_dataset(client):
+    res = client.post("/api/v1/jobs", json=JOB)
+    assert res.status_code == 201
+    job = wait_for(client, res.json()["id"], {"succeeded", "failed"})
+    assert job["state"] == "succeeded" and job["progress"]["samples_done"] == 2
+    ds = client.get(f"/api/v1/datasets/{job['id']}").json()
+    meta = ds["metadata"]
+    assert meta["system"] == "wheelbot" and meta["horizon"] == 60 and meta["dt"] == 0.02
+    assert meta["parameter_names"][0] == "m_WR" and len(meta["theta_nominal"]) == 11
+    assert meta["solver_options"]["integrator"] == "collocation"
+    table = pq.read_table(io.BytesIO(client.get(ds["shards"][0]["download"]).content))
+    assert table.schema.field("du_dtheta").type.shape == [60, 2, 11]
+    assert table.schema.field("x_opt").type.shape == [61, 10]
+    assert ds["status_counts"].get("ok", 0) == 2  # measured for seed 7: both samples regular
