@@ -123,9 +123,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", type=Path, required=True, help="model directory to write")
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--epochs", type=_positive_int, default=400)
-    tr.add_argument("--action-hidden", type=_widths, default=(64, 64, 64, 64), help="e.g. 64,64,64,64")
-    tr.add_argument("--sensitivity-hidden", type=_widths, default=(64,) * 6)
-    tr.add_argument("--activation", choices=["tanh", "relu", "gelu"], default="tanh")
+    tr.add_argument("--action-hidden", type=_widths, help="e.g. 64,64,64,64 (default: the system's; wheelbot 100 x 4)")
+    tr.add_argument("--sensitivity-hidden", type=_widths, help="default: the system's (wheelbot 100 x 8)")
+    tr.add_argument(
+        "--activation",
+        choices=["tanh", "relu", "gelu", "relu-tanh"],
+        help="default: the system's (cartpole tanh, wheelbot relu-tanh)",
+    )
     tr.add_argument("--instances", type=int, default=20, help="random plant instances for validation (0: none)")
 
     robot = sub.add_parser("robot-sim", help="a simulated cartpole robot that runs episodes for a study")
@@ -292,17 +296,20 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import subprocess
 
     from services.model_store import save_model
-    from services.training import NetworkSettings, TrainingSettings, load_training_data, train
+    from services.training import NetworkSettings, TrainingSettings, load_training_data, network_defaults, train
     from services.validation import ValidationSettings, validate_closed_loop
 
+    data = load_training_data(args.dataset)
+    action, sens = network_defaults(data.metadata["system"])
     settings = TrainingSettings(
-        action=NetworkSettings(args.action_hidden, args.activation),
-        sensitivity=NetworkSettings(args.sensitivity_hidden, args.activation, lr=2e-3),
+        action=NetworkSettings(args.action_hidden or action.hidden, args.activation or action.activation, action.lr),
+        sensitivity=NetworkSettings(
+            args.sensitivity_hidden or sens.hidden, args.activation or sens.activation, sens.lr
+        ),
         epochs=args.epochs,
         seed=args.seed,
     )
     settings.validate()
-    data = load_training_data(args.dataset)
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     except OSError:

@@ -170,11 +170,17 @@ class TrainingCreate(Strict):
     batch_size: int = Field(512, ge=1, le=1_000_000)
     patience: int = Field(40, ge=1, le=10_000)
     loss: Literal["l1.5", "mse"] = "l1.5"
-    activation: Literal["tanh", "relu", "gelu"] = "tanh"
-    action_hidden: list[int] = Field([64, 64, 64, 64], min_length=1, max_length=32)
-    sensitivity_hidden: list[int] = Field([64] * 6, min_length=1, max_length=32)
-    action_lr: float = Field(3e-3, gt=0, lt=1)
-    sensitivity_lr: float = Field(2e-3, gt=0, lt=1)
+    activation: Literal["tanh", "relu", "gelu", "relu-tanh"] | None = Field(
+        None, description="None: the system's (cartpole tanh; wheelbot relu-tanh, the paper's mix)"
+    )
+    action_hidden: list[int] | None = Field(
+        None, min_length=1, max_length=32, description="None: the system's (cartpole 64 x 4, wheelbot 100 x 4)"
+    )
+    sensitivity_hidden: list[int] | None = Field(
+        None, min_length=1, max_length=32, description="None: the system's (cartpole 64 x 6, wheelbot 100 x 8)"
+    )
+    action_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
+    sensitivity_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
     validation_instances: int = Field(20, ge=0, le=1000, description="random plant instances, (b) and (c)")
     validation_states: int = Field(10, ge=0, le=1000, description="random initial states on the nominal plant")
     follow: bool = Field(
@@ -183,8 +189,8 @@ class TrainingCreate(Strict):
 
     @field_validator("action_hidden", "sensitivity_hidden")
     @classmethod
-    def _positive(cls, widths: list[int]) -> list[int]:
-        if any(w <= 0 or w > 4096 for w in widths):
+    def _positive(cls, widths: list[int] | None) -> list[int] | None:
+        if widths is not None and any(w <= 0 or w > 4096 for w in widths):
             raise ValueError("layer widths must lie in 1..4096")
         return widths
 

@@ -1,19 +1,22 @@
-"""The paper's simulation study: TuRBO against Sobol on random cartpole instances, all with the
-same shipped networks and no retraining.
+"""The paper's simulation study: TuRBO against Sobol on random plant instances, all with the
+same networks and no retraining.
 
 For each instance (true parameters uniform in the paper's bounds) and each strategy, a study of
 E episodes: the first episode runs θ_nom, then each strategy suggests θ in the paper's bounds
-(TuRBO with L_init = 0.4, the paper's setting; Sobol the baseline). Instances run as Ray tasks.
-Writes a CSV of every episode's reward and a PNG of the mean, min and max of the best-so-far
-reward per episode for each strategy, with the initial reward as a reference line.
+(TuRBO with the system's study defaults: cartpole L_init = 0.4, wheelbot τ_fail = 3; Sobol the
+baseline). Instances run as Ray tasks. Writes a CSV of every episode's reward and a PNG of the
+mean, min and max of the best-so-far reward per episode for each strategy, with the initial
+reward as a reference line.
 
     .venv/bin/python bench/simulation_study.py [--instances 100] [--episodes 20] [--out DIR]
+    .venv/bin/python bench/simulation_study.py --model DIR-OF-A-WHEELBOT-MODEL --instances 6
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import time
 import warnings
 from pathlib import Path
@@ -28,6 +31,7 @@ def run_instance(instance: int, strategy: str, episodes: int, model_dir: str) ->
     """Rewards of one study on one instance (episode 0 is θ_nom)."""
     warnings.filterwarnings("ignore")
     from api.client import load_policy
+    from services.tuning import study_defaults
     from workers.robot_sim import SimulatedRobot
     from workers.turbo import TurboSettings, initial_state, sobol_suggest, turbo_suggest, update_state
 
@@ -36,7 +40,8 @@ def run_instance(instance: int, strategy: str, episodes: int, model_dir: str) ->
     nom = policy.theta_nominal
     bound = np.asarray(policy.description["theta_bound"])
     lo, hi = nom - bound, nom + bound
-    settings = TurboSettings(length_init=0.4)
+    defaults = study_defaults(policy.description["system"])
+    settings = TurboSettings(length_init=defaults.length_init, failure_tolerance=defaults.failure_tolerance)
     xs = [np.full(nom.size, 0.5)]
     ys = [robot.run(nom).reward]
     state = update_state(initial_state(nom.size, settings), settings, ys[0])
@@ -62,6 +67,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "paampc-data" / "simulation-study")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    system = json.loads((args.model / "model.json").read_text())["system"]
     ray.init(num_cpus=None, include_dashboard=False, log_to_driver=False)
     task = ray.remote(num_cpus=1)(run_instance)
     t0 = time.perf_counter()
@@ -84,7 +90,7 @@ def main() -> None:
     }
     initial = np.array([results[(i, "turbo")][0] for i in range(args.instances)])
     print(
-        f"== simulation study: {args.instances} instances x {args.episodes} episodes, {wall:.0f} s "
+        f"== simulation study ({system}): {args.instances} instances x {args.episodes} episodes, {wall:.0f} s "
         f"on {int(ray.cluster_resources().get('CPU', 1))} CPUs =="
     )
     print(f"initial (θ_nom) reward: mean {initial.mean():.3f}, min {initial.min():.3f}")
@@ -110,7 +116,7 @@ def main() -> None:
     ax.axhline(initial.mean(), color="gray", ls="--", label="initial θ_nom (mean)")
     ax.set_xlabel("episode")
     ax.set_ylabel("reward R")
-    ax.set_title(f"cartpole, {args.instances} random instances, same networks")
+    ax.set_title(f"{system}, {args.instances} random instances, same networks")
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(args.out / "simulation_study.png", dpi=120)

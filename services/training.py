@@ -20,7 +20,7 @@ import pyarrow.compute as pc
 
 from services.dataset_store import Dataset
 from workers.errors import DatasetError, InvalidInputError
-from workers.policy import FORMAT_VERSION, state_features
+from workers.policy import ACTIVATIONS, FORMAT_VERSION, layer_activations, state_features
 from workers.systems import get_system
 
 
@@ -31,7 +31,8 @@ class NetworkSettings:
     hidden: tuple[int, ...]
     """Widths of the hidden layers."""
     activation: str = "tanh"
-    """tanh | relu | gelu."""
+    """tanh | relu | gelu | relu-tanh (the paper's mix: ReLU, then tanh; see
+    :func:`workers.policy.layer_activations`)."""
     lr: float = 3e-3
     """AdamW learning rate (cosine-decayed to 5% over ``epochs``)."""
 
@@ -62,8 +63,8 @@ class TrainingSettings:
         for name, net in (("action", self.action), ("sensitivity", self.sensitivity)):
             if not net.hidden or any(w <= 0 for w in net.hidden):
                 raise InvalidInputError(f"{name}.hidden", "needs at least one positive layer width")
-            if net.activation not in ("tanh", "relu", "gelu"):
-                raise InvalidInputError(f"{name}.activation", "must be tanh, relu or gelu")
+            if net.activation not in ACTIVATIONS:
+                raise InvalidInputError(f"{name}.activation", f"must be one of {', '.join(ACTIVATIONS)}")
             if not 0 < net.lr < 1:
                 raise InvalidInputError(f"{name}.lr", "must lie in (0, 1)")
         if self.epochs <= 0 or self.batch_size <= 0 or self.patience <= 0:
@@ -72,6 +73,19 @@ class TrainingSettings:
             raise InvalidInputError("val_fraction", "must lie in (0, 0.5)")
         if self.loss not in ("l1.5", "mse"):
             raise InvalidInputError("loss", "must be l1.5 or mse")
+
+
+NETWORK_DEFAULTS: dict[str, tuple[NetworkSettings, NetworkSettings]] = {
+    "cartpole": (TrainingSettings().action, TrainingSettings().sensitivity),
+    # the paper's Mini Wheelbot networks: 100 neurons per layer, 4 and 8 layers, tanh/ReLU mix
+    "wheelbot": (NetworkSettings((100,) * 4, "relu-tanh", 2e-3), NetworkSettings((100,) * 8, "relu-tanh", 1e-3)),
+}
+"""(Ũ, G̃) per system, used where a training request leaves the networks unset."""
+
+
+def network_defaults(system: str) -> tuple[NetworkSettings, NetworkSettings]:
+    """(action, sensitivity) network settings for ``system`` (the cartpole's for any other)."""
+    return NETWORK_DEFAULTS.get(system, NETWORK_DEFAULTS["cartpole"])
 
 
 @dataclass
@@ -130,8 +144,8 @@ def _mlp(n_in: int, n_out: int, net: NetworkSettings):
     act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "gelu": lambda: torch.nn.GELU(approximate="tanh")}
     layers: list = []
     width = n_in
-    for h in net.hidden:
-        layers += [torch.nn.Linear(width, h), act[net.activation]()]
+    for h, name in zip(net.hidden, layer_activations(net.activation, len(net.hidden)), strict=True):
+        layers += [torch.nn.Linear(width, h), act[name]()]
         width = h
     layers.append(torch.nn.Linear(width, n_out))
     return torch.nn.Sequential(*layers).double()

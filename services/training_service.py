@@ -29,6 +29,22 @@ def _progress_path(out_dir: Path) -> Path:
     return out_dir / "progress.json"
 
 
+def with_network_defaults(options: dict, system: str) -> dict:
+    """``options`` with every unset network field filled from the system's defaults, so that the
+    stored request says exactly what was trained."""
+    from services.training import network_defaults
+
+    action, sens = network_defaults(system)
+    filled = {
+        "activation": action.activation,
+        "action_hidden": list(action.hidden),
+        "sensitivity_hidden": list(sens.hidden),
+        "action_lr": action.lr,
+        "sensitivity_lr": sens.lr,
+    }
+    return {**options, **{k: v for k, v in filled.items() if options.get(k) is None}}
+
+
 def run_training(dataset_dir: str, options: dict, out_dir: str) -> dict:
     """Body of the training task: train, validate in closed loop, write the artifacts."""
     from services.model_store import save_model
@@ -115,6 +131,7 @@ class TrainingStore:
             )
             if not done:
                 raise ConflictError("dataset", job.id, job.state, "it has no finished shard to train on yet")
+            options = with_network_defaults(options, job.system)
             tid = uuid.uuid4().hex[:16]
             row = TrainingRow(
                 id=tid,

@@ -53,6 +53,9 @@ def test_training_produces_a_model_with_artifacts(client, dataset_id):
     row = wait_training(client, res.json()["id"], {"succeeded", "failed"})
     assert row["state"] == "succeeded", row["error"]
     assert row["progress"]["network"] == "sensitivity" and row["progress"]["epoch"] >= 0
+    # unset network fields are stored as the system's defaults: the row says what was trained
+    assert row["options"]["activation"] == "tanh" and row["options"]["action_lr"] == 3e-3
+    assert row["options"]["action_hidden"] == [16, 16]
     model = client.get(f"/api/v1/models/{row['model_id']}").json()
     assert model["parameter_names"] == ["m_add", "M", "C1", "C2", "C3"]
     assert model["metrics"]["n_train"] + model["metrics"]["n_val"] > 10

@@ -12,7 +12,7 @@ from services.dataset_store import Dataset
 from services.training import NetworkSettings, TrainingSettings, load_training_data, torch_policy, train
 from workers.errors import DatasetError, InvalidInputError
 from workers.export_c import export_c
-from workers.policy import AmpcPolicy
+from workers.policy import AmpcPolicy, layer_activations
 from workers.shard import ShardSpec, run_shard
 
 
@@ -30,7 +30,8 @@ def dataset_dir(tmp_path_factory):
 
 SMALL_NETS = TrainingSettings(
     action=NetworkSettings((32, 32)),
-    sensitivity=NetworkSettings((32, 32)),
+    # the paper's mix on G̃, so that every evaluator below is checked on ReLU and tanh layers
+    sensitivity=NetworkSettings((32, 32, 32), "relu-tanh"),
     epochs=300,
     patience=300,
     batch_size=64,
@@ -116,6 +117,14 @@ def test_c_export_compiles_and_matches_torch(model, tmp_path):
         s, t = np.ascontiguousarray(s), np.ascontiguousarray(t)
         c.paampc_policy(s.ctypes.data_as(dbl), t.ctypes.data_as(dbl), out.ctypes.data_as(dbl))
         assert abs(out[0] - r[0]) <= 1e-5
+
+
+def test_relu_tanh_puts_relu_first_and_tanh_last():
+    assert layer_activations("relu-tanh", 4) == ["relu", "relu", "tanh", "tanh"]
+    assert layer_activations("relu-tanh", 3) == ["relu", "tanh", "tanh"]
+    assert layer_activations("gelu", 2) == ["gelu", "gelu"]
+    with pytest.raises(ValueError, match="unknown activation"):
+        layer_activations("sigmoid", 2)
 
 
 def test_bad_training_inputs(tmp_path):

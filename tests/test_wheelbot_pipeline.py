@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 from api.app import create_app
 from services.service import ServiceSettings, SynthesisService
 from tests.test_api_jobs import wait_for
+from tests.test_api_trainings import wait_training
 
 JOB = {"system": "wheelbot", "samples": 2, "shard_size": 1, "seed": 7, "check_fraction": 0.0}
 
@@ -39,3 +40,16 @@ def test_wheelbot_job_synthesises_a_dataset(client):
     assert table.schema.field("du_dtheta").type.shape == [60, 2, 11]
     assert table.schema.field("x_opt").type.shape == [61, 10]
     assert ds["status_counts"].get("ok", 0) == 2  # measured for seed 7: both samples regular
+
+
+@pytest.mark.slow
+def test_wheelbot_training_gets_the_papers_networks(client):
+    job = wait_for(client, client.post("/api/v1/jobs", json=JOB).json()["id"], {"succeeded"})
+    res = client.post("/api/v1/trainings", json={"dataset_id": job["id"], "validation_instances": 0})
+    assert res.status_code == 201
+    opts = res.json()["options"]
+    assert opts["action_hidden"] == [100] * 4 and opts["sensitivity_hidden"] == [100] * 8
+    assert opts["activation"] == "relu-tanh"
+    # two samples are too few to train on: the run fails with the reason, stored
+    row = wait_training(client, res.json()["id"], {"succeeded", "failed"})
+    assert row["state"] == "failed" and "need at least 10" in row["error"]

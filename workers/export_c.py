@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from workers.policy import layer_activations
+
 
 def _array(name: str, values: np.ndarray) -> str:
     flat = np.asarray(values, dtype=float).ravel()
@@ -32,6 +34,7 @@ def _network(prefix: str, name: str, net: dict) -> tuple[str, str, int]:
         f"    for (i = 0; i < {widths[0]}; ++i) a[i] = in[i];",
     ]
     n_layers = len(net["weights"])
+    acts = layer_activations(net["activation"], n_layers - 1)
     for k, (w, bias) in enumerate(zip(net["weights"], net["biases"], strict=True)):
         w, bias = np.asarray(w), np.asarray(bias)
         # weights stored transposed (in × out): the inner loop runs over contiguous outputs,
@@ -40,7 +43,7 @@ def _network(prefix: str, name: str, net: dict) -> tuple[str, str, int]:
         arrays.append(_array(f"{prefix}_{name}_b{k}", bias))
         n_out, n_in = w.shape
         last = k == n_layers - 1
-        act = "z" if last else _ACT[net["activation"]]
+        act = "z" if last else _ACT[acts[k]]
         target = "out" if last else "b"
         lines += [
             f"    for (i = 0; i < {n_out}; ++i) b[i] = {prefix}_{name}_b{k}[i];",

@@ -32,6 +32,22 @@ _ACTIVATIONS = {
     "relu": lambda z: np.maximum(z, 0.0),
     "gelu": lambda z: 0.5 * z * (1.0 + np.tanh(0.7978845608028654 * (z + 0.044715 * z**3))),
 }
+ACTIVATIONS = ("tanh", "relu", "gelu", "relu-tanh")
+"""Names a network's ``activation`` may take; ``relu-tanh`` is the paper's mix (see
+:func:`layer_activations`)."""
+
+
+def layer_activations(activation: str, n_hidden: int) -> list[str]:
+    """The activation after each of ``n_hidden`` hidden layers. ``relu-tanh``: ReLU in the first
+    half, tanh in the second (the larger half when odd). The paper says only "a mixture of tanh and
+    ReLU"; ReLU layers first cut the input space into pieces cheaply, the tanh layers last keep the
+    output smooth where u* and its sensitivities are smooth."""
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {activation!r}; one of {', '.join(ACTIVATIONS)}")
+    if activation != "relu-tanh":
+        return [activation] * n_hidden
+    n_relu = n_hidden // 2
+    return ["relu"] * n_relu + ["tanh"] * (n_hidden - n_relu)
 
 
 @dataclass
@@ -52,11 +68,11 @@ class Mlp:
         )
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
-        act = _ACTIVATIONS[self.activation]
+        acts = layer_activations(self.activation, len(self.weights) - 1)
         for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             z = z @ w.T + b
-            if k < len(self.weights) - 1:
-                z = act(z)
+            if k < len(acts):
+                z = _ACTIVATIONS[acts[k]](z)
         return z
 
 
