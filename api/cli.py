@@ -132,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--instances", type=int, default=20, help="random plant instances for validation (0: none)")
 
-    robot = sub.add_parser("robot-sim", help="a simulated cartpole robot that runs episodes for a study")
+    robot = sub.add_parser("robot-sim", help="a simulated robot (the model's system) that runs episodes for a study")
     robot.add_argument("--study", required=True, help="study id")
     robot.add_argument("--url", default="http://127.0.0.1:8000", help="the service")
     robot.add_argument("--instance-seed", type=int, default=0, help="seed of the random system instance")
@@ -142,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--model",
         type=Path,
         default=Path(__file__).resolve().parents[1] / "models" / "cartpole",
-        help="model directory (default: the shipped cartpole policy)",
+        help="model directory of the study's system (default: the shipped cartpole policy)",
     )
     robot.add_argument("--client-id", default=None, help="default: robot-sim-<instance seed>")
     robot.add_argument("--token", default=None)
@@ -352,6 +352,14 @@ def _cmd_robot_sim(args: argparse.Namespace) -> int:
     with TuningClient(args.url, args.study, client_id, token=args.token) as client:
         for _ in range(args.episodes):
             trial = client.ask()
+            if set(trial.theta) != set(policy.parameter_names):
+                # the trial's lease runs out on the server: nothing is told for a wrong model
+                print(
+                    f"error: --model: {args.model} is a {policy.description['system']} policy with parameters "
+                    f"{', '.join(policy.parameter_names)}; study {args.study} tunes {', '.join(trial.theta)}",
+                    file=sys.stderr,
+                )
+                return 2
             result = robot.run(trial.theta)
             if result.crashed:
                 client.tell_failed(trial.trial_id, result.reason or "crashed")

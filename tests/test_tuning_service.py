@@ -16,6 +16,17 @@ from api.client import TuningClient
 from tests.test_serve_restart import ROOT, _free_port, _serve, _wait_up
 
 
+def _robot_sim(study: str, base: str, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "api.cli", "robot-sim", "--study", study, "--url", base, *extra],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+
+
 @pytest.mark.slow
 def test_robot_sim_concurrent_clients_and_restart(tmp_path):
     url = f"sqlite:///{tmp_path / 'jobs.db'}"
@@ -27,29 +38,13 @@ def test_robot_sim_concurrent_clients_and_restart(tmp_path):
         study = httpx.post(f"{base}/api/v1/studies", json={"seed": 5}).json()
         sid = study["id"]
         # the first trial is θ_nom; on the nominal plant the shipped policy swings up
-        res = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "api.cli",
-                "robot-sim",
-                "--study",
-                sid,
-                "--url",
-                base,
-                "--nominal",
-                "--episodes",
-                "1",
-            ],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=300,
-            env={**os.environ, "PYTHONPATH": str(ROOT)},
-        )
+        res = _robot_sim(sid, base, "--nominal", "--episodes", "1")
         assert res.returncode == 0, res.stderr
         episode = json.loads(res.stdout.splitlines()[-1])
         assert episode["trial_id"] == 0 and not episode["crashed"] and episode["reward"] > 0.6
+        wheelbot = httpx.post(f"{base}/api/v1/studies", json={"system": "wheelbot"}).json()
+        wrong = _robot_sim(wheelbot["id"], base)  # the default model is the cartpole's
+        assert wrong.returncode == 2 and "--model" in wrong.stderr and "cartpole" in wrong.stderr
         with TuningClient(base, sid, "robot-a") as a, TuningClient(base, sid, "robot-b") as b:
             ta, tb = a.ask(), b.ask()
             assert ta.trial_id != tb.trial_id and ta.theta != tb.theta
