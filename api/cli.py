@@ -107,6 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="uniform",
         help="uniform in the region, or along noisy closed-loop runs of the MPC",
     )
+    synth.add_argument(
+        "--rollout-steps",
+        type=_positive_int,
+        default=40,
+        help="closed_loop: control steps per run before a fresh state is drawn (wheelbot: 40 x 20 ms)",
+    )
     synth.add_argument("--region-lower", type=_floats, help="lower corner of the sampling box")
     synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
     synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
@@ -267,6 +273,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         region,
         args.check_fraction,
         args.sampling,
+        args.rollout_steps,
     )
     spec.validate()
     Dataset(out).create_or_verify(spec.to_json())  # refuse a mismatching directory before starting Ray

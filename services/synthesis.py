@@ -43,6 +43,8 @@ class SynthesisSpec:
     """Share of samples checked against finite differences."""
     sampling: str = "uniform"
     """uniform | closed_loop (see :class:`workers.shard.ShardSpec`)."""
+    rollout_steps: int = 40
+    """closed_loop: samples (control steps) per run before a fresh state is drawn."""
 
     def validate(self) -> None:
         system = get_system(self.system)
@@ -55,6 +57,8 @@ class SynthesisSpec:
         sampling_region(system, self.region)
         if self.sampling not in SAMPLING_MODES:
             raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
+        if self.rollout_steps <= 0:
+            raise InvalidInputError("rollout_steps", "must be a positive integer")
 
     @property
     def n_shards(self) -> int:
@@ -72,6 +76,7 @@ class SynthesisSpec:
             region=self.region,
             check_fraction=self.check_fraction,
             sampling=self.sampling,
+            rollout_steps=self.rollout_steps,
         )
 
     def to_json(self) -> dict[str, object]:

@@ -57,6 +57,9 @@ class TrainingSettings:
     sensitivity_clip: float = 2.0
     """Normalised sensitivity targets are clipped to ±this (outliers at active-set changes)."""
     weight_decay: float = 1e-4
+    augment: bool = True
+    """Add the mirror images of the training samples under the system's symmetries
+    (:attr:`System.symmetries`; exact labels, free states redrawn). No effect without any."""
     seed: int = 0
 
     def validate(self) -> None:
@@ -136,6 +139,31 @@ def load_training_data(dataset_dirs: Path | list[Path]) -> TrainingData:
         sum(p.n_rows_total for p in parts),
         sum(p.n_shards for p in parts),
     )
+
+
+def mirror_images(
+    states: np.ndarray,
+    u0: np.ndarray,
+    g0: np.ndarray,
+    system,
+    rng: np.random.Generator,
+    region: tuple[tuple[float, ...], tuple[float, ...]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The samples followed by their images under each of the system's symmetries S:
+    states S s, inputs S_u u*, sensitivities S_u ∂u*/∂θ (θ itself does not change), with the
+    free states redrawn uniformly in ``region`` (lower, upper) in the images.
+    states (M, nx), u0 (M, nu), g0 (M, nu, n_theta) → ((1 + n_sym)·M, ...) arrays."""
+    xs, us, gs = [states], [u0], [g0]
+    lo, hi = np.asarray(region[0], dtype=float), np.asarray(region[1], dtype=float)
+    for state_signs, input_signs in system.symmetries:
+        sx, su = np.asarray(state_signs, dtype=float), np.asarray(input_signs, dtype=float)
+        x = states * sx
+        for i in system.free_states:
+            x[:, i] = rng.uniform(lo[i], hi[i], len(x))
+        xs.append(x)
+        us.append(u0 * su)
+        gs.append(g0 * su[None, :, None])
+    return np.concatenate(xs), np.concatenate(us), np.concatenate(gs)
 
 
 def _mlp(n_in: int, n_out: int, net: NetworkSettings):
@@ -249,25 +277,34 @@ def train(
     meta = data.metadata
     system = get_system(meta["system"])
     angles = list(system.angle_states)
-    feats = state_features(data.states, angles)
     rng = np.random.default_rng(st.seed)
-    order = rng.permutation(len(feats))
-    n_val = max(1, round(st.val_fraction * len(feats)))
+    order = rng.permutation(len(data.states))
+    n_val = max(1, round(st.val_fraction * len(data.states)))
     va, tr = order[:n_val], order[n_val:]
+    x_tr, u_tr, g_tr = data.states[tr], data.u0[tr], data.g0[tr]
+    if st.augment and system.symmetries:
+        # after the split: an image of a held-out sample in the training set would leak it
+        region = meta.get("region") or {"lower": system.default_region.lower, "upper": system.default_region.upper}
+        x_tr, u_tr, g_tr = mirror_images(x_tr, u_tr, g_tr, system, rng, (region["lower"], region["upper"]))
+    f_tr, f_va = state_features(x_tr, angles), state_features(data.states[va], angles)
 
-    in_mean, in_scale = feats[tr].mean(0), feats[tr].std(0) + 1e-9
+    in_mean, in_scale = f_tr.mean(0), f_tr.std(0) + 1e-9
     nu, nt = data.g0.shape[1], data.g0.shape[2]
     u_mean = np.zeros(nu)
     u_scale = np.maximum(np.abs(np.asarray(system.u_min)), np.abs(np.asarray(system.u_max)))
-    g_flat = data.g0.reshape(len(feats), nu * nt)
-    g_mean, g_scale = g_flat[tr].mean(0), 3 * g_flat[tr].std(0) + 1e-12
-    z = (feats - in_mean) / in_scale
-    yu = (data.u0 - u_mean) / u_scale
-    yg = np.clip((g_flat - g_mean) / g_scale, -st.sensitivity_clip, st.sensitivity_clip)
+    g_flat_tr, g_flat_va = g_tr.reshape(len(x_tr), nu * nt), data.g0[va].reshape(len(va), nu * nt)
+    g_mean, g_scale = g_flat_tr.mean(0), 3 * g_flat_tr.std(0) + 1e-12
+
+    def targets(feats, u, g_flat):
+        yg = np.clip((g_flat - g_mean) / g_scale, -st.sensitivity_clip, st.sensitivity_clip)
+        return (feats - in_mean) / in_scale, (u - u_mean) / u_scale, yg
+
+    z_tr, yu_tr, yg_tr = targets(f_tr, u_tr, g_flat_tr)
+    z_va, yu_va, yg_va = targets(f_va, data.u0[va], g_flat_va)
 
     t0 = time.perf_counter()
-    action, hist_u = _fit(st.action, z[tr], yu[tr], z[va], yu[va], st, "action", on_epoch)
-    sens, hist_g = _fit(st.sensitivity, z[tr], yg[tr], z[va], yg[va], st, "sensitivity", on_epoch)
+    action, hist_u = _fit(st.action, z_tr, yu_tr, z_va, yu_va, st, "action", on_epoch)
+    sens, hist_g = _fit(st.sensitivity, z_tr, yg_tr, z_va, yg_va, st, "sensitivity", on_epoch)
     train_time = time.perf_counter() - t0
 
     description = {
@@ -300,6 +337,7 @@ def train(
     metrics.update(
         {
             "n_train": len(tr),
+            "n_train_augmented": len(x_tr),
             "n_val": len(va),
             "train_time_s": train_time,
             "epochs_action": len(hist_u),

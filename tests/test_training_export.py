@@ -173,3 +173,35 @@ def test_onnx_export_matches_torch(model, tmp_path):
     ref = torch_policy(model.description)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
     got = ort.InferenceSession(str(tmp_path / "m.onnx")).run(None, {"state": states, "theta": thetas})[0]
     np.testing.assert_allclose(got, ref, atol=1e-10)
+
+
+def test_mirror_images_carry_exact_labels_and_stay_out_of_the_hold_out():
+    from services.training import TrainingData, mirror_images
+    from workers.systems import get_system
+
+    wheelbot = get_system("wheelbot")
+    region = wheelbot.default_region
+    rng = np.random.default_rng(0)
+    states = np.array([region.sample(rng) for _ in range(60)])
+    # the balancing LQR respects the symmetries and ignores q_R: a label we can recompute
+    u0 = np.array([wheelbot.lqr_input(x) for x in states])
+    g0 = rng.normal(size=(60, 2, 11))
+    xs, us, gs = mirror_images(states, u0, g0, wheelbot, rng, (region.lower, region.upper))
+    assert xs.shape == (240, 10) and us.shape == (240, 2) and gs.shape == (240, 2, 11)
+    np.testing.assert_allclose(us, [wheelbot.lqr_input(x) for x in xs], atol=1e-12)
+    sx, su = (np.asarray(v, dtype=float) for v in wheelbot.symmetries[0])
+    np.testing.assert_array_equal(xs[60:120, :7], states[:, :7] * sx[:7])
+    np.testing.assert_array_equal(gs[60:120], g0 * su[None, :, None])
+    q_r = xs[60:, 7]
+    assert np.all((q_r >= region.lower[7]) & (q_r <= region.upper[7])) and not np.allclose(
+        q_r, -np.tile(states[:, 7], 3)
+    )
+
+    data = TrainingData(states, u0, g0, {"system": "wheelbot", "dt": 0.02}, 60)
+    small = TrainingSettings(
+        action=NetworkSettings((16,), "relu-tanh"), sensitivity=NetworkSettings((16,)), epochs=5, patience=5
+    )
+    model = train(data, small)
+    assert model.metrics["n_val"] == 6 and model.metrics["n_train_augmented"] == 4 * model.metrics["n_train"]
+    plain = train(data, TrainingSettings(**{**small.__dict__, "augment": False}))
+    assert plain.metrics["n_train_augmented"] == plain.metrics["n_train"] == 54

@@ -60,3 +60,21 @@ def test_a_wrong_sensitivity_is_caught_and_a_touched_bound_is_degenerate(wheelbo
     assert touched.converged
     flagged = compute_sensitivities(ocp, touched)
     assert not flagged.strict_complementarity and flagged.n_weakly_active >= 1 and not flagged.regular
+
+
+def test_mirror_images_solve_to_mirrored_inputs_and_sensitivities(wheelbot, ocp):
+    """The OCP is invariant under the declared symmetries: u*(S s) = S_u u*(s), and the same
+    for ∂u*/∂θ, which is what training relies on when it adds mirror images. The free state
+    q_R changes nothing."""
+    x = STATES["region"]
+    base = solve_sample(ocp, x, seed=0)
+    sx, su = (np.asarray(v, dtype=float) for v in wheelbot.symmetries[1])
+    image = solve_sample(ocp, sx * x, seed=0)
+    assert base.status is SampleStatus.OK and image.status is SampleStatus.OK
+    assert image.cost == pytest.approx(base.cost, rel=1e-9)
+    np.testing.assert_allclose(image.u_opt[0], su * base.u_opt[0], atol=1e-7)
+    scale = np.max(np.abs(base.du_dtheta[0]), axis=0)
+    np.testing.assert_allclose(image.du_dtheta[0] / scale, su[:, None] * base.du_dtheta[0] / scale, atol=1e-6)
+    moved = x.copy()
+    moved[wheelbot.free_states[0]] += 2.0
+    np.testing.assert_allclose(solve_sample(ocp, moved, seed=0).u_opt[0], base.u_opt[0], atol=1e-7)

@@ -166,3 +166,30 @@ def test_parameter_metadata(wheelbot):
     lo = np.array([p.physical_min for p in wheelbot.parameters])
     assert np.all(draws >= lo) and np.all(np.abs(draws - wheelbot.theta_nominal) <= wheelbot.theta_bound + 1e-15)
     assert np.any(draws[:, 9] == lo[9])  # fric_magn's range reaches below 0: clipped to its physical minimum
+
+
+def test_declared_symmetries_hold_on_the_dynamics_for_any_parameters(wheelbot):
+    x_sym, u_sym, t_sym = ca.SX.sym("x", 10), ca.SX.sym("u", 2), ca.SX.sym("t", 11)
+    f = ca.Function("f", [x_sym, u_sym, t_sym], [wheelbot.dynamics(x_sym, u_sym, t_sym)])
+    rng = np.random.default_rng(4)
+    assert len(wheelbot.symmetries) == 3
+    for theta in (wheelbot.theta_nominal, PRIOR, wheelbot.random_instance(rng)):
+        for _ in range(3):
+            x = rng.uniform(-1.0, 1.0, size=10) * np.array([3, 0.5, 0.5, 5, 5, 5, 10, 10, 50, 300])
+            u = rng.uniform(-0.35, 0.35, size=2)
+            fx = np.asarray(f(x, u, theta)).ravel()
+            for sx, su in wheelbot.symmetries:
+                sx, su = np.asarray(sx), np.asarray(su)
+                np.testing.assert_allclose(np.asarray(f(sx * x, su * u, theta)).ravel(), sx * fx, rtol=1e-12, atol=1e-9)
+    # a sign pattern that is not a symmetry fails the same check: the test can tell
+    flip_roll = np.ones(10)
+    flip_roll[[1, 4]] = -1
+    x = np.array([0.2, 0.1, 0.1, 1.0, 0.5, 0.3, 0.0, 0.0, 2.0, 40.0])
+    u = np.array([0.1, -0.05])
+    fx = np.asarray(f(x, u, wheelbot.theta_nominal)).ravel()
+    assert np.max(np.abs(np.asarray(f(flip_roll * x, u, wheelbot.theta_nominal)).ravel() - flip_roll * fx)) > 1e-3
+    # the balancing LQR (the OCP's terminal cost) respects them too: K S_b = S_u K
+    _, k = wheelbot.lqr
+    for sx, su in wheelbot.symmetries:
+        sb = np.asarray(sx, dtype=float)[wheelbot.balance_states]
+        np.testing.assert_allclose(k * sb[None, :], np.asarray(su, dtype=float)[:, None] * k, atol=1e-9)

@@ -131,6 +131,13 @@ class System(ABC):
     plant_integrator: str = "rk4"
     """How :class:`workers.episode.Plant` simulates: ``rk4`` (fixed step) or ``cvodes``
     (adaptive BDF, for stiff dynamics)."""
+    symmetries: tuple[tuple[tuple[float, ...], tuple[float, ...]], ...] = ()
+    """Reflections (state signs (nx,), input signs (nu,)) that leave the whole OCP invariant
+    (dynamics for every θ, cost, constraints): u*(S s; θ) = S_u u*(s; θ), hence also
+    ∂u*/∂θ(S s) = S_u ∂u*/∂θ(s). Training adds the mirror images of its samples."""
+    free_states: tuple[int, ...] = ()
+    """States u* does not depend on (cyclic and absent from cost and constraints). Training
+    redraws them in the mirror images, so that the networks learn to ignore them."""
 
     @property
     def nx(self) -> int:

@@ -243,6 +243,16 @@ class Wheelbot(System):
     )
     angle_states = ()  # ψ − ψ_ref is not wrapped (as on the robot); φ, θ stay small
     plant_integrator = "cvodes"
+    # The model's three reflections (found by checking all 128 sign patterns of (q, q̇, u) on
+    # the dynamics; the diagonal cost, LQR terminal cost and symmetric limits keep them):
+    # tilt (φ, θ, q_W, q_R and both torques flip), pitch-yaw (ψ, θ, q_W, τ_W) and roll-yaw
+    # (ψ, φ, q_R, τ_R). Coordinates flip with their rates.
+    symmetries = (
+        ((1, -1, -1, 1, -1, -1, -1, -1, -1, -1), (-1, -1)),
+        ((-1, 1, -1, -1, 1, -1, -1, 1, -1, 1), (-1, 1)),
+        ((-1, -1, 1, -1, -1, 1, 1, -1, 1, -1), (1, -1)),
+    )
+    free_states = (7,)  # q_R: cyclic, unweighted (Q = 0) and not in the LQR terminal cost
 
     # Q: yaw error dominates (the task), tilt next; wheel angle keeps the robot in place;
     # wheel speeds lightly, so that the reaction wheel does not spin up without bound.
