@@ -128,7 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--out", type=Path, required=True, help="model directory to write")
     tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--epochs", type=_positive_int, default=400)
+    tr.add_argument("--epochs", type=_positive_int, default=400, help="upper bound per network")
+    tr.add_argument("--batch-size", type=_positive_int, default=512, help="small datasets want 32-64")
+    tr.add_argument("--patience", type=_positive_int, default=40, help="early stopping: epochs without improvement")
     tr.add_argument("--action-hidden", type=_widths, help="e.g. 64,64,64,64 (default: the system's; wheelbot 100 x 4)")
     tr.add_argument("--sensitivity-hidden", type=_widths, help="default: the system's (wheelbot 100 x 8)")
     tr.add_argument(
@@ -314,6 +316,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             args.sensitivity_hidden or sens.hidden, args.activation or sens.activation, sens.lr
         ),
         epochs=args.epochs,
+        batch_size=args.batch_size,
+        patience=args.patience,
         seed=args.seed,
     )
     settings.validate()

@@ -95,6 +95,10 @@ def test_train_writes_a_model_directory(tmp_path):
         "8",
         "--sensitivity-hidden",
         "8",
+        "--batch-size",
+        "4",
+        "--patience",
+        "3",
         "--instances",
         "1",
     )
@@ -103,3 +107,4 @@ def test_train_writes_a_model_directory(tmp_path):
     assert report["metrics"]["n_train"] >= 9 and "instances_theta_true" in report["validation"]
     model = json.loads((tmp_path / "m" / "model.json").read_text())
     assert model["provenance"]["datasets"] == [str((tmp_path / "ds").resolve())]
+    assert model["settings"]["batch_size"] == 4 and model["settings"]["patience"] == 3
