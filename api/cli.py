@@ -138,6 +138,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["tanh", "relu", "gelu", "relu-tanh"],
         help="default: the system's (cartpole tanh, wheelbot relu-tanh)",
     )
+    tr.add_argument(
+        "--linear-skip",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="add a linear map of the state to both networks (default: the system's)",
+    )
     tr.add_argument("--instances", type=int, default=20, help="random plant instances for validation (0: none)")
 
     robot = sub.add_parser("robot-sim", help="a simulated robot (the model's system) that runs episodes for a study")
@@ -311,9 +317,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
     data = load_training_data(args.dataset)
     action, sens = network_defaults(data.metadata["system"])
     settings = TrainingSettings(
-        action=NetworkSettings(args.action_hidden or action.hidden, args.activation or action.activation, action.lr),
+        action=NetworkSettings(
+            args.action_hidden or action.hidden,
+            args.activation or action.activation,
+            action.lr,
+            action.skip if args.linear_skip is None else args.linear_skip,
+        ),
         sensitivity=NetworkSettings(
-            args.sensitivity_hidden or sens.hidden, args.activation or sens.activation, sens.lr
+            args.sensitivity_hidden or sens.hidden,
+            args.activation or sens.activation,
+            sens.lr,
+            sens.skip if args.linear_skip is None else args.linear_skip,
         ),
         epochs=args.epochs,
         batch_size=args.batch_size,

@@ -180,6 +180,9 @@ class TrainingCreate(Strict):
         None, min_length=1, max_length=32, description="None: the system's (cartpole 64 x 6, wheelbot 100 x 8)"
     )
     action_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
+    linear_skip: bool | None = Field(
+        None, description="a linear map of the state added to both networks' outputs; None: the system's"
+    )
     sensitivity_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
     validation_instances: int = Field(20, ge=0, le=1000, description="random plant instances, (b) and (c)")
     validation_states: int = Field(10, ge=0, le=1000, description="random initial states on the nominal plant")

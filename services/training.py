@@ -35,6 +35,10 @@ class NetworkSettings:
     :func:`workers.policy.layer_activations`)."""
     lr: float = 3e-3
     """AdamW learning rate (cosine-decayed to 5% over ``epochs``)."""
+    skip: bool = False
+    """Add a linear map of the input to the output (zero at the start). Not in the paper: it lets
+    a small dataset fix the local linear feedback that balancing needs, which the layers alone
+    learn only from many samples near the equilibrium."""
 
 
 @dataclass(frozen=True)
@@ -176,7 +180,21 @@ def _mlp(n_in: int, n_out: int, net: NetworkSettings):
         layers += [torch.nn.Linear(width, h), act[name]()]
         width = h
     layers.append(torch.nn.Linear(width, n_out))
-    return torch.nn.Sequential(*layers).double()
+    body = torch.nn.Sequential(*layers).double()
+    if not net.skip:
+        return body
+
+    class SkipMlp(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.body = body
+            self.skip = torch.nn.Linear(n_in, n_out, bias=False).double()
+            torch.nn.init.zeros_(self.skip.weight)
+
+        def forward(self, z):
+            return self.body(z) + self.skip(z)
+
+    return SkipMlp()
 
 
 def _loss(kind: str):
@@ -244,11 +262,15 @@ def _fit(
 def _layers(model) -> dict:
     import torch
 
-    linear = [m for m in model if isinstance(m, torch.nn.Linear)]
-    return {
+    body = model if isinstance(model, torch.nn.Sequential) else model.body
+    linear = [m for m in body if isinstance(m, torch.nn.Linear)]
+    out = {
         "weights": [m.weight.detach().numpy().tolist() for m in linear],
         "biases": [m.bias.detach().numpy().tolist() for m in linear],
     }
+    if body is not model:
+        out["skip"] = model.skip.weight.detach().numpy().tolist()
+    return out
 
 
 @dataclass
@@ -385,12 +407,16 @@ def torch_policy(description: dict):
     def build(net: dict):
         hidden = tuple(len(b) for b in net["biases"][:-1])
         n_in = len(net["weights"][0][0])
-        model = _mlp(n_in, len(net["biases"][-1]), NetworkSettings(hidden, net["activation"]))
-        linear = [m for m in model if isinstance(m, torch.nn.Linear)]
+        skip = net.get("skip") is not None
+        model = _mlp(n_in, len(net["biases"][-1]), NetworkSettings(hidden, net["activation"], skip=skip))
+        body = model.body if skip else model
+        linear = [m for m in body if isinstance(m, torch.nn.Linear)]
         with torch.no_grad():
             for m, w, b in zip(linear, net["weights"], net["biases"], strict=True):
                 m.weight.copy_(torch.tensor(w, dtype=torch.float64))
                 m.bias.copy_(torch.tensor(b, dtype=torch.float64))
+            if skip:
+                model.skip.weight.copy_(torch.tensor(net["skip"], dtype=torch.float64))
         return model
 
     class Ampc(torch.nn.Module):

@@ -41,6 +41,7 @@ def with_network_defaults(options: dict, system: str) -> dict:
         "sensitivity_hidden": list(sens.hidden),
         "action_lr": action.lr,
         "sensitivity_lr": sens.lr,
+        "linear_skip": action.skip,
     }
     return {**options, **{k: v for k, v in filled.items() if options.get(k) is None}}
 
@@ -54,9 +55,17 @@ def run_training(dataset_dir: str, options: dict, out_dir: str) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     settings = TrainingSettings(
-        action=NetworkSettings(tuple(options["action_hidden"]), options["activation"], options["action_lr"]),
+        action=NetworkSettings(
+            tuple(options["action_hidden"]),
+            options["activation"],
+            options["action_lr"],
+            options.get("linear_skip") or False,
+        ),
         sensitivity=NetworkSettings(
-            tuple(options["sensitivity_hidden"]), options["activation"], options["sensitivity_lr"]
+            tuple(options["sensitivity_hidden"]),
+            options["activation"],
+            options["sensitivity_lr"],
+            options.get("linear_skip") or False,
         ),
         epochs=options["epochs"],
         batch_size=options["batch_size"],

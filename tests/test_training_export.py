@@ -29,7 +29,8 @@ def dataset_dir(tmp_path_factory):
 
 
 SMALL_NETS = TrainingSettings(
-    action=NetworkSettings((32, 32)),
+    # a linear skip on Ũ, so that every evaluator below is checked with and without one
+    action=NetworkSettings((32, 32), skip=True),
     # the paper's mix on G̃, so that every evaluator below is checked on ReLU and tanh layers
     sensitivity=NetworkSettings((32, 32, 32), "relu-tanh"),
     epochs=300,

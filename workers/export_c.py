@@ -58,6 +58,16 @@ def _network(prefix: str, name: str, net: dict) -> tuple[str, str, int]:
         ]
         if not last:
             lines.append(f"    for (i = 0; i < {n_out}; ++i) a[i] = b[i];")
+    if net.get("skip") is not None:
+        skip = np.asarray(net["skip"])
+        n_out, n_in = skip.shape
+        arrays.append(_array(f"{prefix}_{name}_skip", skip.T))
+        lines += [
+            f"    for (j = 0; j < {n_in}; ++j) {{",
+            "        const REAL xj = in[j];",
+            f"        for (i = 0; i < {n_out}; ++i) out[i] += {prefix}_{name}_skip[j * {n_out} + i] * xj;",
+            "    }",
+        ]
     lines.append("}")
     return "".join(arrays), "\n".join(lines) + "\n", widths[0]
 

@@ -52,12 +52,15 @@ def layer_activations(activation: str, n_hidden: int) -> list[str]:
 
 @dataclass
 class Mlp:
-    """Dense layers; ``activation`` after every layer but the last."""
+    """Dense layers; ``activation`` after every layer but the last; optionally plus a linear
+    map of the input (``skip``), so that the layers learn what is not linear."""
 
     weights: list[np.ndarray]
     """Per layer (out, in)."""
     biases: list[np.ndarray]
     activation: str
+    skip: np.ndarray | None = None
+    """(out, in) weight of the linear skip connection; None: none."""
 
     @classmethod
     def from_description(cls, d: dict) -> Mlp:
@@ -65,15 +68,17 @@ class Mlp:
             [np.asarray(w, dtype=float) for w in d["weights"]],
             [np.asarray(b, dtype=float) for b in d["biases"]],
             d["activation"],
+            None if d.get("skip") is None else np.asarray(d["skip"], dtype=float),
         )
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
         acts = layer_activations(self.activation, len(self.weights) - 1)
+        y = z
         for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            z = z @ w.T + b
+            y = y @ w.T + b
             if k < len(acts):
-                z = _ACTIVATIONS[acts[k]](z)
-        return z
+                y = _ACTIVATIONS[acts[k]](y)
+        return y if self.skip is None else y + z @ self.skip.T
 
 
 class AmpcPolicy:
