@@ -103,10 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     synth.add_argument(
         "--sampling",
-        choices=["uniform", "closed_loop"],
+        choices=["uniform", "closed_loop", "policy"],
         default="uniform",
-        help="uniform in the region, or along noisy closed-loop runs of the MPC",
+        help="uniform in the region, along noisy closed-loop runs of the MPC, or of --policy-model (DAgger)",
     )
+    synth.add_argument("--policy-model", help="--sampling policy: the model directory whose policy drives the runs")
     synth.add_argument(
         "--rollout-steps",
         type=_positive_int,
@@ -282,6 +283,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         args.check_fraction,
         args.sampling,
         args.rollout_steps,
+        None if args.policy_model is None else str(Path(args.policy_model).resolve()),
     )
     spec.validate()
     Dataset(out).create_or_verify(spec.to_json())  # refuse a mismatching directory before starting Ray

@@ -19,7 +19,7 @@ import ray
 
 from services.dataset_store import Dataset, ManifestEntry
 from workers.errors import InvalidInputError
-from workers.shard import SAMPLING_MODES, ShardSpec, run_shard, sampling_region
+from workers.shard import SAMPLING_MODES, ShardSpec, load_model_description, run_shard, sampling_region
 from workers.systems import get_system
 
 
@@ -44,7 +44,9 @@ class SynthesisSpec:
     sampling: str = "uniform"
     """uniform | closed_loop (see :class:`workers.shard.ShardSpec`)."""
     rollout_steps: int = 40
-    """closed_loop: samples (control steps) per run before a fresh state is drawn."""
+    """closed_loop, policy: samples (control steps) per run before a fresh state is drawn."""
+    policy_model: str | None = None
+    """policy: the model (directory or model.json) whose π(s, θ_nom) drives the runs."""
 
     def validate(self) -> None:
         system = get_system(self.system)
@@ -59,6 +61,12 @@ class SynthesisSpec:
             raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
         if self.rollout_steps <= 0:
             raise InvalidInputError("rollout_steps", "must be a positive integer")
+        if (self.sampling == "policy") != (self.policy_model is not None):
+            raise InvalidInputError("policy_model", "is given exactly when sampling is policy")
+        if self.policy_model is not None:
+            model = load_model_description(self.policy_model)
+            if model.get("system") != self.system:
+                raise InvalidInputError("policy_model", f"is a {model.get('system')} model, not {self.system}")
 
     @property
     def n_shards(self) -> int:
@@ -77,6 +85,7 @@ class SynthesisSpec:
             check_fraction=self.check_fraction,
             sampling=self.sampling,
             rollout_steps=self.rollout_steps,
+            policy_model=self.policy_model,
         )
 
     def to_json(self) -> dict[str, object]:

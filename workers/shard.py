@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -20,12 +21,13 @@ import workers
 from workers.episode import Plant
 from workers.errors import InvalidInputError
 from workers.ocp import ParametricOcp
+from workers.policy import AmpcPolicy
 from workers.sample import FD_TOLERANCE, SampleResult, SampleStatus, solve_sample
 from workers.systems import get_system
 from workers.systems.base import SamplingRegion, System
 
 SCHEMA_VERSION = 1
-SAMPLING_MODES = ("uniform", "closed_loop")
+SAMPLING_MODES = ("uniform", "closed_loop", "policy")
 """Version of the sample-row layout below; stored in the schema metadata."""
 
 
@@ -54,6 +56,9 @@ class ShardSpec:
     sampling: str = "uniform"
     """uniform: every state uniform in the region. closed_loop: states along noisy closed-loop
     runs of the MPC itself (see :func:`closed_loop_states`), where its policy will be used."""
+    policy_model: str | None = None
+    """policy: path of the model.json whose π(s, θ_nom) drives the runs (DAgger: the MPC labels
+    the states the learned policy visits, where its own errors take it)."""
     rollout_steps: int = 40
     """closed_loop: samples per run before a fresh initial state is drawn (40 × 0.1 s = 4 s)."""
     input_noise: float | None = None
@@ -163,7 +168,12 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         "horizon": n,
         "solver_options": ocp.settings.as_dict(),
         "region": {"lower": list(region.lower), "upper": list(region.upper)},
-        "sampling": {"mode": spec.sampling, "rollout_steps": spec.rollout_steps, "input_noise": spec.noise_std(sys)},
+        "sampling": {
+            "mode": spec.sampling,
+            "rollout_steps": spec.rollout_steps,
+            "input_noise": spec.noise_std(sys),
+            "policy_model": spec.policy_model,
+        },
         "job_id": spec.job_id,
         "seed": spec.seed,
         "code_version": workers.__version__,
@@ -205,6 +215,27 @@ def rows_to_table(schema: pa.Schema, spec: ShardSpec, results: list[SampleResult
     return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema)
 
 
+def _driving_policy(spec: ShardSpec) -> Callable[[np.ndarray], np.ndarray] | None:
+    """π(·, θ_nom) of ``spec.policy_model`` for policy sampling; None for the other modes."""
+    if spec.sampling != "policy":
+        return None
+    if not spec.policy_model:
+        raise InvalidInputError("policy_model", "policy sampling needs the model that drives the runs")
+    policy = AmpcPolicy(load_model_description(spec.policy_model))
+    if policy.description["system"] != spec.system:
+        raise InvalidInputError("policy_model", f"is a {policy.description['system']} model, not {spec.system}")
+    return lambda x: policy(x, None)
+
+
+def load_model_description(path: str) -> dict:
+    """A model description from a model directory or its model.json."""
+    file = Path(path) / "model.json" if Path(path).is_dir() else Path(path)
+    try:
+        return json.loads(file.read_text())
+    except (OSError, ValueError) as exc:
+        raise InvalidInputError("policy_model", f"cannot read a model at {path}: {exc}") from None
+
+
 def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) -> tuple[pa.Table, ShardResult]:
     """Solve every sample of a shard; returns its table and summary.
 
@@ -218,7 +249,8 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
     results: list[SampleResult] = []
     if spec.sampling not in SAMPLING_MODES:
         raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
-    plant = Plant(sys, control_dt=ocp.settings.dt) if spec.sampling == "closed_loop" else None
+    plant = Plant(sys, control_dt=ocp.settings.dt) if spec.sampling != "uniform" else None
+    driver = _driving_policy(spec)
     lo, hi = np.asarray(sys.u_min), np.asarray(sys.u_max)
     for i in range(spec.n_samples):
         if should_stop is not None and should_stop():
@@ -226,10 +258,11 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
         k = spec.first_sample + i
         rng = sample_rng(spec.seed, k)
         x0 = region.sample(rng)
-        if plant is not None and i % spec.rollout_steps and results and results[-1].u_opt is not None:
-            # continue the run: the plant under the previous sample's first input plus noise
-            prev = results[-1]
-            u = np.clip(prev.u_opt[0] + rng.normal(0.0, spec.noise_std(sys), size=sys.nu), lo, hi)
+        prev = results[-1] if results else None
+        if plant is not None and i % spec.rollout_steps and prev is not None and (driver or prev.u_opt is not None):
+            # continue the run: the plant under the MPC's (or the driving policy's) input plus noise
+            u_run = driver(prev.x0) if driver else prev.u_opt[0]
+            u = np.clip(u_run + rng.normal(0.0, spec.noise_std(sys), size=sys.nu), lo, hi)
             x_next = plant.step(prev.x0, u)
             for a in sys.angle_states:  # the OCP is 2π-periodic in its angles: keep them in [-π, π)
                 x_next[a] = (x_next[a] + np.pi) % (2 * np.pi) - np.pi

@@ -1,0 +1,57 @@
+"""Closed-loop and policy (DAgger) sampling: every state of a run is the plant's step from the
+previous sample under the MPC's input, or the driving policy's, plus the sample's own noise."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.synthesis import SynthesisSpec
+from workers.episode import Plant
+from workers.errors import InvalidInputError
+from workers.policy import AmpcPolicy
+from workers.shard import ShardSpec, load_model_description, run_shard, sample_rng
+from workers.systems import get_system
+
+CARTPOLE_MODEL = Path(__file__).resolve().parents[1] / "models" / "cartpole"
+
+
+def _next_state(system, spec: ShardSpec, k: int, x_prev: np.ndarray, u_run: np.ndarray) -> np.ndarray:
+    rng = sample_rng(spec.seed, k)
+    spec.sampling_region(system).sample(rng)  # the draw a fresh run would have used
+    u = np.clip(u_run + rng.normal(0.0, spec.noise_std(system), size=system.nu), system.u_min, system.u_max)
+    x = Plant(system, control_dt=system.ocp_settings.dt).step(x_prev, u)
+    for a in system.angle_states:
+        x[a] = (x[a] + np.pi) % (2 * np.pi) - np.pi
+    return x
+
+
+@pytest.mark.parametrize("mode", ["closed_loop", "policy"])
+def test_runs_follow_the_plant_under_the_driving_input(mode):
+    system = get_system("cartpole")
+    model = str(CARTPOLE_MODEL) if mode == "policy" else None
+    spec = ShardSpec("s", 0, 0, 4, seed=3, sampling=mode, rollout_steps=3, policy_model=model, check_fraction=0.0)
+    table, _ = run_shard(spec)
+    x0 = table.column("x0").combine_chunks().to_numpy_ndarray()
+    u = table.column("u_opt").combine_chunks().to_numpy_ndarray()[:, 0, :]
+    policy = AmpcPolicy(load_model_description(str(CARTPOLE_MODEL)))
+    for k in (1, 2):
+        driver = policy(x0[k - 1], None) if mode == "policy" else u[k - 1]
+        np.testing.assert_allclose(x0[k], _next_state(system, spec, k, x0[k - 1], driver), atol=1e-12)
+    # the fourth sample starts a fresh run: a state of the region, not a step of the third
+    rng = sample_rng(spec.seed, 3)
+    np.testing.assert_array_equal(x0[3], spec.sampling_region(system).sample(rng))
+
+
+def test_policy_sampling_needs_a_model_of_the_same_system(tmp_path):
+    with pytest.raises(InvalidInputError) as err:
+        SynthesisSpec("j", "cartpole", 4, 2, sampling="policy").validate()
+    assert err.value.field == "policy_model"
+    with pytest.raises(InvalidInputError, match="cannot read a model"):
+        SynthesisSpec("j", "cartpole", 4, 2, sampling="policy", policy_model=str(tmp_path)).validate()
+    with pytest.raises(InvalidInputError, match="cartpole model, not wheelbot"):
+        SynthesisSpec("j", "wheelbot", 4, 2, sampling="policy", policy_model=str(CARTPOLE_MODEL)).validate()
+    with pytest.raises(InvalidInputError, match="exactly when"):
+        SynthesisSpec("j", "cartpole", 4, 2, policy_model=str(CARTPOLE_MODEL)).validate()
