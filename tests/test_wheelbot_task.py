@@ -101,7 +101,10 @@ def test_simulated_wheelbot_runs_the_task_and_crash_scores_minus_one(wheelbot):
     tilted = task_for("wheelbot").run(robot.plant, lambda s: np.array([0.35, 0.35]), duration_s=5.0)
     assert tilted.stopped and task_for("wheelbot").outcome(tilted).reward == -1.0
     assert tilted.states.shape[0] < 250  # stopped at the crash, not simulated on
+    upright = task_for("wheelbot").metrics(tilted)["upright_s"]
+    assert upright == pytest.approx((tilted.states.shape[0] - 1) * 0.02) and upright < 5.0
     report = validate_closed_loop(policy.description, ValidationSettings(instances=1, random_states=0, duration_s=6.0))
     assert report["nominal_upright"]["success_rate"] == 0.0  # it never reaches the +π/2 setpoint
     assert report["nominal_upright"]["mean_settled_yaw_error"] > 0.5
+    assert report["nominal_upright"]["mean_upright_s"] == pytest.approx(6.0)  # no crash: the whole episode
     assert report["instances_theta_true"]["episodes"] == 1

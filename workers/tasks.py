@@ -123,10 +123,15 @@ class WheelbotYawSteps(EpisodeTask):
         return self.metrics(episode)["settled_yaw_error"] < self.success_yaw_error
 
     def metrics(self, episode: Episode) -> dict[str, float]:
-        """settled_yaw_error [rad] (see :func:`wheelbot.settled_yaw_error`); NaN after a crash."""
+        """settled_yaw_error [rad] (see :func:`wheelbot.settled_yaw_error`), NaN after a crash;
+        upright_s: time until the crash (the whole episode without one) [s]."""
+        upright = (len(episode.states) - 1) * episode.dt
         if episode.diverged or wheelbot.crashed(episode.states):
-            return {"settled_yaw_error": float("nan")}
-        return {"settled_yaw_error": wheelbot.settled_yaw_error(episode.states, episode.references, episode.dt)}
+            return {"settled_yaw_error": float("nan"), "upright_s": upright}
+        return {
+            "settled_yaw_error": wheelbot.settled_yaw_error(episode.states, episode.references, episode.dt),
+            "upright_s": upright,
+        }
 
 
 _TASKS: dict[str, type[EpisodeTask]] = {"cartpole": CartpoleSwingUp, "wheelbot": WheelbotYawSteps}
