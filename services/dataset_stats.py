@@ -7,6 +7,8 @@ dataset of millions of rows is summarised without loading its trajectories or se
 from __future__ import annotations
 
 import json
+import threading
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -16,6 +18,12 @@ import pyarrow.parquet as pq
 from services.dataset_store import Dataset
 
 COLUMNS = ["x0", "status", "iterations", "solve_time_s"]
+CACHE_SIZE = 64
+"""Histogram results kept in memory. A committed shard never changes (first commit wins), so
+the committed shard files determine the result: the dashboard's polls of a dataset re-read
+nothing until a shard commits."""
+_cache: OrderedDict[tuple, dict] = OrderedDict()
+_cache_lock = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -53,6 +61,20 @@ def dataset_histograms(ds: Dataset, bins: int = 20) -> dict:
     entries = ds.manifest()
     if not entries:
         return {"rows": 0, "accepted": 0, "states": [], "solve": []}
+    key = (str(ds.root), bins, tuple((i, str(ds.shard_path(entries[i]))) for i in sorted(entries)))
+    with _cache_lock:
+        if key in _cache:
+            _cache.move_to_end(key)
+            return _cache[key]
+    result = _compute(ds, entries, bins)
+    with _cache_lock:
+        _cache[key] = result
+        while len(_cache) > CACHE_SIZE:
+            _cache.popitem(last=False)
+    return result
+
+
+def _compute(ds: Dataset, entries: dict, bins: int) -> dict:
     tables = [pq.read_table(ds.shard_path(entries[i]), columns=COLUMNS) for i in sorted(entries)]
     schema = pq.read_schema(ds.shard_path(entries[min(entries)]))
     meta = json.loads(schema.metadata.get(b"paampc", b"{}"))

@@ -76,3 +76,23 @@ def test_bad_region_is_rejected():
     with pytest.raises(InvalidInputError) as err:
         run_shard(ShardSpec("t", 0, 0, 1, 0, region=((0.1, -1, -1, -1), (-0.1, 1, 1, 1))))
     assert err.value.field == "region.x" and "below" in err.value.reason
+
+
+def test_histograms_are_kept_until_a_shard_commits(shard, tmp_path):
+    from services.dataset_stats import dataset_histograms
+
+    table, summary = shard
+    ds = Dataset(tmp_path / "ds")
+    ds.create_or_verify({"samples": 6})
+    ds.commit_shard(0, table, summary.to_json())
+    first = dataset_histograms(ds, bins=5)
+    assert first["rows"] == 3 and len(first["states"]) == 4
+    path = ds.shard_path(ds.manifest()[0])
+    moved = path.with_suffix(".away")
+    path.rename(moved)  # a poll with nothing new committed reads no shard file
+    try:
+        assert dataset_histograms(ds, bins=5) == first
+    finally:
+        moved.rename(path)
+    ds.commit_shard(1, table, summary.to_json())
+    assert dataset_histograms(ds, bins=5)["rows"] == 6  # a new shard is counted at once
