@@ -355,7 +355,7 @@ def train(
         "settings": _settings_json(st),
         "provenance": provenance or {},
     }
-    metrics = held_out_metrics(description, data.states[va], data.u0[va], data.g0[va])
+    metrics = held_out_metrics(description, data.states[va], data.u0[va], data.g0[va], (u_tr, g_tr))
     metrics.update(
         {
             "n_train": len(tr),
@@ -377,19 +377,28 @@ def _settings_json(st: TrainingSettings) -> dict:
     return data
 
 
-def held_out_metrics(description: dict, states: np.ndarray, u0: np.ndarray, g0: np.ndarray) -> dict:
-    """RMSE of Ũ and G̃ on held-out samples, absolute and relative to the targets' std."""
+def held_out_metrics(
+    description: dict,
+    states: np.ndarray,
+    u0: np.ndarray,
+    g0: np.ndarray,
+    reference: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict:
+    """RMSE of Ũ and G̃ on held-out samples, absolute and relative to the std of ``reference``
+    (u0 (M, nu), g0 (M, nu, n_theta): the training targets; default the held-out ones). The
+    training split's spread is the yardstick: a hold-out of a few rows has next to none."""
     from workers.policy import AmpcPolicy
 
+    ref_u, ref_g = reference if reference is not None else (u0, g0)
     pol = AmpcPolicy(description)
     eu = pol.nominal_action(states) - u0
     eg = pol.sensitivity(states) - g0
     rmse_u = float(np.sqrt(np.mean(eu**2)))
     rmse_g = np.sqrt(np.mean(eg**2, axis=(0, 1)))
-    std_g = g0.std(axis=(0, 1)) + 1e-12
+    std_g = ref_g.std(axis=(0, 1)) + 1e-12
     return {
         "rmse_u": rmse_u,
-        "rmse_u_rel": rmse_u / float(u0.std() + 1e-12),
+        "rmse_u_rel": rmse_u / float(ref_u.std() + 1e-12),
         "rmse_g": dict(zip(description["parameter_names"], rmse_g.tolist(), strict=True)),
         "rmse_g_rel": dict(zip(description["parameter_names"], (rmse_g / std_g).tolist(), strict=True)),
     }

@@ -206,3 +206,15 @@ def test_mirror_images_carry_exact_labels_and_stay_out_of_the_hold_out():
     assert model.metrics["n_val"] == 6 and model.metrics["n_train_augmented"] == 4 * model.metrics["n_train"]
     plain = train(data, TrainingSettings(**{**small.__dict__, "augment": False}))
     assert plain.metrics["n_train_augmented"] == plain.metrics["n_train"] == 54
+
+
+def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, model):
+    from services.training import held_out_metrics
+
+    data = load_training_data(dataset_dir)
+    two = slice(0, 2)
+    tiny = held_out_metrics(model.description, data.states[two], data.u0[two], data.g0[two], (data.u0, data.g0))
+    assert tiny["rmse_u_rel"] == pytest.approx(tiny["rmse_u"] / data.u0.std())
+    # against two held-out rows' own spread the same error looks arbitrarily large or small
+    alone = held_out_metrics(model.description, data.states[:1], data.u0[:1], data.g0[:1])
+    assert alone["rmse_u_rel"] > 1e6 * tiny["rmse_u_rel"] or alone["rmse_u"] == 0
