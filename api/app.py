@@ -53,6 +53,8 @@ def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -
         seed=job.seed,
         check_fraction=job.check_fraction,
         sampling=job.sampling,
+        rollout_steps=job.rollout_steps,
+        policy_model=job.policy_model,
         priority=job.priority,
         region=job.region,
         options=job.options or {},
@@ -93,7 +95,9 @@ def submit_job(
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ) -> JobOut:
     """Queue a synthesis job. With an ``Idempotency-Key`` a repeat returns the first job (200)."""
-    job, created = service.jobs.create_job(body.store_spec(), str(service.store_root), idempotency_key)
+    job, created = service.jobs.create_job(
+        service.job_spec(body.store_spec()), str(service.store_root), idempotency_key
+    )
     if not created:
         response.status_code = 200
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"

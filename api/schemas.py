@@ -52,8 +52,13 @@ class JobCreate(Strict):
     seed: int = Field(0, ge=0, lt=2**31, description="seed of the whole job")
     region: Region | None = Field(None, description="sampling box; default: the system's")
     check_fraction: float = Field(0.05, ge=0.0, le=1.0, description="share of samples checked by finite differences")
-    sampling: Literal["uniform", "closed_loop"] = Field(
-        "uniform", description="uniform in the region, or along noisy closed-loop runs of the MPC"
+    sampling: Literal["uniform", "closed_loop", "policy"] = Field(
+        "uniform",
+        description="uniform in the region, along noisy closed-loop runs of the MPC, or of a trained model (DAgger)",
+    )
+    rollout_steps: int = Field(40, ge=1, le=100_000, description="closed_loop, policy: control steps per run")
+    policy_model_id: str | None = Field(
+        None, max_length=64, description="policy: the model whose π(s, θ_nom) drives the runs"
     )
     priority: int = Field(
         0, ge=-100, le=100, description="higher runs first; equal priorities are first come first served"
@@ -79,6 +84,12 @@ class JobCreate(Strict):
         data = self.model_dump()
         data["options"] = self.options.overrides()
         return data
+
+    @model_validator(mode="after")
+    def _policy_model_with_policy_sampling(self) -> JobCreate:
+        if (self.sampling == "policy") != (self.policy_model_id is not None):
+            raise ValueError("policy_model_id is given exactly when sampling is policy")
+        return self
 
 
 class JobProgressOut(BaseModel):
@@ -115,6 +126,8 @@ class JobOut(BaseModel):
     seed: int
     check_fraction: float
     sampling: str
+    rollout_steps: int
+    policy_model: str | None = Field(description="policy sampling: directory of the driving model")
     priority: int
     region: dict[str, list[float]] | None
     options: dict[str, float]

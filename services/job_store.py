@@ -108,6 +108,8 @@ class JobStore:
                 seed=spec["seed"],
                 check_fraction=spec["check_fraction"],
                 sampling=spec.get("sampling", "uniform"),
+                rollout_steps=spec.get("rollout_steps", 40),
+                policy_model=spec.get("policy_model"),
                 region=spec.get("region"),
                 options=spec.get("options") or {},
                 priority=spec.get("priority", 0),

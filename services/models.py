@@ -46,6 +46,9 @@ class JobRow(Base):
     seed: Mapped[int] = mapped_column(Integer)
     check_fraction: Mapped[float]
     sampling: Mapped[str] = mapped_column(String(32), default="uniform")
+    rollout_steps: Mapped[int] = mapped_column(Integer, default=40)
+    policy_model: Mapped[str | None] = mapped_column(Text, nullable=True)
+    """policy sampling: path of the driving model's directory."""
     region: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     options: Mapped[dict] = mapped_column(JSON, default=dict)
     priority: Mapped[int] = mapped_column(Integer, default=0)

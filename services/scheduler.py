@@ -27,7 +27,16 @@ log = logging.getLogger("paampc.scheduler")
 def job_spec(job: JobRow) -> SynthesisSpec:
     region = None if job.region is None else (tuple(job.region["lower"]), tuple(job.region["upper"]))
     return SynthesisSpec(
-        job.id, job.system, job.samples, job.shard_size, job.seed, region, job.check_fraction, job.sampling
+        job.id,
+        job.system,
+        job.samples,
+        job.shard_size,
+        job.seed,
+        region,
+        job.check_fraction,
+        job.sampling,
+        job.rollout_steps,
+        job.policy_model,
     )
 
 

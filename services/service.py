@@ -92,6 +92,17 @@ class SynthesisService:
             self.scheduler.stop()
         self.jobs.engine.dispose()
 
+    def job_spec(self, spec: dict) -> dict:
+        """A submitted job spec with its driving model resolved: ``policy_model_id`` (a model of
+        this service, of the job's system) becomes ``policy_model``, the model's directory."""
+        model_id = spec.get("policy_model_id")
+        if model_id is None:
+            return spec
+        model = self.trainings.get_model(model_id)  # NotFoundError → 404
+        if model.system != spec["system"]:
+            raise InvalidInputError("policy_model_id", f"{model_id} is a {model.system} model, not {spec['system']}")
+        return {**spec, "policy_model": model.path}
+
     def cancel_job(self, job_id: str) -> JobRow:
         """Record the cancellation, then signal the running shard tasks through the store."""
         job = self.jobs.request_cancel(job_id)

@@ -89,8 +89,14 @@ class SynthesisSpec:
         )
 
     def to_json(self) -> dict[str, object]:
+        """The spec as stored in ``dataset.json``. The fields added after the first release are
+        written only where they differ from their defaults, so that datasets written before
+        them still resume."""
         data = asdict(self)
         data["region"] = None if self.region is None else [list(self.region[0]), list(self.region[1])]
+        for name, default in (("rollout_steps", 40), ("policy_model", None)):
+            if data[name] == default:
+                del data[name]
         return data
 
 

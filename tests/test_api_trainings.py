@@ -144,3 +144,30 @@ def test_training_survives_a_service_restart(ray_cluster, tmp_path):
             assert c.get(f"/api/v1/models/{row['model_id']}").status_code == 200
     finally:
         second.close()
+
+
+def test_policy_sampling_job_is_driven_by_a_trained_model(client, dataset_id):
+    """DAgger through the API: a job whose runs a model of this service drives."""
+    row = client.post("/api/v1/trainings", json={"dataset_id": dataset_id, **TINY, "validation_instances": 0}).json()
+    model_id = wait_training(client, row["id"], {"succeeded"})["model_id"]
+    base = {"system": "cartpole", "samples": 6, "shard_size": 6, "seed": 2, "check_fraction": 0.0}
+    for bad, status, field in [
+        ({"sampling": "policy"}, 422, "policy_model_id"),
+        ({"sampling": "closed_loop", "policy_model_id": model_id}, 422, "policy_model_id"),
+        ({"sampling": "policy", "policy_model_id": "nope"}, 404, None),
+        ({"sampling": "policy", "policy_model_id": model_id, "system": "wheelbot"}, 422, "policy_model_id"),
+        ({"sampling": "policy", "policy_model_id": model_id, "rollout_steps": 0}, 422, "rollout_steps"),
+    ]:
+        res = client.post("/api/v1/jobs", json={**base, **bad})
+        assert res.status_code == status, (bad, res.text)
+        if field:
+            assert field in res.text
+    body = {**base, "sampling": "policy", "policy_model_id": model_id, "rollout_steps": 3}
+    job = client.post("/api/v1/jobs", json=body).json()
+    model = client.get(f"/api/v1/models/{model_id}").json()
+    assert job["rollout_steps"] == 3 and job["policy_model"]
+    done = wait_for(client, job["id"], {"succeeded", "failed"})
+    assert done["state"] == "succeeded", done["error"]
+    meta = client.get(f"/api/v1/datasets/{job['id']}").json()["metadata"]
+    assert meta["sampling"]["mode"] == "policy" and meta["sampling"]["rollout_steps"] == 3
+    assert meta["sampling"]["policy_model"] == job["policy_model"] and model["id"] == model_id
