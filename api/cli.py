@@ -313,29 +313,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
     import subprocess
 
     from services.model_store import save_model
-    from services.training import NetworkSettings, TrainingSettings, load_training_data, network_defaults, train
+    from services.training import load_training_data, settings_from_options, train, with_network_defaults
     from services.validation import ValidationSettings, validate_closed_loop
 
     data = load_training_data(args.dataset)
-    action, sens = network_defaults(data.metadata["system"])
-    settings = TrainingSettings(
-        action=NetworkSettings(
-            args.action_hidden or action.hidden,
-            args.activation or action.activation,
-            action.lr,
-            action.skip if args.linear_skip is None else args.linear_skip,
-        ),
-        sensitivity=NetworkSettings(
-            args.sensitivity_hidden or sens.hidden,
-            args.activation or sens.activation,
-            sens.lr,
-            sens.skip if args.linear_skip is None else args.linear_skip,
-        ),
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        patience=args.patience,
-        seed=args.seed,
-    )
+    options = {
+        "activation": args.activation,
+        "action_hidden": args.action_hidden,
+        "sensitivity_hidden": args.sensitivity_hidden,
+        "linear_skip": args.linear_skip,
+        "epochs": args.epochs,
+        "batch_size": args.batch_size,
+        "patience": args.patience,
+        "seed": args.seed,
+    }
+    settings = settings_from_options(with_network_defaults(options, data.metadata["system"]))
     settings.validate()
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()

@@ -19,14 +19,12 @@ from pathlib import Path
 
 import httpx
 
-from workers.policy import AmpcPolicy
+from workers.policy import AmpcPolicy, model_file
 
 
 def load_policy(path: str | Path) -> AmpcPolicy:
     """The numpy evaluator of the model at ``path`` (directory with model.json, or the file)."""
-    path = Path(path)
-    file = path / "model.json" if path.is_dir() else path
-    return AmpcPolicy(json.loads(file.read_text()))
+    return AmpcPolicy(json.loads(model_file(path).read_text()))
 
 
 @dataclass(frozen=True)

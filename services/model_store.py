@@ -16,6 +16,7 @@ from pathlib import Path
 from services.training import TrainedModel
 from workers.errors import DatasetError
 from workers.export_c import export_c
+from workers.policy import model_file
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -71,8 +72,7 @@ def export_onnx(description: dict, path: Path) -> None:
 
 def load_model_description(path: Path) -> dict:
     """The description in a model directory (or a model.json path)."""
-    path = Path(path)
-    file = path / "model.json" if path.is_dir() else path
+    file = model_file(path)
     if not file.exists():
         raise DatasetError(str(path), "has no model.json")
     return json.loads(file.read_text())

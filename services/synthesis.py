@@ -64,9 +64,7 @@ class SynthesisSpec:
         if (self.sampling == "policy") != (self.policy_model is not None):
             raise InvalidInputError("policy_model", "is given exactly when sampling is policy")
         if self.policy_model is not None:
-            model = load_model_description(self.policy_model)
-            if model.get("system") != self.system:
-                raise InvalidInputError("policy_model", f"is a {model.get('system')} model, not {self.system}")
+            load_model_description(self.policy_model, self.system)
 
     @property
     def n_shards(self) -> int:

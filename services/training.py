@@ -95,6 +95,35 @@ def network_defaults(system: str) -> tuple[NetworkSettings, NetworkSettings]:
     return NETWORK_DEFAULTS.get(system, NETWORK_DEFAULTS["cartpole"])
 
 
+def with_network_defaults(options: dict, system: str) -> dict:
+    """Training options (the fields of a training request) with every unset network field
+    filled from the system's defaults, so that a stored request says exactly what was trained."""
+    action, sens = network_defaults(system)
+    filled = {
+        "activation": action.activation,
+        "action_hidden": list(action.hidden),
+        "sensitivity_hidden": list(sens.hidden),
+        "action_lr": action.lr,
+        "sensitivity_lr": sens.lr,
+        "linear_skip": action.skip,
+    }
+    return {**options, **{k: v for k, v in filled.items() if options.get(k) is None}}
+
+
+def settings_from_options(options: dict) -> TrainingSettings:
+    """The settings of filled training options (see :func:`with_network_defaults`); fields
+    that are absent keep the :class:`TrainingSettings` defaults."""
+    skip = bool(options.get("linear_skip"))
+    base = TrainingSettings()
+    return TrainingSettings(
+        action=NetworkSettings(tuple(options["action_hidden"]), options["activation"], options["action_lr"], skip),
+        sensitivity=NetworkSettings(
+            tuple(options["sensitivity_hidden"]), options["activation"], options["sensitivity_lr"], skip
+        ),
+        **{k: options.get(k, getattr(base, k)) for k in ("epochs", "batch_size", "patience", "loss", "seed")},
+    )
+
+
 @dataclass
 class TrainingData:
     """The ok samples of a dataset: states (M, nx), u0 (M, nu), g0 (M, nu, n_theta)."""

@@ -20,6 +20,7 @@ from sqlalchemy import func, select, update
 
 from services.job_store import JobStore, request_hash
 from services.models import JobRow, JobState, ModelRow, ShardRow, ShardState, TrainingRow, TrainingState, utcnow
+from services.training import with_network_defaults
 from workers.errors import ConflictError, NotFoundError
 
 log = logging.getLogger("paampc.training")
@@ -29,50 +30,15 @@ def _progress_path(out_dir: Path) -> Path:
     return out_dir / "progress.json"
 
 
-def with_network_defaults(options: dict, system: str) -> dict:
-    """``options`` with every unset network field filled from the system's defaults, so that the
-    stored request says exactly what was trained."""
-    from services.training import network_defaults
-
-    action, sens = network_defaults(system)
-    filled = {
-        "activation": action.activation,
-        "action_hidden": list(action.hidden),
-        "sensitivity_hidden": list(sens.hidden),
-        "action_lr": action.lr,
-        "sensitivity_lr": sens.lr,
-        "linear_skip": action.skip,
-    }
-    return {**options, **{k: v for k, v in filled.items() if options.get(k) is None}}
-
-
 def run_training(dataset_dir: str, options: dict, out_dir: str) -> dict:
     """Body of the training task: train, validate in closed loop, write the artifacts."""
     from services.model_store import save_model
-    from services.training import NetworkSettings, TrainingSettings, load_training_data, train
+    from services.training import load_training_data, settings_from_options, train
     from services.validation import ValidationSettings, validate_closed_loop
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    settings = TrainingSettings(
-        action=NetworkSettings(
-            tuple(options["action_hidden"]),
-            options["activation"],
-            options["action_lr"],
-            options.get("linear_skip") or False,
-        ),
-        sensitivity=NetworkSettings(
-            tuple(options["sensitivity_hidden"]),
-            options["activation"],
-            options["sensitivity_lr"],
-            options.get("linear_skip") or False,
-        ),
-        epochs=options["epochs"],
-        batch_size=options["batch_size"],
-        patience=options["patience"],
-        loss=options["loss"],
-        seed=options["seed"],
-    )
+    settings = settings_from_options(options)
     data = load_training_data(Path(dataset_dir))
     progress = _progress_path(out)
 
@@ -140,7 +106,7 @@ class TrainingStore:
             )
             if not done:
                 raise ConflictError("dataset", job.id, job.state, "it has no finished shard to train on yet")
-            options = with_network_defaults(options, job.system)
+            options = with_network_defaults(options, job.system)  # stored as trained
             tid = uuid.uuid4().hex[:16]
             row = TrainingRow(
                 id=tid,

@@ -8,10 +8,17 @@ same description feeds the numpy evaluator here, the C exporter and the robot cl
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 FORMAT_VERSION = 1
+
+
+def model_file(path: str | Path) -> Path:
+    """The model.json of a model directory, or ``path`` itself when it names the file."""
+    path = Path(path)
+    return path / "model.json" if path.is_dir() else path
 
 
 def state_features(states: np.ndarray, angle_states: list[int]) -> np.ndarray:

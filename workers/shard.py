@@ -12,7 +12,6 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -21,14 +20,14 @@ import workers
 from workers.episode import Plant
 from workers.errors import InvalidInputError
 from workers.ocp import ParametricOcp
-from workers.policy import AmpcPolicy
+from workers.policy import AmpcPolicy, model_file
 from workers.sample import FD_TOLERANCE, SampleResult, SampleStatus, solve_sample
 from workers.systems import get_system
 from workers.systems.base import SamplingRegion, System
 
 SCHEMA_VERSION = 1
-SAMPLING_MODES = ("uniform", "closed_loop", "policy")
 """Version of the sample-row layout below; stored in the schema metadata."""
+SAMPLING_MODES = ("uniform", "closed_loop", "policy")
 
 
 @dataclass(frozen=True)
@@ -221,19 +220,19 @@ def _driving_policy(spec: ShardSpec) -> Callable[[np.ndarray], np.ndarray] | Non
         return None
     if not spec.policy_model:
         raise InvalidInputError("policy_model", "policy sampling needs the model that drives the runs")
-    policy = AmpcPolicy(load_model_description(spec.policy_model))
-    if policy.description["system"] != spec.system:
-        raise InvalidInputError("policy_model", f"is a {policy.description['system']} model, not {spec.system}")
+    policy = AmpcPolicy(load_model_description(spec.policy_model, spec.system))
     return lambda x: policy(x, None)
 
 
-def load_model_description(path: str) -> dict:
-    """A model description from a model directory or its model.json."""
-    file = Path(path) / "model.json" if Path(path).is_dir() else Path(path)
+def load_model_description(path: str, system: str) -> dict:
+    """The description of the ``system`` model in a model directory or its model.json."""
     try:
-        return json.loads(file.read_text())
+        description = json.loads(model_file(path).read_text())
     except (OSError, ValueError) as exc:
         raise InvalidInputError("policy_model", f"cannot read a model at {path}: {exc}") from None
+    if description.get("system") != system:
+        raise InvalidInputError("policy_model", f"is a {description.get('system')} model, not {system}")
+    return description
 
 
 def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) -> tuple[pa.Table, ShardResult]:
