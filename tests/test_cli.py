@@ -44,6 +44,12 @@ def test_solve_json_reports_inputs_sensitivities_and_check():
             "region.x: lower 1.0 must be below upper -1.0",
         ),
         (["synth", "--samples", "10"], "--out"),
+        (["synth", "--samples", "2", "--out", "x", "--sampling", "policy"], "policy_model: is given exactly"),
+        (
+            ["synth", "--samples", "2", "--out", "x", "--sampling", "policy", "--policy-model", "/nowhere"],
+            "cannot read",
+        ),
+        (["synth", "--samples", "2", "--out", "x", "--rollout-steps", "0"], "positive integer"),
     ],
 )
 def test_bad_arguments_exit_2_with_reason(args, message, tmp_path):
