@@ -6,8 +6,6 @@ from the shard records, never kept in memory.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import uuid
 from dataclasses import dataclass
@@ -17,9 +15,9 @@ from pathlib import Path
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import Engine, create_engine, event, func, select, update
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
+from services.idempotency import create_once, request_hash
 from services.models import JobRow, JobState, ShardRow, ShardState, utcnow
 from workers.errors import ConflictError, NotFoundError
 
@@ -71,10 +69,6 @@ class JobProgress:
     """Seconds to completion at that rate, None when unknown."""
 
 
-def request_hash(body: dict) -> str:
-    return hashlib.sha256(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()
-
-
 class JobStore:
     """Jobs and shards; the only code that writes them."""
 
@@ -93,12 +87,9 @@ class JobStore:
         """Insert a job and its shards; returns (job, created). With an idempotency key that
         was used before, returns the first job if the body is the same, else ConflictError."""
         digest = request_hash(spec)
-        if idempotency_key is not None:
-            existing = self._by_key(idempotency_key)
-            if existing is not None:
-                return self._same_or_conflict(existing, digest), False
-        job_id = uuid.uuid4().hex[:16]
-        with self.session() as s:
+
+        def build(s: Session) -> JobRow:
+            job_id = uuid.uuid4().hex[:16]
             seq = (s.scalar(select(func.max(JobRow.seq))) or 0) + 1
             job = JobRow(
                 id=job_id,
@@ -140,26 +131,9 @@ class JobStore:
                         size_bytes=0,
                     )
                 )
-            try:
-                s.commit()
-            except IntegrityError:
-                s.rollback()
-                if idempotency_key is None:
-                    raise
-                existing = self._by_key(idempotency_key)  # a concurrent submission won the race
-                assert existing is not None
-                return self._same_or_conflict(existing, digest), False
-            return job, True
+            return job
 
-    def _by_key(self, key: str) -> JobRow | None:
-        with self.session() as s:
-            return s.scalar(select(JobRow).where(JobRow.idempotency_key == key))
-
-    @staticmethod
-    def _same_or_conflict(job: JobRow, digest: str) -> JobRow:
-        if job.request_hash != digest:
-            raise ConflictError("job", job.id, job.state, "this Idempotency-Key was used with a different body")
-        return job
+        return create_once(self.session, JobRow, "job", idempotency_key, digest, build)
 
     def get_job(self, job_id: str) -> JobRow:
         with self.session() as s:

@@ -17,8 +17,10 @@ from pathlib import Path
 import ray
 from ray.exceptions import RayError, RayTaskError, TaskCancelledError
 from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
 
-from services.job_store import JobStore, request_hash
+from services.idempotency import create_once, request_hash
+from services.job_store import JobStore
 from services.models import JobRow, JobState, ModelRow, ShardRow, ShardState, TrainingRow, TrainingState, utcnow
 from services.training import with_network_defaults
 from workers.errors import ConflictError, NotFoundError
@@ -85,19 +87,11 @@ class TrainingStore:
         self.session = jobs.session
 
     def create(self, options: dict, models_root: Path, key: str | None) -> tuple[TrainingRow, bool]:
+        """Queue a training on a dataset with a finished shard; returns (training, created).
+        A repeat of an idempotency ``key`` returns the first training (see create_once)."""
         digest = request_hash(options)
-        with self.session() as s:
-            if key is not None:
-                existing = s.scalar(select(TrainingRow).where(TrainingRow.idempotency_key == key))
-                if existing is not None:
-                    if existing.request_hash != digest:
-                        raise ConflictError(
-                            "training",
-                            existing.id,
-                            existing.state,
-                            "this Idempotency-Key was used with a different body",
-                        )
-                    return existing, False
+
+        def build(s: Session) -> TrainingRow:
             job = s.get(JobRow, options["dataset_id"])
             if job is None:
                 raise NotFoundError("dataset", options["dataset_id"])
@@ -106,12 +100,11 @@ class TrainingStore:
             )
             if not done:
                 raise ConflictError("dataset", job.id, job.state, "it has no finished shard to train on yet")
-            options = with_network_defaults(options, job.system)  # stored as trained
             tid = uuid.uuid4().hex[:16]
             row = TrainingRow(
                 id=tid,
                 dataset_id=job.id,
-                options=options,
+                options=with_network_defaults(options, job.system),  # stored as trained
                 state=TrainingState.QUEUED.value,
                 attempts=0,
                 output_dir=str(models_root / tid),
@@ -122,8 +115,9 @@ class TrainingStore:
                 seq=(s.scalar(select(func.max(TrainingRow.seq))) or 0) + 1,
             )
             s.add(row)
-            s.commit()
-            return row, True
+            return row
+
+        return create_once(self.session, TrainingRow, "training", key, digest, build)
 
     def get(self, training_id: str) -> TrainingRow:
         with self.session() as s:

@@ -16,8 +16,10 @@ from datetime import timedelta
 
 import numpy as np
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
-from services.job_store import JobStore, as_utc, request_hash
+from services.idempotency import create_once, request_hash
+from services.job_store import JobStore, as_utc
 from services.models import StudyRow, TrialRow, utcnow
 from workers.errors import ConflictError, InvalidInputError, NotFoundError
 from workers.systems import get_system
@@ -105,16 +107,11 @@ class TuningEngine:
     # -- studies ----------------------------------------------------------------------------
 
     def create_study(self, spec: dict, key: str | None = None) -> tuple[StudyRow, bool]:
+        """Open a study; returns (study, created). A repeat of an idempotency ``key`` returns
+        the first study (see create_once)."""
         digest = request_hash(spec)
-        with self.session() as s:
-            if key is not None:
-                old = s.scalar(select(StudyRow).where(StudyRow.idempotency_key == key))
-                if old is not None:
-                    if old.request_hash != digest:
-                        raise ConflictError(
-                            "study", old.id, old.state, "this Idempotency-Key was used with a different body"
-                        )
-                    return old, False
+
+        def build(s: Session) -> StudyRow:
             system = get_system(spec["system"])
             params = spec.get("parameters") or default_parameters(system.name)
             names = [p["name"] for p in params]
@@ -149,9 +146,12 @@ class TuningEngine:
             )
             study.turbo_state = replay([], len(params), turbo_settings(study)).to_json()
             s.add(study)
-            s.commit()
-        self._mark_dirty(study.id)
-        return study, True
+            return study
+
+        study, created = create_once(self.session, StudyRow, "study", key, digest, build)
+        if created:
+            self._mark_dirty(study.id)
+        return study, created
 
     def get_study(self, study_id: str) -> StudyRow:
         with self.session() as s:

@@ -37,14 +37,23 @@ POSTGRES_ADMIN_URL = os.environ.get("PAAMPC_TEST_POSTGRES", "postgresql+psycopg:
 
 
 def _fresh_postgres_database(name: str) -> str:
-    """Create (or recreate) database ``name`` on the loopback PostgreSQL; returns its URL."""
+    """Create (or recreate) database ``name`` on the loopback PostgreSQL; returns its URL.
+
+    Skips the calling test, with the reason, when that server cannot be reached: a machine
+    without PostgreSQL still runs every SQLite variant."""
     from sqlalchemy import create_engine, text
+    from sqlalchemy.exc import OperationalError
 
     admin = create_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
+    try:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+            conn.execute(text(f'CREATE DATABASE "{name}"'))
+    except OperationalError as exc:
+        reason = str(exc.orig).splitlines()[0]
+        pytest.skip(f"PostgreSQL at {admin.url.render_as_string(hide_password=True)} unreachable: {reason}")
+    finally:
+        admin.dispose()
     return POSTGRES_ADMIN_URL.rsplit("/", 1)[0] + "/" + name
 
 
