@@ -14,12 +14,12 @@ from services.job_store import JobStore
 from services.models import JobRow, StudyRow, TrainingRow
 from services.training_service import TrainingStore
 from services.tuning import TuningEngine
+from tests.test_job_store_contract import entry, spec
 from workers.errors import ConflictError
 
 CALLERS = 8
 """Concurrent requests per key: enough that several pass the look-up before one commits."""
 
-JOB = {"system": "cartpole", "samples": 4, "shard_size": 2, "seed": 0, "check_fraction": 0.0, "priority": 0}
 STUDY = {"system": "cartpole", "strategy": "sobol", "seed": 0, "failure_reward": 0.0, "lease_s": 600, "grace_s": 300}
 
 
@@ -62,17 +62,16 @@ def assert_one_record(store: JobStore, table: type, results: list[tuple[object, 
 
 def finished_job(store: JobStore) -> JobRow:
     """A dataset with one committed shard: what a training needs to be accepted."""
-    job, _ = store.create_job(JOB, "/data")
+    job, _ = store.create_job(spec(), "/data")
     store.mark_running(job.id, 0)
-    summary = {"status_counts": {"ok": 2}, "node_id": "n1"}
-    store.mark_succeeded(job.id, 0, {"n_rows": 2, "file": "f.parquet", "size_bytes": 10, "summary": summary})
+    store.mark_succeeded(job.id, 0, entry(2, ok=2))
     return job
 
 
 def test_concurrent_job_creates_with_one_key(store):
-    results = all_at_once(lambda: store.create_job(JOB, "/data", idempotency_key="job-key"))
+    results = all_at_once(lambda: store.create_job(spec(), "/data", idempotency_key="job-key"))
     assert_one_record(store, JobRow, results, "job-key")
-    assert len(store.shards(results[0][0].id)) == 2  # the winner's shards only
+    assert len(store.shards(results[0][0].id)) == 3  # the winner's shards only
 
 
 def test_concurrent_training_creates_with_one_key(store, tmp_path: Path):
@@ -100,7 +99,7 @@ def test_concurrent_creates_with_one_key_and_different_bodies_conflict(store):
         with lock:
             seed = next(seeds)
         try:
-            return store.create_job({**JOB, "seed": seed}, "/data", idempotency_key="shared")
+            return store.create_job(spec(seed=seed), "/data", idempotency_key="shared")
         except ConflictError as exc:
             return exc, False
 
