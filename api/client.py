@@ -19,6 +19,7 @@ from pathlib import Path
 
 import httpx
 
+from workers.errors import PaampcError
 from workers.policy import AmpcPolicy, model_file
 
 
@@ -33,13 +34,19 @@ class Trial:
     theta: dict[str, float]
 
 
-class TuningError(RuntimeError):
-    """The service refused a request (4xx); ``status`` and ``body`` say why."""
+class TuningError(PaampcError):
+    """The service refused a request (4xx), or still failed (5xx) after the retries.
+
+    Attributes:
+        status: the HTTP status; body: the error body the service sent (see api.errors).
+    """
 
     def __init__(self, status: int, body: object) -> None:
         super().__init__(f"HTTP {status}: {body}")
         self.status = status
         self.body = body
+        # a refusal stays a refusal; a server error may pass
+        self.retryable = status >= 500
 
 
 class TuningClient:
