@@ -1,8 +1,9 @@
 """The dashboard in a real browser: Debian's headless Chromium driven by Selenium through
 /usr/bin/chromedriver, against the service over real HTTP with auth on. The page signs in
-with an admin token, submits a job from its form, shows it progressing to succeeded, cancels
-another job from its button, and draws dataset, model and study pages. Screenshots are saved
-under test-artifacts/ for people to look at."""
+with an admin token, submits a job from its form, shows it progressing to succeeded, says
+which field of a refused form is wrong and why, cancels another job from its button, and
+draws dataset, model and study pages. Screenshots are saved under test-artifacts/ for people
+to look at."""
 
 from __future__ import annotations
 
@@ -154,6 +155,26 @@ def test_submit_from_the_page_watch_it_succeed_and_browse_its_dataset(server, br
     assert browser.find_elements(By.CSS_SELECTOR, "#state-histograms rect")
     assert len(browser.find_elements(By.CSS_SELECTOR, "#solve-histograms .chart")) == 2
     browser.save_screenshot(str(ARTIFACTS / "dashboard-dataset.png"))
+
+
+def test_a_refused_form_says_which_field_and_why(server, browser):
+    """The browser lets these values through (the inputs have no maximum); the service's 422
+    names the field and the reason, and that is what the person reads."""
+    base, service, admin = server
+    browser.get(f"{base}/#/jobs")
+    browser.execute_script("sessionStorage.setItem('paampc-token', arguments[0])", admin)
+    browser.refresh()
+    form = wait_until(browser, lambda d: (f := d.find_elements(By.ID, "job-form")) and f[0], 30, "the job form")
+    before = service.jobs.list_jobs()[1]
+    field = form.find_element(By.NAME, "samples")
+    field.clear()
+    field.send_keys("60000000")
+    form.find_element(By.CSS_SELECTOR, "button[type=submit]").click()
+    error = browser.find_element(By.ID, "error")
+    wait_until(browser, lambda d: error.is_displayed() and error.text, 30, "the refusal on the page")
+    assert error.text == "422 invalid_input samples: Input should be less than or equal to 50000000"
+    assert browser.current_url.endswith("#/jobs") and service.jobs.list_jobs()[1] == before
+    browser.save_screenshot(str(ARTIFACTS / "dashboard-refused-form.png"))
 
 
 def test_cancel_from_the_page(server, browser):

@@ -7,10 +7,12 @@ const POLL_MS = 2000;
 const TOKEN_KEY = "paampc-token";
 const ACTIVE = new Set(["queued", "running"]);
 
+// The error body of every API error: {error, detail}, detail a string or, for invalid input
+// (422), a list of {field, reason}; field is empty where the body as a whole was refused.
 class ApiError extends Error {
   constructor(status, body) {
     const detail = body && body.detail;
-    const text = Array.isArray(detail) ? detail.map((d) => `${(d.loc || []).join(".")}: ${d.msg}`).join("; ") : detail || "";
+    const text = Array.isArray(detail) ? detail.map((d) => (d.field ? `${d.field}: ${d.reason}` : d.reason)).join("; ") : detail || "";
     super(`${status} ${(body && body.error) || ""} ${text}`.trim());
     this.status = status;
   }
