@@ -310,13 +310,10 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    import subprocess
+    from services.model_store import train_validate_save
+    from services.training import load_training_data
 
-    from services.model_store import save_model
-    from services.training import load_training_data, settings_from_options, train, with_network_defaults
-    from services.validation import ValidationSettings, validate_closed_loop
-
-    data = load_training_data(args.dataset)
+    data = load_training_data([d.resolve() for d in args.dataset])
     options = {
         "activation": args.activation,
         "action_hidden": args.action_hidden,
@@ -326,20 +323,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "batch_size": args.batch_size,
         "patience": args.patience,
         "seed": args.seed,
-    }
-    settings = settings_from_options(with_network_defaults(options, data.metadata["system"]))
-    settings.validate()
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        commit = ""
-    provenance = {
-        "datasets": [str(d.resolve()) for d in args.dataset],
-        "dataset_rows": data.n_rows_total,
-        "ok_rows": len(data.states),
-        "seed": args.seed,
-        "code_version": data.metadata.get("code_version"),
-        "git_commit": commit,
+        "validation_instances": args.instances,
     }
 
     def show(rec: dict) -> None:
@@ -350,14 +334,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
-    model = train(data, settings, on_epoch=show, provenance=provenance)
-    validation = None
-    if args.instances > 0:
-        validation = validate_closed_loop(
-            model.description, ValidationSettings(instances=args.instances, seed=args.seed)
-        )
-    path = save_model(model, args.out, validation)
-    print(json.dumps({"model": str(path), "metrics": model.metrics, "validation": validation}, indent=2))
+    card, path = train_validate_save(data, options, args.out, on_epoch=show)
+    print(json.dumps({"model": str(path), "metrics": card.metrics, "validation": card.validation}, indent=2))
     return 0
 
 
@@ -374,7 +352,7 @@ def _cmd_robot_sim(args: argparse.Namespace) -> int:
             if set(trial.theta) != set(policy.parameter_names):
                 # the trial's lease runs out on the server: nothing is told for a wrong model
                 print(
-                    f"error: --model: {args.model} is a {policy.description['system']} policy with parameters "
+                    f"error: --model: {args.model} is a {policy.card.system} policy with parameters "
                     f"{', '.join(policy.parameter_names)}; study {args.study} tunes {', '.join(trial.theta)}",
                     file=sys.stderr,
                 )

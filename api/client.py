@@ -11,7 +11,6 @@ while True:
 
 from __future__ import annotations
 
-import json
 import time
 import uuid
 from dataclasses import dataclass
@@ -20,12 +19,14 @@ from pathlib import Path
 import httpx
 
 from workers.errors import PaampcError
-from workers.policy import AmpcPolicy, model_file
+from workers.model_card import load_model_card
+from workers.policy import AmpcPolicy
 
 
 def load_policy(path: str | Path) -> AmpcPolicy:
-    """The numpy evaluator of the model at ``path`` (directory with model.json, or the file)."""
-    return AmpcPolicy(json.loads(model_file(path).read_text()))
+    """The numpy evaluator of the model at ``path`` (directory with model.json, or the file);
+    :class:`workers.model_card.ModelError` for one that cannot be read."""
+    return AmpcPolicy(load_model_card(path))
 
 
 @dataclass(frozen=True)

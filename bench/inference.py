@@ -8,7 +8,6 @@ installed) and compiled C, measured in one run (median and p99, µs).
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import tempfile
 import time
@@ -17,8 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from services.model_store import export_onnx
-from services.training import NetworkSettings, TrainingSettings, torch_policy
+from services.training import NetworkSettings, TrainingSettings, card_network, torch_policy
 from workers.export_c import export_c
+from workers.model_card import CARD_FILE, ModelCard, Normalisation, load_model_card
 from workers.policy import AmpcPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,58 +73,54 @@ def _time(fn, n: int = 3000) -> tuple[float, float]:
     return _stats(out)
 
 
-def untrained_description() -> dict:
-    """A model of the default sizes with random weights: latency does not depend on the values."""
+def untrained_card() -> ModelCard:
+    """A cartpole model of the default sizes with random weights: latency does not depend on the
+    values."""
     import torch
 
-    from services.training import _layers, _mlp
+    from services.training import _mlp
 
     st = TrainingSettings()
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
-    return {
-        "format_version": 1,
-        "system": "cartpole",
-        "state_names": ["x", "theta", "v", "omega"],
-        "input_names": ["u"],
-        "parameter_names": ["m_add", "M", "C1", "C2", "C3"],
-        "theta_nominal": [0.0, 0.7213, -7.922, 1.3, 0.0002],
-        "theta_bound": [0.016, 0.4, 2, 0.4, 0.008],
-        "u_min": [-9.0],
-        "u_max": [9.0],
-        "control_dt": 0.1,
-        "angle_states": [1],
-        "normalisation": {
-            "input_mean": rng.normal(size=5).tolist(),
-            "input_scale": [1.0] * 5,
-            "u_mean": [0.0],
-            "u_scale": [9.0],
-            "g_mean": [0.0] * 5,
-            "g_scale": [1.0] * 5,
-        },
-        "action_net": {"activation": "tanh", **_layers(_mlp(5, 1, NetworkSettings(st.action.hidden)))},
-        "sensitivity_net": {"activation": "tanh", **_layers(_mlp(5, 5, NetworkSettings(st.sensitivity.hidden)))},
-    }
+    return ModelCard(
+        system="cartpole",
+        state_names=("x", "theta", "v", "omega"),
+        state_units=("m", "rad", "m/s", "rad/s"),
+        input_names=("u",),
+        input_units=("V",),
+        parameter_names=("m_add", "M", "C1", "C2", "C3"),
+        parameter_units=("kg", "kg", "N s/m", "N/V", "N m s/rad"),
+        theta_nominal=[0.0, 0.7213, -7.922, 1.3, 0.0002],
+        theta_bound=[0.016, 0.4, 2, 0.4, 0.008],
+        u_min=[-9.0],
+        u_max=[9.0],
+        control_dt=0.1,
+        angle_states=(1,),
+        normalisation=Normalisation(rng.normal(size=5), np.ones(5), [0.0], [9.0], np.zeros(5), np.ones(5)),
+        action_net=card_network(_mlp(5, 1, NetworkSettings(st.action.hidden)), "tanh"),
+        sensitivity_net=card_network(_mlp(5, 5, NetworkSettings(st.sensitivity.hidden)), "tanh"),
+    )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=SHIPPED)
     args = ap.parse_args()
-    if (args.model / "model.json").exists():
-        desc, which = json.loads((args.model / "model.json").read_text()), str(args.model)
+    if (args.model / CARD_FILE).exists():
+        card, which = load_model_card(args.model, "cartpole"), str(args.model)
     else:
-        desc, which = untrained_description(), "untrained model of the default sizes"
-    hidden_u = [len(b) for b in desc["action_net"]["biases"][:-1]]
-    hidden_g = [len(b) for b in desc["sensitivity_net"]["biases"][:-1]]
+        card, which = untrained_card(), "untrained model of the default sizes"
+    hidden_u = list(card.action_net.hidden)
+    hidden_g = list(card.sensitivity_net.hidden)
     state = np.array([0.05, 3.0, 0.1, -0.5])
-    theta = np.array(desc["theta_nominal"]) * 1.01
+    theta = card.theta_nominal * 1.01
     rows = []
 
     import torch
 
     torch.set_num_threads(1)
-    tp = torch_policy(desc)
+    tp = torch_policy(card)
     ts, tt = torch.from_numpy(state[None]), torch.from_numpy(theta[None])
 
     def run_torch():
@@ -132,14 +128,14 @@ def main() -> None:
             tp(ts, tt)
 
     rows.append(("PyTorch (eager, 1 thread)", *_time(run_torch)))
-    pol = AmpcPolicy(desc)
+    pol = AmpcPolicy(card)
     rows.append(("numpy (api.client)", *_time(lambda: pol(state, theta))))
     try:
         import onnxruntime as ort
 
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "m.onnx"
-            export_onnx(desc, path)
+            export_onnx(card, path)
             opts = ort.SessionOptions()
             opts.intra_op_num_threads = 1
             sess = ort.InferenceSession(str(path), opts)
@@ -148,7 +144,7 @@ def main() -> None:
     except ImportError:
         rows.append(("ONNX Runtime", float("nan"), float("nan")))
     with tempfile.TemporaryDirectory() as tmp:
-        header, source = export_c(desc)
+        header, source = export_c(card)
         (Path(tmp) / "paampc_policy.h").write_text(header)
         (Path(tmp) / "paampc_policy.c").write_text(source)
         (Path(tmp) / "bench.c").write_text(C_HARNESS)

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 import ray
+
+from workers.model_card import load_model_card
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,9 +39,9 @@ def run_instance(instance: int, strategy: str, episodes: int, model_dir: str) ->
     policy = load_policy(model_dir)
     robot = SimulatedRobot(policy, instance_seed=10_000 + instance)
     nom = policy.theta_nominal
-    bound = np.asarray(policy.description["theta_bound"])
+    bound = policy.card.theta_bound
     lo, hi = nom - bound, nom + bound
-    defaults = study_defaults(policy.description["system"])
+    defaults = study_defaults(policy.card.system)
     settings = TurboSettings(length_init=defaults.length_init, failure_tolerance=defaults.failure_tolerance)
     xs = [np.full(nom.size, 0.5)]
     ys = [robot.run(nom).reward]
@@ -67,7 +68,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "paampc-data" / "simulation-study")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    system = json.loads((args.model / "model.json").read_text())["system"]
+    system = load_model_card(args.model).system
     ray.init(num_cpus=None, include_dashboard=False, log_to_driver=False)
     task = ray.remote(num_cpus=1)(run_instance)
     t0 = time.perf_counter()

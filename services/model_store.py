@@ -1,8 +1,10 @@
-"""Model artifacts on disk: one directory per model version.
+"""Model artifacts on disk: one directory per model version, and the one way a version is made
+(:func:`train_validate_save`, used by ``paampc train`` and the training service).
 
-model.json          description (names, θ_nom, normalisation, weights), metrics, validation,
-                    training history, provenance: what workers.policy.AmpcPolicy loads
+model.json          the model card (workers.model_card): names, θ_nom, normalisation, weights,
+                    structure, metrics, validation, training history, provenance
 weights.pt          the PyTorch state dicts of both networks
+model.onnx          the whole policy in ONNX
 paampc_policy.h/.c  the dependency-free C99 evaluator (workers.export_c)
 """
 
@@ -10,13 +12,17 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
-from services.training import TrainedModel
-from workers.errors import DatasetError
+from services.training import TrainingData, settings_from_options, torch_policy, train, with_network_defaults
+from services.validation import ValidationSettings, validate_closed_loop
 from workers.export_c import export_c
-from workers.policy import model_file
+from workers.model_card import CARD_FILE, ModelCard, Provenance, load_model_card
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -28,29 +34,26 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def save_model(model: TrainedModel, out_dir: Path, validation: dict | None = None) -> Path:
-    """Write every artifact of ``model`` into ``out_dir``; model.json last, so its presence
-    means the version is complete."""
+def save_model(card: ModelCard, torch_state: dict, out_dir: Path) -> Path:
+    """Write every artifact of a model into ``out_dir``; model.json last, so its presence means
+    the version is complete. Returns the path of model.json."""
     import torch
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    torch.save(model.torch_state, out_dir / "weights.pt")
-    export_onnx(model.description, out_dir / "model.onnx")
-    header, source = export_c(model.description)
+    torch.save(torch_state, out_dir / "weights.pt")
+    export_onnx(card, out_dir / "model.onnx")
+    header, source = export_c(card)
     _atomic_write(out_dir / "paampc_policy.h", header.encode())
     _atomic_write(out_dir / "paampc_policy.c", source.encode())
-    doc = {**model.description, "metrics": model.metrics, "validation": validation, "history": model.history}
-    _atomic_write(out_dir / "model.json", json.dumps(doc).encode())
-    return out_dir / "model.json"
+    _atomic_write(out_dir / CARD_FILE, json.dumps(card.to_json()).encode())
+    return out_dir / CARD_FILE
 
 
-def export_onnx(description: dict, path: Path) -> None:
+def export_onnx(card: ModelCard, path: Path) -> None:
     """The whole policy (features, normalisation, both networks, adaptation, clipping) in ONNX."""
     import torch
 
-    from services.training import torch_policy
-
-    nx, nt = len(description["state_names"]), len(description["parameter_names"])
+    nx, nt = len(card.state_names), card.n_theta
     example = (torch.zeros(1, nx, dtype=torch.float64), torch.zeros(1, nt, dtype=torch.float64))
     batch = {0: "batch"}
     tmp = path.with_name(f".{path.name}.tmp")
@@ -59,7 +62,7 @@ def export_onnx(description: dict, path: Path) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(
-            torch_policy(description),
+            torch_policy(card),
             example,
             str(tmp),
             input_names=["state", "theta"],
@@ -71,8 +74,51 @@ def export_onnx(description: dict, path: Path) -> None:
 
 
 def load_model_description(path: Path) -> dict:
-    """The description in a model directory (or a model.json path)."""
-    file = model_file(path)
-    if not file.exists():
-        raise DatasetError(str(path), "has no model.json")
-    return json.loads(file.read_text())
+    """The card of a model directory as JSON (the layout of the current format version), for
+    the HTTP view of a model."""
+    return load_model_card(path).to_json()
+
+
+def _git_commit() -> str | None:
+    """The commit of this code, None outside a git checkout (an installed image)."""
+    try:
+        res = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True
+        )
+    except OSError:
+        return None
+    commit = res.stdout.strip()
+    return commit if res.returncode == 0 and commit else None
+
+
+def train_validate_save(
+    data: TrainingData,
+    options: Mapping[str, Any],
+    out_dir: Path,
+    on_epoch: Callable[[dict], None] | None = None,
+) -> tuple[ModelCard, Path]:
+    """Make one model version from ``data``: train, validate in closed loop, write the artifacts.
+
+    ``options`` are the fields of a training request (see api.schemas.TrainingCreate): unset
+    network fields take the system's defaults, absent fields the defaults of
+    :class:`TrainingSettings` and :class:`ValidationSettings`; ``validation_instances`` 0 skips
+    the validation. Returns the saved card and the path of its model.json."""
+    settings = settings_from_options(with_network_defaults(dict(options), data.metadata["system"]))
+    provenance = Provenance(
+        datasets=tuple(data.metadata["datasets"]),
+        dataset_rows=data.n_rows_total,
+        ok_rows=len(data.states),
+        seed=settings.seed,
+        code_version=data.metadata.get("code_version"),
+        git_commit=_git_commit(),
+    )
+    model = train(data, settings, on_epoch=on_epoch, provenance=provenance)
+    card = model.card
+    validation = ValidationSettings(
+        instances=options.get("validation_instances", ValidationSettings.instances),
+        random_states=options.get("validation_states", ValidationSettings.random_states),
+        seed=settings.seed,
+    )
+    if validation.instances > 0:
+        card = replace(card, validation=validate_closed_loop(card, validation))
+    return card, save_model(card, model.torch_state, out_dir)

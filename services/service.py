@@ -19,6 +19,7 @@ from services.tokens import TokenStore
 from services.training_service import TrainingRunner, TrainingStore
 from services.tuning import TuningEngine
 from workers.errors import InvalidInputError, NotFoundError
+from workers.model_card import load_model_card
 
 log = logging.getLogger("paampc.service")
 
@@ -154,10 +155,9 @@ class SynthesisService:
         return {"id": dataset_id, **dataset_histograms(ds, bins)}
 
     def model_history(self, model_id: str) -> list[dict]:
-        """Per-epoch train/validation losses of both networks, as stored in model.json."""
+        """Per-epoch train/validation losses of both networks, as stored in the model card."""
         model = self.trainings.get_model(model_id)
-        doc = json.loads((Path(model.path) / "model.json").read_text())
-        return doc.get("history", [])
+        return [dict(record) for record in load_model_card(model.path).history]
 
     ARTIFACTS = {  # noqa: RUF012 - a constant table
         "json": ("model.json", "application/json"),

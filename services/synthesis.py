@@ -19,7 +19,8 @@ import ray
 
 from services.dataset_store import Dataset, ManifestEntry
 from workers.errors import InvalidInputError
-from workers.shard import SAMPLING_MODES, ShardSpec, load_model_description, run_shard, sampling_region
+from workers.model_card import load_model_card
+from workers.shard import SAMPLING_MODES, ShardSpec, run_shard, sampling_region
 from workers.systems import get_system
 
 
@@ -64,7 +65,7 @@ class SynthesisSpec:
         if (self.sampling == "policy") != (self.policy_model is not None):
             raise InvalidInputError("policy_model", "is given exactly when sampling is policy")
         if self.policy_model is not None:
-            load_model_description(self.policy_model, self.system)
+            load_model_card(self.policy_model, self.system, field="policy_model")
 
     @property
     def n_shards(self) -> int:

@@ -12,7 +12,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,8 @@ import pyarrow.compute as pc
 
 from services.dataset_store import Dataset
 from workers.errors import DatasetError, InvalidInputError
-from workers.policy import ACTIVATIONS, FORMAT_VERSION, layer_activations, state_features
+from workers.model_card import ACTIVATIONS, ModelCard, Network, Normalisation, Provenance, layer_activations
+from workers.policy import AmpcPolicy, state_features
 from workers.systems import get_system
 
 
@@ -288,27 +289,26 @@ def _fit(
     return model, history
 
 
-def _layers(model) -> dict:
+def card_network(model, activation: str) -> Network:
+    """The card's description of a torch MLP built by :func:`_mlp` (weights copied out)."""
     import torch
 
     body = model if isinstance(model, torch.nn.Sequential) else model.body
     linear = [m for m in body if isinstance(m, torch.nn.Linear)]
-    out = {
-        "weights": [m.weight.detach().numpy().tolist() for m in linear],
-        "biases": [m.bias.detach().numpy().tolist() for m in linear],
-    }
-    if body is not model:
-        out["skip"] = model.skip.weight.detach().numpy().tolist()
-    return out
+    return Network(
+        activation,
+        tuple(m.weight.detach().numpy().copy() for m in linear),
+        tuple(m.bias.detach().numpy().copy() for m in linear),
+        None if body is model else model.skip.weight.detach().numpy().copy(),
+    )
 
 
 @dataclass
 class TrainedModel:
-    """Result of a training run: the JSON description (with weights) and its metrics."""
+    """Result of a training run: the model card (networks, metrics, history; no validation yet)
+    and the torch state dicts of both networks."""
 
-    description: dict
-    metrics: dict
-    history: list[dict]
+    card: ModelCard
     torch_state: dict
 
 
@@ -316,7 +316,7 @@ def train(
     data: TrainingData,
     settings: TrainingSettings | None = None,
     on_epoch: Callable[[dict], None] | None = None,
-    provenance: dict | None = None,
+    provenance: Provenance | None = None,
 ) -> TrainedModel:
     """Train Ũ and G̃ on ``data``; deterministic for a seed (single-threaded torch)."""
     import torch
@@ -358,33 +358,28 @@ def train(
     sens, hist_g = _fit(st.sensitivity, z_tr, yg_tr, z_va, yg_va, st, "sensitivity", on_epoch)
     train_time = time.perf_counter() - t0
 
-    description = {
-        "format_version": FORMAT_VERSION,
-        "system": system.name,
-        "state_names": list(system.state_names),
-        "input_names": list(system.input_names),
-        "parameter_names": list(system.parameter_names),
-        "parameter_units": [p.unit for p in system.parameters],
-        "theta_nominal": system.theta_nominal.tolist(),
-        "theta_bound": system.theta_bound.tolist(),
-        "u_min": list(system.u_min),
-        "u_max": list(system.u_max),
-        "control_dt": meta["dt"],
-        "angle_states": angles,
-        "normalisation": {
-            "input_mean": in_mean.tolist(),
-            "input_scale": in_scale.tolist(),
-            "u_mean": u_mean.tolist(),
-            "u_scale": u_scale.tolist(),
-            "g_mean": g_mean.tolist(),
-            "g_scale": g_scale.tolist(),
-        },
-        "action_net": {"activation": st.action.activation, **_layers(action)},
-        "sensitivity_net": {"activation": st.sensitivity.activation, **_layers(sens)},
-        "settings": _settings_json(st),
-        "provenance": provenance or {},
-    }
-    metrics = held_out_metrics(description, data.states[va], data.u0[va], data.g0[va], (u_tr, g_tr))
+    card = ModelCard(
+        system=system.name,
+        state_names=system.state_names,
+        state_units=system.state_units,
+        input_names=system.input_names,
+        input_units=system.input_units,
+        parameter_names=system.parameter_names,
+        parameter_units=tuple(p.unit for p in system.parameters),
+        theta_nominal=system.theta_nominal,
+        theta_bound=system.theta_bound,
+        u_min=system.u_min,
+        u_max=system.u_max,
+        control_dt=meta["dt"],
+        angle_states=tuple(angles),
+        normalisation=Normalisation(in_mean, in_scale, u_mean, u_scale, g_mean, g_scale),
+        action_net=card_network(action, st.action.activation),
+        sensitivity_net=card_network(sens, st.sensitivity.activation),
+        settings=_settings_json(st),
+        history=tuple(hist_u + hist_g),
+        provenance=provenance,
+    )
+    metrics = held_out_metrics(card, data.states[va], data.u0[va], data.g0[va], (u_tr, g_tr))
     metrics.update(
         {
             "n_train": len(tr),
@@ -396,7 +391,7 @@ def train(
         }
     )
     state = {"action": action.state_dict(), "sensitivity": sens.state_dict()}
-    return TrainedModel(description, metrics, hist_u + hist_g, state)
+    return TrainedModel(replace(card, metrics=metrics), state)
 
 
 def _settings_json(st: TrainingSettings) -> dict:
@@ -407,7 +402,7 @@ def _settings_json(st: TrainingSettings) -> dict:
 
 
 def held_out_metrics(
-    description: dict,
+    card: ModelCard,
     states: np.ndarray,
     u0: np.ndarray,
     g0: np.ndarray,
@@ -416,10 +411,8 @@ def held_out_metrics(
     """RMSE of Ũ and G̃ on held-out samples, absolute and relative to the std of ``reference``
     (u0 (M, nu), g0 (M, nu, n_theta): the training targets; default the held-out ones). The
     training split's spread is the yardstick: a hold-out of a few rows has next to none."""
-    from workers.policy import AmpcPolicy
-
     ref_u, ref_g = reference if reference is not None else (u0, g0)
-    pol = AmpcPolicy(description)
+    pol = AmpcPolicy(card)
     eu = pol.nominal_action(states) - u0
     eg = pol.sensitivity(states) - g0
     rmse_u = float(np.sqrt(np.mean(eu**2)))
@@ -428,47 +421,46 @@ def held_out_metrics(
     return {
         "rmse_u": rmse_u,
         "rmse_u_rel": rmse_u / float(ref_u.std() + 1e-12),
-        "rmse_g": dict(zip(description["parameter_names"], rmse_g.tolist(), strict=True)),
-        "rmse_g_rel": dict(zip(description["parameter_names"], (rmse_g / std_g).tolist(), strict=True)),
+        "rmse_g": dict(zip(card.parameter_names, rmse_g.tolist(), strict=True)),
+        "rmse_g_rel": dict(zip(card.parameter_names, (rmse_g / std_g).tolist(), strict=True)),
     }
 
 
-def torch_policy(description: dict):
+def torch_policy(card: ModelCard):
     """π(s, θ) as a torch module (state (B, nx), θ (B, n_theta)) → u (B, nu), rebuilt from a
-    description: the reference the numpy, ONNX and C evaluators are checked against."""
+    card: the reference the numpy, ONNX and C evaluators are checked against."""
     import torch
 
-    d = description
-    norm = {k: torch.tensor(v, dtype=torch.float64) for k, v in d["normalisation"].items()}
-    nu, nt = len(d["input_names"]), len(d["parameter_names"])
+    def tensor(values) -> torch.Tensor:
+        return torch.tensor(np.asarray(values), dtype=torch.float64)
 
-    def build(net: dict):
-        hidden = tuple(len(b) for b in net["biases"][:-1])
-        n_in = len(net["weights"][0][0])
-        skip = net.get("skip") is not None
-        model = _mlp(n_in, len(net["biases"][-1]), NetworkSettings(hidden, net["activation"], skip=skip))
+    nu, nt = card.nu, card.n_theta
+
+    def build(net: Network):
+        skip = net.skip is not None
+        model = _mlp(net.n_in, net.n_out, NetworkSettings(net.hidden, net.activation, skip=skip))
         body = model.body if skip else model
         linear = [m for m in body if isinstance(m, torch.nn.Linear)]
         with torch.no_grad():
-            for m, w, b in zip(linear, net["weights"], net["biases"], strict=True):
-                m.weight.copy_(torch.tensor(w, dtype=torch.float64))
-                m.bias.copy_(torch.tensor(b, dtype=torch.float64))
+            for m, w, b in zip(linear, net.weights, net.biases, strict=True):
+                m.weight.copy_(tensor(w))
+                m.bias.copy_(tensor(b))
             if skip:
-                model.skip.weight.copy_(torch.tensor(net["skip"], dtype=torch.float64))
+                model.skip.weight.copy_(tensor(net.skip))
         return model
 
     class Ampc(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.action = build(d["action_net"])
-            self.sensitivity = build(d["sensitivity_net"])
-            self.angles = list(d["angle_states"])
-            self.nx = len(d["state_names"])
-            self.register_buffer("theta_nominal", torch.tensor(d["theta_nominal"], dtype=torch.float64))
-            self.register_buffer("u_min", torch.tensor(d["u_min"], dtype=torch.float64))
-            self.register_buffer("u_max", torch.tensor(d["u_max"], dtype=torch.float64))
-            for k, v in norm.items():
-                self.register_buffer(k, v)
+            self.action = build(card.action_net)
+            self.sensitivity = build(card.sensitivity_net)
+            self.angles = list(card.angle_states)
+            self.nx = len(card.state_names)
+            self.register_buffer("theta_nominal", tensor(card.theta_nominal))
+            self.register_buffer("u_min", tensor(card.u_min))
+            self.register_buffer("u_max", tensor(card.u_max))
+            for k, v in card.normalisation.to_json().items():
+                self.register_buffer(k, tensor(v))
 
         def forward(self, state, theta):
             cols = []

@@ -33,14 +33,13 @@ def _progress_path(out_dir: Path) -> Path:
 
 
 def run_training(dataset_dir: str, options: dict, out_dir: str) -> dict:
-    """Body of the training task: train, validate in closed loop, write the artifacts."""
-    from services.model_store import save_model
-    from services.training import load_training_data, settings_from_options, train
-    from services.validation import ValidationSettings, validate_closed_loop
+    """Body of the training task: train, validate in closed loop, write the artifacts
+    (:func:`services.model_store.train_validate_save`), reporting each epoch beside the model."""
+    from services.model_store import train_validate_save
+    from services.training import load_training_data
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    settings = settings_from_options(options)
     data = load_training_data(Path(dataset_dir))
     progress = _progress_path(out)
 
@@ -49,29 +48,11 @@ def run_training(dataset_dir: str, options: dict, out_dir: str) -> dict:
         tmp.write_text(json.dumps({**rec, "n_samples": len(data.states)}))
         os.replace(tmp, progress)
 
-    provenance = {
-        "dataset_dir": dataset_dir,
-        "dataset_rows": data.n_rows_total,
-        "ok_rows": len(data.states),
-        "seed": options["seed"],
-        "code_version": data.metadata.get("code_version"),
-    }
-    model = train(data, settings, on_epoch=report, provenance=provenance)
-    validation = None
-    if options["validation_instances"] > 0:
-        validation = validate_closed_loop(
-            model.description,
-            ValidationSettings(
-                instances=options["validation_instances"],
-                random_states=options["validation_states"],
-                seed=options["seed"],
-            ),
-        )
-    save_model(model, out, validation)
+    card, _ = train_validate_save(data, options, out, on_epoch=report)
     return {
-        "metrics": model.metrics,
-        "validation": validation,
-        "system": model.description["system"],
+        "metrics": dict(card.metrics),
+        "validation": card.validation,
+        "system": card.system,
         "shards_used": data.n_shards,
     }
 

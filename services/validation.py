@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from workers.episode import Episode, Plant
+from workers.model_card import ModelCard
 from workers.policy import AmpcPolicy
 from workers.systems import get_system
 from workers.tasks import CartpoleSwingUp, EpisodeTask, task_for
@@ -61,14 +62,14 @@ def _summary(results: list[dict]) -> dict:
     return summary
 
 
-def validate_closed_loop(description: dict, settings: ValidationSettings | None = None) -> dict:
-    """The (a)–(c) figures of a model description."""
+def validate_closed_loop(card: ModelCard, settings: ValidationSettings | None = None) -> dict:
+    """The (a)–(c) figures of a model card."""
     st = settings or ValidationSettings()
-    system = get_system(description["system"])
+    system = get_system(card.system)
     task = task_for(system.name)
     duration = st.duration_s or task.duration_s
-    policy = AmpcPolicy(description)
-    dt = float(description["control_dt"])
+    policy = AmpcPolicy(card)
+    dt = card.control_dt
     rng = np.random.default_rng(st.seed)
     random_starts = [system.default_region.sample(rng) for _ in range(st.random_states)]
     start = [task.initial_state()]

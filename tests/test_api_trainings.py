@@ -10,6 +10,7 @@ from fastapi.testclient import TestClient
 from api.app import create_app
 from services.service import ServiceSettings, SynthesisService
 from tests.test_api_jobs import wait_for
+from workers.model_card import card_from_json
 from workers.policy import AmpcPolicy
 
 TINY = {
@@ -62,7 +63,7 @@ def test_training_produces_a_model_with_artifacts(client, dataset_id):
     assert "instances_theta_true" in model["validation"]
     assert model["provenance"]["seed"] == 0
     desc = client.get(model["artifacts"]["json"]).json()
-    assert AmpcPolicy(desc)([0.0, 3.1, 0.0, 0.0]).shape == (1,)
+    assert AmpcPolicy(card_from_json(desc))([0.0, 3.1, 0.0, 0.0]).shape == (1,)
     assert b"paampc_policy" in client.get(model["artifacts"]["c-source"]).content
     assert client.get(f"/api/v1/models/{row['model_id']}/artifacts/tflite").status_code == 404
     assert row["model_id"] in [m["id"] for m in client.get("/api/v1/models").json()]

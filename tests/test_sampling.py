@@ -11,8 +11,9 @@ import pytest
 from services.synthesis import SynthesisSpec
 from workers.episode import Plant
 from workers.errors import InvalidInputError
+from workers.model_card import load_model_card
 from workers.policy import AmpcPolicy
-from workers.shard import ShardSpec, load_model_description, run_shard, sample_rng
+from workers.shard import ShardSpec, run_shard, sample_rng
 from workers.systems import get_system
 
 CARTPOLE_MODEL = Path(__file__).resolve().parents[1] / "models" / "cartpole"
@@ -36,7 +37,7 @@ def test_runs_follow_the_plant_under_the_driving_input(mode):
     table, _ = run_shard(spec)
     x0 = table.column("x0").combine_chunks().to_numpy_ndarray()
     u = table.column("u_opt").combine_chunks().to_numpy_ndarray()[:, 0, :]
-    policy = AmpcPolicy(load_model_description(str(CARTPOLE_MODEL), "cartpole"))
+    policy = AmpcPolicy(load_model_card(CARTPOLE_MODEL, "cartpole"))
     for k in (1, 2):
         driver = policy(x0[k - 1], None) if mode == "policy" else u[k - 1]
         np.testing.assert_allclose(x0[k], _next_state(system, spec, k, x0[k - 1], driver), atol=1e-12)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,7 @@ def policy():
 
 def test_shipped_model_swings_up_from_hanging_on_the_nominal_plant(policy):
     system = get_system("cartpole")
-    ep = run_episode(Plant(system, control_dt=policy.description["control_dt"]), policy, HANGING, 20.0)
+    ep = run_episode(Plant(system, control_dt=policy.card.control_dt), policy, HANGING, 20.0)
     assert swing_up_succeeded(ep.states, ep.dt, hold_s=5.0)
     assert episode_reward(ep.states) > 0.6
 
@@ -34,7 +33,7 @@ def test_shipped_model_adapts_to_a_heavier_cart(policy):
     system = get_system("cartpole")
     theta = system.theta_nominal.copy()
     theta[1] += 0.3
-    plant = Plant(system, theta, control_dt=policy.description["control_dt"])
+    plant = Plant(system, theta, control_dt=policy.card.control_dt)
     adapted = run_episode(plant, lambda s: policy(s, theta), HANGING, 20.0)
     assert swing_up_succeeded(adapted.states, adapted.dt, hold_s=5.0)
 
@@ -48,6 +47,5 @@ def test_shipped_artifacts_agree(policy):
     ref = np.array([policy(s, t) for s, t in zip(states, thetas, strict=True)])
     got = ort.InferenceSession(str(MODEL / "model.onnx")).run(None, {"state": states, "theta": thetas})[0]
     np.testing.assert_allclose(got, ref, atol=1e-9)
-    meta = json.loads((MODEL / "model.json").read_text())
-    assert meta["validation"]["nominal_hanging"]["success_rate"] == 1.0
+    assert policy.card.validation["nominal_hanging"]["success_rate"] == 1.0
     assert (MODEL / "paampc_policy.c").exists() and (MODEL / "paampc_policy.h").exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import subprocess
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,8 @@ from services.dataset_store import Dataset
 from services.training import NetworkSettings, TrainingSettings, load_training_data, torch_policy, train
 from workers.errors import DatasetError, InvalidInputError
 from workers.export_c import export_c
-from workers.policy import AmpcPolicy, layer_activations
+from workers.model_card import layer_activations, load_model_card
+from workers.policy import AmpcPolicy
 from workers.shard import ShardSpec, run_shard
 
 
@@ -55,21 +57,21 @@ def test_training_reads_only_ok_rows_and_converges(dataset_dir, model):
     u = data.u0[:, 0] / 9.0
     e = np.abs(u - u.mean())
     constant = (e**1.5).mean() + 0.1 * e.mean()
-    train_losses = [h["train_loss"] for h in model.history if h["network"] == "action"]
+    train_losses = [h["train_loss"] for h in model.card.history if h["network"] == "action"]
     assert train_losses[-1] < constant / 3
     assert train_losses[-1] < train_losses[0]
-    assert set(model.metrics) >= {"rmse_u", "rmse_u_rel", "rmse_g", "rmse_g_rel"}
+    assert set(model.card.metrics) >= {"rmse_u", "rmse_u_rel", "rmse_g", "rmse_g_rel"}
 
 
 def test_training_is_deterministic(dataset_dir, model):
     again = train(load_training_data(dataset_dir), SMALL_NETS)
-    assert again.description["action_net"]["weights"] == model.description["action_net"]["weights"]
+    assert again.card.action_net.to_json() == model.card.action_net.to_json()
 
 
-def _random_inputs(description, n=200, seed=0):
+def _random_inputs(card, n=200, seed=0):
     rng = np.random.default_rng(seed)
     states = rng.uniform([-0.4, -4, -2, -12], [0.4, 4, 2, 12], size=(n, 4))
-    nom, bound = np.array(description["theta_nominal"]), np.array(description["theta_bound"])
+    nom, bound = card.theta_nominal, card.theta_bound
     thetas = rng.uniform(nom - bound, nom + bound, size=(n, 5))
     return states, thetas
 
@@ -77,9 +79,9 @@ def _random_inputs(description, n=200, seed=0):
 def test_numpy_policy_matches_torch(model):
     import torch
 
-    states, thetas = _random_inputs(model.description)
-    ref = torch_policy(model.description)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
-    pol = AmpcPolicy(model.description)
+    states, thetas = _random_inputs(model.card)
+    ref = torch_policy(model.card)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
+    pol = AmpcPolicy(model.card)
     got = np.array([pol(s, t) for s, t in zip(states, thetas, strict=True)])
     np.testing.assert_allclose(got, ref, atol=1e-10)
 
@@ -87,7 +89,7 @@ def test_numpy_policy_matches_torch(model):
 def test_c_export_compiles_and_matches_torch(model, tmp_path):
     import torch
 
-    header, source = export_c(model.description)
+    header, source = export_c(model.card)
     (tmp_path / "paampc_policy.h").write_text(header)
     (tmp_path / "paampc_policy.c").write_text(source)
     lib = tmp_path / "libpolicy.so"
@@ -111,8 +113,8 @@ def test_c_export_compiles_and_matches_torch(model, tmp_path):
     c = ctypes.CDLL(str(lib))
     dbl = ctypes.POINTER(ctypes.c_double)
     c.paampc_policy.argtypes = [dbl, dbl, dbl]
-    states, thetas = _random_inputs(model.description, seed=1)
-    ref = torch_policy(model.description)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
+    states, thetas = _random_inputs(model.card, seed=1)
+    ref = torch_policy(model.card)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
     out = np.zeros(1)
     for s, t, r in zip(states, thetas, ref, strict=True):
         s, t = np.ascontiguousarray(s), np.ascontiguousarray(t)
@@ -124,8 +126,9 @@ def test_relu_tanh_puts_relu_first_and_tanh_last():
     assert layer_activations("relu-tanh", 4) == ["relu", "relu", "tanh", "tanh"]
     assert layer_activations("relu-tanh", 3) == ["relu", "tanh", "tanh"]
     assert layer_activations("gelu", 2) == ["gelu", "gelu"]
-    with pytest.raises(ValueError, match="unknown activation"):
+    with pytest.raises(InvalidInputError, match="unknown activation") as err:
         layer_activations("sigmoid", 2)
+    assert err.value.field == "activation"
 
 
 def test_bad_training_inputs(tmp_path):
@@ -145,10 +148,10 @@ def test_validation_and_artifacts_round_trip(model, tmp_path):
     from services.model_store import save_model
     from services.validation import ValidationSettings, validate_closed_loop
 
-    report = validate_closed_loop(model.description, ValidationSettings(instances=2, random_states=1, duration_s=2.0))
+    report = validate_closed_loop(model.card, ValidationSettings(instances=2, random_states=1, duration_s=2.0))
     for key in ("nominal_hanging", "nominal_random_states", "instances_theta_nominal", "instances_theta_true"):
         assert 0.0 <= report[key]["success_rate"] <= 1.0 and report[key]["episodes"] >= 1
-    save_model(model, tmp_path / "m", report)
+    save_model(replace(model.card, validation=report), model.torch_state, tmp_path / "m")
     assert {p.name for p in (tmp_path / "m").iterdir()} == {
         "model.json",
         "weights.pt",
@@ -158,9 +161,26 @@ def test_validation_and_artifacts_round_trip(model, tmp_path):
     }
     policy = load_policy(tmp_path / "m")
     state = np.array([0.0, 3.0, 0.0, 0.0])
-    np.testing.assert_allclose(policy(state, {"M": 0.8}), AmpcPolicy(model.description)(state, {"M": 0.8}))
-    with pytest.raises(ValueError, match="unknown parameters"):
+    np.testing.assert_allclose(policy(state, {"M": 0.8}), AmpcPolicy(model.card)(state, {"M": 0.8}))
+    with pytest.raises(InvalidInputError, match="unknown parameters") as err:
         policy(state, {"mass": 1.0})
+    assert err.value.field == "theta.mass"
+    assert load_model_card(tmp_path / "m").validation == report
+
+
+def test_one_pipeline_trains_validates_and_saves_with_provenance(dataset_dir, tmp_path):
+    """train → validate → save as both `paampc train` and the training service run it."""
+    from services.model_store import train_validate_save
+
+    data = load_training_data(dataset_dir)
+    options = {"action_hidden": [8], "sensitivity_hidden": [8], "epochs": 3, "patience": 3, "seed": 5}
+    card, path = train_validate_save(data, {**options, "validation_instances": 1, "validation_states": 0}, tmp_path)
+    saved = load_model_card(path, "cartpole")
+    assert saved.to_json() == card.to_json()
+    assert saved.provenance.datasets == (str(dataset_dir),) and saved.provenance.seed == 5
+    assert (saved.provenance.ok_rows, saved.provenance.dataset_rows) == (len(data.states), data.n_rows_total)
+    assert saved.validation["instances_theta_true"]["episodes"] == 1
+    assert saved.settings["action"]["hidden"] == [8] and saved.settings["epochs"] == 3
 
 
 def test_onnx_export_matches_torch(model, tmp_path):
@@ -169,9 +189,9 @@ def test_onnx_export_matches_torch(model, tmp_path):
 
     from services.model_store import export_onnx
 
-    export_onnx(model.description, tmp_path / "m.onnx")
-    states, thetas = _random_inputs(model.description, seed=2)
-    ref = torch_policy(model.description)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
+    export_onnx(model.card, tmp_path / "m.onnx")
+    states, thetas = _random_inputs(model.card, seed=2)
+    ref = torch_policy(model.card)(torch.from_numpy(states), torch.from_numpy(thetas)).detach().numpy()
     got = ort.InferenceSession(str(tmp_path / "m.onnx")).run(None, {"state": states, "theta": thetas})[0]
     np.testing.assert_allclose(got, ref, atol=1e-10)
 
@@ -203,9 +223,10 @@ def test_mirror_images_carry_exact_labels_and_stay_out_of_the_hold_out():
         action=NetworkSettings((16,), "relu-tanh"), sensitivity=NetworkSettings((16,)), epochs=5, patience=5
     )
     model = train(data, small)
-    assert model.metrics["n_val"] == 6 and model.metrics["n_train_augmented"] == 4 * model.metrics["n_train"]
+    metrics = model.card.metrics
+    assert metrics["n_val"] == 6 and metrics["n_train_augmented"] == 4 * metrics["n_train"]
     plain = train(data, TrainingSettings(**{**small.__dict__, "augment": False}))
-    assert plain.metrics["n_train_augmented"] == plain.metrics["n_train"] == 54
+    assert plain.card.metrics["n_train_augmented"] == plain.card.metrics["n_train"] == 54
 
 
 def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, model):
@@ -213,8 +234,8 @@ def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, m
 
     data = load_training_data(dataset_dir)
     two = slice(0, 2)
-    tiny = held_out_metrics(model.description, data.states[two], data.u0[two], data.g0[two], (data.u0, data.g0))
+    tiny = held_out_metrics(model.card, data.states[two], data.u0[two], data.g0[two], (data.u0, data.g0))
     assert tiny["rmse_u_rel"] == pytest.approx(tiny["rmse_u"] / data.u0.std())
     # against two held-out rows' own spread the same error looks arbitrarily large or small
-    alone = held_out_metrics(model.description, data.states[:1], data.u0[:1], data.g0[:1])
+    alone = held_out_metrics(model.card, data.states[:1], data.u0[:1], data.g0[:1])
     assert alone["rmse_u_rel"] > 1e6 * tiny["rmse_u_rel"] or alone["rmse_u"] == 0

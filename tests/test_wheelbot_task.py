@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from services.validation import ValidationSettings, validate_closed_loop
-from workers.policy import FORMAT_VERSION, AmpcPolicy
+from workers.model_card import ModelCard, Network, Normalisation
+from workers.policy import AmpcPolicy
 from workers.robot_sim import SimulatedRobot
 from workers.systems import get_system
 from workers.systems.wheelbot import episode_reward, reference_state, settled_yaw_error, yaw_reference
@@ -56,38 +57,33 @@ def test_reward_of_hand_made_trajectories():
     assert settled_yaw_error(late, refs, 0.02) == pytest.approx((np.pi / 2) * 2 / 5)
 
 
-def _lqr_model(wheelbot) -> dict:
-    """A model description whose action network is the linear balancing LQR u = −K x and
-    whose sensitivity network is zero: the robot balances but cannot turn."""
+def _lqr_model(wheelbot) -> ModelCard:
+    """A model card whose action network is the linear balancing LQR u = −K x and whose
+    sensitivity network is zero: the robot balances but cannot turn."""
     _, gain = wheelbot.lqr
     k_full = np.zeros((2, 10))
     k_full[:, wheelbot.balance_states] = gain
     nt = wheelbot.n_theta
-    return {
-        "format_version": FORMAT_VERSION,
-        "system": "wheelbot",
-        "input_names": list(wheelbot.input_names),
-        "parameter_names": list(wheelbot.parameter_names),
-        "theta_nominal": wheelbot.theta_nominal.tolist(),
-        "u_min": list(wheelbot.u_min),
-        "u_max": list(wheelbot.u_max),
-        "control_dt": 0.02,
-        "angle_states": [],
-        "normalisation": {
-            "input_mean": [0.0] * 10,
-            "input_scale": [1.0] * 10,
-            "u_mean": [0.0, 0.0],
-            "u_scale": [1.0, 1.0],
-            "g_mean": [0.0] * (2 * nt),
-            "g_scale": [1.0] * (2 * nt),
-        },
-        "action_net": {"activation": "tanh", "weights": [(-k_full).tolist()], "biases": [[0.0, 0.0]]},
-        "sensitivity_net": {
-            "activation": "tanh",
-            "weights": [np.zeros((2 * nt, 10)).tolist()],
-            "biases": [[0.0] * (2 * nt)],
-        },
-    }
+    return ModelCard(
+        system="wheelbot",
+        state_names=wheelbot.state_names,
+        state_units=wheelbot.state_units,
+        input_names=wheelbot.input_names,
+        input_units=wheelbot.input_units,
+        parameter_names=wheelbot.parameter_names,
+        parameter_units=tuple(p.unit for p in wheelbot.parameters),
+        theta_nominal=wheelbot.theta_nominal,
+        theta_bound=wheelbot.theta_bound,
+        u_min=wheelbot.u_min,
+        u_max=wheelbot.u_max,
+        control_dt=0.02,
+        angle_states=(),
+        normalisation=Normalisation(
+            np.zeros(10), np.ones(10), np.zeros(2), np.ones(2), np.zeros(2 * nt), np.ones(2 * nt)
+        ),
+        action_net=Network("tanh", (-k_full,), (np.zeros(2),)),
+        sensitivity_net=Network("tanh", (np.zeros((2 * nt, 10)),), (np.zeros(2 * nt),)),
+    )
 
 
 def test_simulated_wheelbot_runs_the_task_and_crash_scores_minus_one(wheelbot):
@@ -103,7 +99,7 @@ def test_simulated_wheelbot_runs_the_task_and_crash_scores_minus_one(wheelbot):
     assert tilted.states.shape[0] < 250  # stopped at the crash, not simulated on
     upright = task_for("wheelbot").metrics(tilted)["upright_s"]
     assert upright == pytest.approx((tilted.states.shape[0] - 1) * 0.02) and upright < 5.0
-    report = validate_closed_loop(policy.description, ValidationSettings(instances=1, random_states=0, duration_s=6.0))
+    report = validate_closed_loop(policy.card, ValidationSettings(instances=1, random_states=0, duration_s=6.0))
     assert report["nominal_upright"]["success_rate"] == 0.0  # it never reaches the +π/2 setpoint
     assert report["nominal_upright"]["mean_settled_yaw_error"] > 0.5
     assert report["nominal_upright"]["mean_upright_s"] == pytest.approx(6.0)  # no crash: the whole episode

@@ -27,13 +27,13 @@ class SimulatedRobot:
     ``duration_s`` overrides the task's length."""
 
     def __init__(self, policy: AmpcPolicy, instance_seed: int | None = None, duration_s: float | None = None) -> None:
-        system = get_system(policy.description["system"])
+        system = get_system(policy.card.system)
         theta_true = (
             system.theta_nominal
             if instance_seed is None
             else system.random_instance(np.random.default_rng(instance_seed))
         )
-        self.plant = Plant(system, theta_true, control_dt=policy.description["control_dt"])
+        self.plant = Plant(system, theta_true, control_dt=policy.card.control_dt)
         self.policy = policy
         self.task = task_for(system.name)
         self.duration_s = duration_s or self.task.duration_s

@@ -19,8 +19,9 @@ import pyarrow as pa
 import workers
 from workers.episode import Plant
 from workers.errors import InvalidInputError
+from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
-from workers.policy import AmpcPolicy, model_file
+from workers.policy import AmpcPolicy
 from workers.sample import FD_TOLERANCE, SampleResult, SampleStatus, solve_sample
 from workers.systems import get_system
 from workers.systems.base import SamplingRegion, System
@@ -220,19 +221,8 @@ def _driving_policy(spec: ShardSpec) -> Callable[[np.ndarray], np.ndarray] | Non
         return None
     if not spec.policy_model:
         raise InvalidInputError("policy_model", "policy sampling needs the model that drives the runs")
-    policy = AmpcPolicy(load_model_description(spec.policy_model, spec.system))
+    policy = AmpcPolicy(load_model_card(spec.policy_model, spec.system, field="policy_model"))
     return lambda x: policy(x, None)
-
-
-def load_model_description(path: str, system: str) -> dict:
-    """The description of the ``system`` model in a model directory or its model.json."""
-    try:
-        description = json.loads(model_file(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise InvalidInputError("policy_model", f"cannot read a model at {path}: {exc}") from None
-    if description.get("system") != system:
-        raise InvalidInputError("policy_model", f"is a {description.get('system')} model, not {system}")
-    return description
 
 
 def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) -> tuple[pa.Table, ShardResult]:
