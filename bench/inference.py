@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from services.model_store import export_onnx
-from services.training import NetworkSettings, TrainingSettings, card_network, torch_policy
+from services.training import NetworkSettings, TrainingSettings, card_network, system_card, torch_policy
 from workers.export_c import export_c
 from workers.model_card import CARD_FILE, ModelCard, Normalisation, load_model_card
 from workers.policy import AmpcPolicy
+from workers.systems import get_system
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "cartpole"
@@ -83,23 +84,12 @@ def untrained_card() -> ModelCard:
     st = TrainingSettings()
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
-    return ModelCard(
-        system="cartpole",
-        state_names=("x", "theta", "v", "omega"),
-        state_units=("m", "rad", "m/s", "rad/s"),
-        input_names=("u",),
-        input_units=("V",),
-        parameter_names=("m_add", "M", "C1", "C2", "C3"),
-        parameter_units=("kg", "kg", "N s/m", "N/V", "N m s/rad"),
-        theta_nominal=[0.0, 0.7213, -7.922, 1.3, 0.0002],
-        theta_bound=[0.016, 0.4, 2, 0.4, 0.008],
-        u_min=[-9.0],
-        u_max=[9.0],
-        control_dt=0.1,
-        angle_states=(1,),
-        normalisation=Normalisation(rng.normal(size=5), np.ones(5), [0.0], [9.0], np.zeros(5), np.ones(5)),
-        action_net=card_network(_mlp(5, 1, NetworkSettings(st.action.hidden)), "tanh"),
-        sensitivity_net=card_network(_mlp(5, 5, NetworkSettings(st.sensitivity.hidden)), "tanh"),
+    return system_card(
+        get_system("cartpole"),
+        0.1,
+        Normalisation(rng.normal(size=5), np.ones(5), [0.0], [9.0], np.zeros(5), np.ones(5)),
+        card_network(_mlp(5, 1, NetworkSettings(st.action.hidden)), "tanh"),
+        card_network(_mlp(5, 5, NetworkSettings(st.sensitivity.hidden)), "tanh"),
     )
 
 

@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow.compute as pc
@@ -23,6 +24,7 @@ from workers.errors import DatasetError, InvalidInputError
 from workers.model_card import ACTIVATIONS, ModelCard, Network, Normalisation, Provenance, layer_activations
 from workers.policy import AmpcPolicy, state_features
 from workers.systems import get_system
+from workers.systems.base import System
 
 
 @dataclass(frozen=True)
@@ -303,6 +305,38 @@ def card_network(model, activation: str) -> Network:
     )
 
 
+def system_card(
+    system: System,
+    control_dt: float,
+    normalisation: Normalisation,
+    action_net: Network,
+    sensitivity_net: Network,
+    **recorded: Any,
+) -> ModelCard:
+    """A card around the given networks with ``system``'s names, units, θ_nom, tuning bounds,
+    input bounds and angle states, evaluated every ``control_dt`` s; ``recorded``: the card's
+    remaining fields (settings, metrics, validation, history, provenance)."""
+    return ModelCard(
+        system=system.name,
+        state_names=system.state_names,
+        state_units=system.state_units,
+        input_names=system.input_names,
+        input_units=system.input_units,
+        parameter_names=system.parameter_names,
+        parameter_units=tuple(p.unit for p in system.parameters),
+        theta_nominal=system.theta_nominal,
+        theta_bound=system.theta_bound,
+        u_min=system.u_min,
+        u_max=system.u_max,
+        control_dt=control_dt,
+        angle_states=tuple(system.angle_states),
+        normalisation=normalisation,
+        action_net=action_net,
+        sensitivity_net=sensitivity_net,
+        **recorded,
+    )
+
+
 @dataclass
 class TrainedModel:
     """Result of a training run: the model card (networks, metrics, history; no validation yet)
@@ -358,23 +392,12 @@ def train(
     sens, hist_g = _fit(st.sensitivity, z_tr, yg_tr, z_va, yg_va, st, "sensitivity", on_epoch)
     train_time = time.perf_counter() - t0
 
-    card = ModelCard(
-        system=system.name,
-        state_names=system.state_names,
-        state_units=system.state_units,
-        input_names=system.input_names,
-        input_units=system.input_units,
-        parameter_names=system.parameter_names,
-        parameter_units=tuple(p.unit for p in system.parameters),
-        theta_nominal=system.theta_nominal,
-        theta_bound=system.theta_bound,
-        u_min=system.u_min,
-        u_max=system.u_max,
-        control_dt=meta["dt"],
-        angle_states=tuple(angles),
-        normalisation=Normalisation(in_mean, in_scale, u_mean, u_scale, g_mean, g_scale),
-        action_net=card_network(action, st.action.activation),
-        sensitivity_net=card_network(sens, st.sensitivity.activation),
+    card = system_card(
+        system,
+        meta["dt"],
+        Normalisation(in_mean, in_scale, u_mean, u_scale, g_mean, g_scale),
+        card_network(action, st.action.activation),
+        card_network(sens, st.sensitivity.activation),
         settings=_settings_json(st),
         history=tuple(hist_u + hist_g),
         provenance=provenance,

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from services.training import system_card
 from services.validation import ValidationSettings, validate_closed_loop
 from workers.model_card import ModelCard, Network, Normalisation
 from workers.policy import AmpcPolicy
@@ -64,25 +65,12 @@ def _lqr_model(wheelbot) -> ModelCard:
     k_full = np.zeros((2, 10))
     k_full[:, wheelbot.balance_states] = gain
     nt = wheelbot.n_theta
-    return ModelCard(
-        system="wheelbot",
-        state_names=wheelbot.state_names,
-        state_units=wheelbot.state_units,
-        input_names=wheelbot.input_names,
-        input_units=wheelbot.input_units,
-        parameter_names=wheelbot.parameter_names,
-        parameter_units=tuple(p.unit for p in wheelbot.parameters),
-        theta_nominal=wheelbot.theta_nominal,
-        theta_bound=wheelbot.theta_bound,
-        u_min=wheelbot.u_min,
-        u_max=wheelbot.u_max,
-        control_dt=0.02,
-        angle_states=(),
-        normalisation=Normalisation(
-            np.zeros(10), np.ones(10), np.zeros(2), np.ones(2), np.zeros(2 * nt), np.ones(2 * nt)
-        ),
-        action_net=Network("tanh", (-k_full,), (np.zeros(2),)),
-        sensitivity_net=Network("tanh", (np.zeros((2 * nt, 10)),), (np.zeros(2 * nt),)),
+    return system_card(
+        wheelbot,
+        0.02,
+        Normalisation(np.zeros(10), np.ones(10), np.zeros(2), np.ones(2), np.zeros(2 * nt), np.ones(2 * nt)),
+        Network("tanh", (-k_full,), (np.zeros(2),)),
+        Network("tanh", (np.zeros((2 * nt, 10)),), (np.zeros(2 * nt),)),
     )
 
 
