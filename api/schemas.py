@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from services.tuning import study_defaults
 from workers.systems import get_system, system_names
 
 JobStateName = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -14,6 +15,13 @@ JobStateName = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+def registered_system(name: str) -> str:
+    """``name`` if a system of that name is registered, else a validation error listing them."""
+    if name not in system_names():
+        raise ValueError(f"unknown system {name!r}; known systems: {', '.join(system_names())}")
+    return name
 
 
 class Region(Strict):
@@ -68,9 +76,7 @@ class JobCreate(Strict):
     @field_validator("system")
     @classmethod
     def _known_system(cls, value: str) -> str:
-        if value not in system_names():
-            raise ValueError(f"unknown system {value!r}; known systems: {', '.join(system_names())}")
-        return value
+        return registered_system(value)
 
     @model_validator(mode="after")
     def _region_fits(self) -> JobCreate:
@@ -141,9 +147,14 @@ class JobOut(BaseModel):
     shards: list[ShardOut] | None = None
 
 
-class JobPage(BaseModel):
-    items: list[JobOut]
-    total: int
+Item = TypeVar("Item", bound=BaseModel)
+
+
+class Page(BaseModel, Generic[Item]):
+    """One page of a list, newest first: every list endpoint answers with this envelope."""
+
+    items: list[Item]
+    total: int = Field(description="items in the whole list")
     limit: int
     offset: int
 
@@ -241,3 +252,165 @@ class ModelOut(BaseModel):
     normalisation: dict[str, list[float]]
     provenance: dict[str, Any]
     artifacts: dict[str, str]
+
+
+# -- studies ------------------------------------------------------------------------------
+
+StudyStateName = Literal["open", "closed"]
+TrialStatusName = Literal["pending", "completed", "failed", "abandoned"]
+
+
+class StudyParameter(Strict):
+    """One tuned parameter of a study: its search range and where the search starts."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+    name: str = Field(description="an MPC parameter of the system")
+    lower: float
+    upper: float
+    initial: float | None = Field(None, description="first trial's value; default θ_nom (always set in a response)")
+
+
+class StudyCreate(Strict):
+    """A tuning study; parameters default to every MPC parameter within the paper's bounds."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+    system: str = Field("cartpole", description="registered system name")
+    model_id: str | None = Field(None, description="the model whose θ is tuned (informational)")
+    parameters: list[StudyParameter] | None = Field(None, min_length=1, max_length=64)
+    strategy: Literal["turbo", "sobol"] = "turbo"
+    seed: int = Field(0, ge=0, lt=2**31)
+    length_init: float | None = Field(
+        None,
+        gt=0,
+        le=1.6,
+        description="TuRBO's initial base length; default: the paper's for the system (cartpole 0.4)",
+    )
+    success_tolerance: int = Field(3, ge=1, le=100)
+    failure_tolerance: int | None = Field(
+        None, ge=1, le=100, description="default: the paper's for the system (wheelbot 3), else ceil(max(4, d))"
+    )
+    noise_max: float = Field(0.1, gt=0, le=10)
+    failure_reward: float | None = Field(
+        None, description="reward recorded for a crashed episode; default: the system's (cartpole 0, wheelbot −1)"
+    )
+    lease_s: float = Field(600.0, gt=0, le=86_400, description="a pending trial is abandoned after this")
+    grace_s: float = Field(300.0, ge=0, le=86_400, description="an abandoned trial still accepts a tell this long")
+
+    @field_validator("system")
+    @classmethod
+    def _known_system(cls, value: str) -> str:
+        return registered_system(value)
+
+    def store_spec(self) -> dict[str, Any]:
+        defaults = study_defaults(self.system)
+        spec = self.model_dump(exclude={"length_init", "success_tolerance", "failure_tolerance", "noise_max"})
+        if spec["failure_reward"] is None:
+            spec["failure_reward"] = defaults.failure_reward
+        spec["parameters"] = None if self.parameters is None else [p.model_dump() for p in self.parameters]
+        spec["settings"] = {
+            "length_init": self.length_init if self.length_init is not None else defaults.length_init,
+            "success_tolerance": self.success_tolerance,
+            "failure_tolerance": self.failure_tolerance
+            if self.failure_tolerance is not None
+            else defaults.failure_tolerance,
+            "noise_max": self.noise_max,
+        }
+        return spec
+
+
+class AskIn(Strict):
+    client_id: str = Field(min_length=1, max_length=200, description="the robot asking; one pending trial each")
+
+
+class TellIn(Strict):
+    """An episode's outcome: a finite ``reward``, or ``failed: true`` with a reason."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+    reward: float | None = Field(None, description="the episode's reward (finite)")
+    failed: bool = Field(False, description="the episode crashed; recorded with the study's failure reward")
+    reason: str | None = Field(None, max_length=2000)
+    request_id: str | None = Field(None, max_length=200, description="a repeat with the same id is a no-op")
+
+    @model_validator(mode="after")
+    def _one_of(self) -> TellIn:
+        if self.failed == (self.reward is not None):
+            raise ValueError("give either a finite reward or failed: true")
+        return self
+
+
+class AskOut(BaseModel):
+    """The θ for the robot's next episode."""
+
+    trial_id: int
+    theta: dict[str, float] = Field(description="parameter name → value")
+
+
+class TrialOut(AskOut):
+    status: TrialStatusName
+    reward: float | None = Field(description="the measured reward, or the study's failure reward for a crash")
+    failure_reason: str | None
+    client_id: str
+    created_at: datetime
+    finished_at: datetime | None
+
+
+class BestOut(AskOut):
+    """The told trial with the highest reward."""
+
+    reward: float
+
+
+class StudySettings(BaseModel):
+    """The TuRBO settings a study runs with (the request's, else the system's defaults)."""
+
+    length_init: float
+    success_tolerance: int
+    failure_tolerance: int | None = Field(description="None: ceil(max(4, d))")
+    noise_max: float
+
+
+class TrustRegionOut(BaseModel):
+    """TuRBO's trust region after the told trials, in the unit cube of the parameters' bounds."""
+
+    dim: int
+    length: float = Field(description="side length L")
+    success_counter: int
+    failure_counter: int
+    best_value: float | None = Field(description="best reward so far; None before the first tell")
+    collapsed: bool
+    restarts: int
+    history: list[float] = Field(description="L after each told trial")
+
+
+class StudySummaryOut(BaseModel):
+    """A study in a list: its trial counts and best reward."""
+
+    id: str
+    system: str
+    model_id: str | None
+    strategy: str
+    state: StudyStateName
+    created_at: datetime
+    trials: int
+    told: int
+    failed: int
+    best_reward: float | None
+
+
+class StudyOut(BaseModel):
+    """A study with every trial, the best one and the trust region."""
+
+    id: str
+    system: str
+    model_id: str | None
+    strategy: str
+    seed: int
+    state: StudyStateName
+    created_at: datetime
+    parameters: list[StudyParameter]
+    settings: StudySettings
+    failure_reward: float
+    nominal: dict[str, float] = Field(description="θ_nom of every MPC parameter of the system")
+    trust_region: TrustRegionOut | None
+    best: BestOut | None
+    trials: list[TrialOut]

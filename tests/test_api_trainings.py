@@ -66,7 +66,7 @@ def test_training_produces_a_model_with_artifacts(client, dataset_id):
     assert AmpcPolicy(card_from_json(desc))([0.0, 3.1, 0.0, 0.0]).shape == (1,)
     assert b"paampc_policy" in client.get(model["artifacts"]["c-source"]).content
     assert client.get(f"/api/v1/models/{row['model_id']}/artifacts/tflite").status_code == 404
-    assert row["model_id"] in [m["id"] for m in client.get("/api/v1/models").json()]
+    assert row["model_id"] in [m["id"] for m in client.get("/api/v1/models").json()["items"]]
 
 
 def test_bad_training_requests(client, dataset_id):
@@ -117,7 +117,7 @@ def test_follow_mode_retrains_as_shards_commit(client):
     assert row["state"] == "succeeded", row["error"]
     assert wait_for(client, job["id"], {"succeeded"})["progress"]["shards_done"] == 6
     assert row["shards_used"] == 6 and row["rounds"] >= 2
-    versions = [m for m in client.get("/api/v1/models").json() if m["training_id"] == row["id"]]
+    versions = [m for m in client.get("/api/v1/models").json()["items"] if m["training_id"] == row["id"]]
     assert len(versions) == row["rounds"] and row["model_id"] in {m["id"] for m in versions}
     first = client.get(f"/api/v1/models/{row['id']}").json()
     assert first["metrics"]["n_train"] < client.get(f"/api/v1/models/{row['model_id']}").json()["metrics"]["n_train"]

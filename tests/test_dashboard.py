@@ -219,6 +219,9 @@ def test_model_and_study_pages(server, browser):
     assert len(browser.find_elements(By.CSS_SELECTOR, "#training-curves .chart")) == 2
     assert browser.find_elements(By.CSS_SELECTOR, "#validation-table tbody tr")
     browser.save_screenshot(str(ARTIFACTS / "dashboard-model.png"))
+    browser.get(f"{base}/#/models")  # the lists of trainings and of models, read from their pages
+    wait_until(browser, lambda d: row["model_id"] in d.find_element(By.ID, "view").text, 30, "the models list")
+    assert training["id"] in browser.find_element(By.ID, "view").text
 
     study = httpx.post(f"{base}/api/v1/studies", json={"seed": 2, "strategy": "sobol"}, headers=h).json()
     for k in range(6):

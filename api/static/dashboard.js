@@ -196,12 +196,12 @@ pages.models = () => ({
     const [trainings, models] = await Promise.all([api("/trainings?limit=100"), api("/models?limit=100")]);
     return h("div", {},
       h("h3", {}, "Trainings"),
-      table(["training", "dataset", "state", "progress", "model", "created"], trainings.map((t) => h("tr", {},
+      table(["training", "dataset", "state", "progress", "model", "created"], trainings.items.map((t) => h("tr", {},
         h("td", { class: "mono" }, t.id), h("td", {}, link(`#/datasets/${t.dataset_id}`, t.dataset_id)), h("td", {}, badge(t.state)),
         h("td", {}, t.progress ? `${t.progress.network} epoch ${t.progress.epoch}, val ${num(t.progress.val_loss)}` : t.error || "–"),
         h("td", {}, t.model_id ? link(`#/models/${t.model_id}`, t.model_id) : "–"), h("td", {}, when(t.created_at))))),
       h("h3", {}, "Models"),
-      table(["model", "system", "dataset", "rel. RMSE Ũ", "train rows", "closed loop", "created"], models.map((m) => h("tr", {},
+      table(["model", "system", "dataset", "rel. RMSE Ũ", "train rows", "closed loop", "created"], models.items.map((m) => h("tr", {},
         h("td", {}, link(`#/models/${m.id}`, m.id)), h("td", {}, m.system), h("td", {}, link(`#/datasets/${m.dataset_id}`, m.dataset_id)),
         h("td", { class: "num" }, num(m.metrics.rmse_u_rel)), h("td", { class: "num" }, m.metrics.n_train ?? "–"),
         h("td", {}, m.validation ? "validated" : "–"), h("td", {}, when(m.created_at))))));

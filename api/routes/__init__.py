@@ -1,0 +1,24 @@
+"""The REST resources under /api/v1, one module each (jobs, datasets, trainings, models,
+studies, meta), and what their routes share: the service they act on, the error responses
+they document and the paging parameters of their lists."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Query, Request
+
+from api.schemas import ErrorOut
+from services.service import SynthesisService
+
+ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}}
+"""The error bodies every resource documents (api.errors writes them)."""
+
+
+def get_service(request: Request) -> SynthesisService:
+    return request.app.state.service
+
+
+Service = Annotated[SynthesisService, Depends(get_service)]
+Limit = Annotated[int, Query(ge=1, le=500, description="items per page")]
+Offset = Annotated[int, Query(ge=0, description="items to skip, newest first")]

@@ -1,0 +1,160 @@
+"""Studies: the ask/tell endpoints robots use, and the study's state for people."""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import asdict
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Header, Request, Response
+from fastapi.responses import PlainTextResponse
+
+from api.routes import ERRORS, Limit, Offset
+from api.schemas import (
+    AskIn,
+    AskOut,
+    BestOut,
+    Page,
+    StudyCreate,
+    StudyOut,
+    StudySettings,
+    StudySummaryOut,
+    TellIn,
+    TrialOut,
+    TrustRegionOut,
+)
+from services.job_store import as_utc
+from services.models import StudyRow, TrialRow
+from services.tuning import COMPLETED, FAILED, TuningEngine, turbo_settings
+from workers.systems import get_system
+
+router = APIRouter(prefix="/studies", tags=["studies"], responses=ERRORS)
+
+
+def engine(request: Request) -> TuningEngine:
+    return request.app.state.service.tuning
+
+
+Engine = Annotated[TuningEngine, Depends(engine)]
+
+
+def trial_out(t: TrialRow) -> TrialOut:
+    return TrialOut(
+        trial_id=t.number,
+        theta=t.theta,
+        status=t.status,  # type: ignore[arg-type]
+        reward=t.reward,
+        failure_reason=t.failure_reason,
+        client_id=t.client_id,
+        created_at=as_utc(t.created_at),
+        finished_at=t.finished_at and as_utc(t.finished_at),
+    )
+
+
+def _told(trials: list[TrialRow]) -> list[TrialRow]:
+    return [t for t in trials if t.status in (COMPLETED, FAILED)]
+
+
+def _best(trials: list[TrialRow]) -> TrialRow | None:
+    return max(_told(trials), key=lambda t: t.reward, default=None)
+
+
+def study_summary(eng: TuningEngine, study: StudyRow) -> StudySummaryOut:
+    trials = eng.trials(study.id)
+    best = _best(trials)
+    return StudySummaryOut(
+        id=study.id,
+        system=study.system,
+        model_id=study.model_id,
+        strategy=study.strategy,
+        state=study.state,  # type: ignore[arg-type]
+        created_at=as_utc(study.created_at),
+        trials=len(trials),
+        told=len(_told(trials)),
+        failed=sum(t.status == FAILED for t in trials),
+        best_reward=None if best is None else best.reward,
+    )
+
+
+def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
+    trials = eng.trials(study.id)
+    best = _best(trials)
+    system = get_system(study.system)
+    return StudyOut(
+        id=study.id,
+        system=study.system,
+        model_id=study.model_id,
+        strategy=study.strategy,
+        seed=study.seed,
+        state=study.state,  # type: ignore[arg-type]
+        created_at=as_utc(study.created_at),
+        parameters=study.parameters,
+        settings=StudySettings.model_validate(asdict(turbo_settings(study))),
+        failure_reward=study.failure_reward,
+        nominal={p.name: p.nominal for p in system.parameters},
+        trust_region=None if study.turbo_state is None else TrustRegionOut.model_validate(study.turbo_state),
+        best=None if best is None else BestOut(trial_id=best.number, theta=best.theta, reward=best.reward),
+        trials=[trial_out(t) for t in trials],
+    )
+
+
+@router.post("", status_code=201, response_model=StudyOut)
+def create_study(
+    body: StudyCreate,
+    eng: Engine,
+    response: Response,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> StudyOut:
+    """Open a study. With an ``Idempotency-Key`` a repeat returns the first study (200)."""
+    study, created = eng.create_study(body.store_spec(), idempotency_key)
+    if not created:
+        response.status_code = 200
+    return study_out(eng, study)
+
+
+@router.get("", response_model=Page[StudySummaryOut])
+def list_studies(eng: Engine, limit: Limit = 50, offset: Offset = 0) -> Page[StudySummaryOut]:
+    """Studies, newest first, with their trial counts and best reward."""
+    rows, total = eng.list_studies(limit, offset)
+    return Page(items=[study_summary(eng, r) for r in rows], total=total, limit=limit, offset=offset)
+
+
+@router.get("/{study_id}", response_model=StudyOut)
+def get_study(study_id: str, eng: Engine) -> StudyOut:
+    """A study with every trial, the best one and the trust region."""
+    return study_out(eng, eng.get_study(study_id))
+
+
+@router.post("/{study_id}/ask", response_model=AskOut)
+def ask(study_id: str, body: AskIn, eng: Engine) -> AskOut:
+    """θ for the robot's next episode: the same pending trial again if this client has one."""
+    t = eng.ask(study_id, body.client_id)
+    return AskOut(trial_id=t.number, theta=t.theta)
+
+
+@router.post("/{study_id}/trials/{trial_id}/tell", response_model=TrialOut)
+def tell(study_id: str, trial_id: int, body: TellIn, eng: Engine) -> TrialOut:
+    """Record the episode's reward or crash; a repeat (same request id or value) is a no-op,
+    a different value for a told trial gives 409."""
+    t = eng.tell(study_id, trial_id, body.reward, body.failed, body.reason, body.request_id)
+    return trial_out(t)
+
+
+@router.post("/{study_id}/close", response_model=StudyOut)
+def close(study_id: str, eng: Engine) -> StudyOut:
+    """Close the study: pending trials are abandoned, no more are asked."""
+    return study_out(eng, eng.close_study(study_id))
+
+
+@router.get("/{study_id}/trials.csv", response_class=PlainTextResponse)
+def trials_csv(study_id: str, eng: Engine) -> str:
+    """Every trial as CSV: id, status, reward, client, one column per parameter, failure reason."""
+    study = eng.get_study(study_id)
+    names = [p["name"] for p in study.parameters]
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["trial_id", "status", "reward", "client_id", *names, "failure_reason"])
+    for t in eng.trials(study_id):
+        w.writerow([t.number, t.status, t.reward, t.client_id, *(t.theta[n] for n in names), t.failure_reason or ""])
+    return buf.getvalue()

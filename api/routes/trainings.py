@@ -1,0 +1,68 @@
+"""Trainings: queue one on a dataset, follow its progress, cancel it."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Response
+
+from api.routes import ERRORS, Limit, Offset, Service
+from api.schemas import Page, TrainingCreate, TrainingOut
+from services.job_store import as_utc
+from services.models import TrainingRow
+from services.service import SynthesisService
+
+router = APIRouter(prefix="/trainings", tags=["trainings"], responses=ERRORS)
+
+
+def training_out(service: SynthesisService, row: TrainingRow) -> TrainingOut:
+    return TrainingOut(
+        id=row.id,
+        dataset_id=row.dataset_id,
+        state=row.state,
+        attempts=row.attempts,
+        error=row.error,
+        model_id=row.model_id,
+        rounds=row.rounds,
+        shards_used=row.shards_used,
+        options=row.options,
+        cancel_requested=row.cancel_requested,
+        created_at=as_utc(row.created_at),
+        started_at=row.started_at and as_utc(row.started_at),
+        finished_at=row.finished_at and as_utc(row.finished_at),
+        progress=service.trainings.progress(row),
+    )
+
+
+@router.post("", status_code=201, response_model=TrainingOut)
+def submit_training(
+    body: TrainingCreate,
+    service: Service,
+    response: Response,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> TrainingOut:
+    """Queue a training on a dataset with at least one finished shard (else 409). With an
+    ``Idempotency-Key`` a repeat returns the first training (200)."""
+    row, created = service.trainings.create(body.model_dump(), service.models_root, idempotency_key)
+    if not created:
+        response.status_code = 200
+    return training_out(service, row)
+
+
+@router.get("", response_model=Page[TrainingOut])
+def list_trainings(service: Service, limit: Limit = 50, offset: Offset = 0) -> Page[TrainingOut]:
+    """Trainings, newest first."""
+    rows, total = service.trainings.list(limit, offset)
+    return Page(items=[training_out(service, r) for r in rows], total=total, limit=limit, offset=offset)
+
+
+@router.get("/{training_id}", response_model=TrainingOut)
+def get_training(training_id: str, service: Service) -> TrainingOut:
+    """A training with its last epoch record."""
+    return training_out(service, service.trainings.get(training_id))
+
+
+@router.post("/{training_id}/cancel", response_model=TrainingOut)
+def cancel_training(training_id: str, service: Service) -> TrainingOut:
+    """Cancel a queued or running training; a finished one gives 409."""
+    return training_out(service, service.trainings.request_cancel(training_id))
