@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from workers.errors import PaampcError
+from workers.job import SAMPLING_MODES, JobSpec
 from workers.systems import get_system, system_names
 
 
@@ -78,7 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     solve = sub.add_parser("solve", help="solve one OCP and print u*, ∂u*/∂θ and solver figures")
     solve.add_argument("--system", default="cartpole", choices=system_names())
-    solve.add_argument("--x0", type=_floats, required=True, help="initial state, comma-separated (cartpole: X,TH,V,OM)")
+    solve.add_argument(
+        "--x0", type=_floats, required=True, help="initial state, comma-separated, in the order of the system's states"
+    )
     solve.add_argument(
         "--theta",
         type=_assignment,
@@ -94,25 +97,28 @@ def build_parser() -> argparse.ArgumentParser:
     synth = sub.add_parser("synth", help="synthesise a dataset of OCP solutions on Ray")
     synth.add_argument("--system", default="cartpole", choices=system_names())
     synth.add_argument("--samples", type=_positive_int, required=True)
-    synth.add_argument("--shard-size", type=_positive_int, default=100)
+    synth.add_argument("--shard-size", type=_positive_int, default=JobSpec.shard_size)
     synth.add_argument("--workers", type=_positive_int, default=2, help="shards in flight (CPUs of a local Ray)")
     synth.add_argument("--out", type=Path, required=True, help="dataset directory (resumed if it exists)")
-    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--seed", type=int, default=JobSpec.seed)
     synth.add_argument(
-        "--check-fraction", type=_fraction, default=0.05, help="share of samples checked against finite differences"
+        "--check-fraction",
+        type=_fraction,
+        default=JobSpec.check_fraction,
+        help="share of samples checked against finite differences",
     )
     synth.add_argument(
         "--sampling",
-        choices=["uniform", "closed_loop", "policy"],
-        default="uniform",
+        choices=SAMPLING_MODES,
+        default=JobSpec.sampling,
         help="uniform in the region, along noisy closed-loop runs of the MPC, or of --policy-model (DAgger)",
     )
     synth.add_argument("--policy-model", help="--sampling policy: the model directory whose policy drives the runs")
     synth.add_argument(
         "--rollout-steps",
         type=_positive_int,
-        default=40,
-        help="closed_loop: control steps per run before a fresh state is drawn (wheelbot: 40 x 20 ms)",
+        default=JobSpec.rollout_steps,
+        help="closed_loop, policy: control steps per run before a fresh state is drawn",
     )
     synth.add_argument("--region-lower", type=_floats, help="lower corner of the sampling box")
     synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
@@ -132,12 +138,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--epochs", type=_positive_int, default=400, help="upper bound per network")
     tr.add_argument("--batch-size", type=_positive_int, default=512, help="small datasets want 32-64")
     tr.add_argument("--patience", type=_positive_int, default=40, help="early stopping: epochs without improvement")
-    tr.add_argument("--action-hidden", type=_widths, help="e.g. 64,64,64,64 (default: the system's; wheelbot 100 x 4)")
-    tr.add_argument("--sensitivity-hidden", type=_widths, help="default: the system's (wheelbot 100 x 8)")
+    tr.add_argument("--action-hidden", type=_widths, help="widths, e.g. 64,64,64,64 (default: the system's)")
+    tr.add_argument("--sensitivity-hidden", type=_widths, help="widths (default: the system's)")
     tr.add_argument(
         "--activation",
         choices=["tanh", "relu", "gelu", "relu-tanh"],
-        help="default: the system's (cartpole tanh, wheelbot relu-tanh)",
+        help="default: the system's",
     )
     tr.add_argument(
         "--linear-skip",
@@ -267,26 +273,26 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.dataset_store import Dataset
-    from services.synthesis import SynthesisSpec, init_ray, run_synthesis
+    from services.synthesis import init_ray, run_synthesis
 
     if (args.region_lower is None) != (args.region_upper is None):
         raise SystemExit(_usage_error("--region-lower and --region-upper go together"))
     region = None if args.region_lower is None else (tuple(args.region_lower), tuple(args.region_upper))
     out: Path = args.out
-    spec = SynthesisSpec(
-        out.resolve().name,
-        args.system,
-        args.samples,
-        args.shard_size,
-        args.seed,
-        region,
-        args.check_fraction,
-        args.sampling,
-        args.rollout_steps,
-        None if args.policy_model is None else str(Path(args.policy_model).resolve()),
+    spec = JobSpec(
+        system=args.system,
+        samples=args.samples,
+        shard_size=args.shard_size,
+        seed=args.seed,
+        region=region,
+        check_fraction=args.check_fraction,
+        sampling=args.sampling,
+        rollout_steps=args.rollout_steps,
+        policy_model=None if args.policy_model is None else str(Path(args.policy_model).resolve()),
     )
     spec.validate()
-    Dataset(out).create_or_verify(spec.to_json())  # refuse a mismatching directory before starting Ray
+    job_id = out.resolve().name
+    Dataset(out).create_or_verify(job_id, spec)  # refuse a mismatching directory before starting Ray
     init_ray(args.ray_address, num_cpus=args.workers)
     bar = None if args.no_progress else tqdm(total=spec.samples, unit="sample", dynamic_ncols=True)
 
@@ -299,7 +305,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         )
         bar.refresh()
 
-    progress = run_synthesis(spec, out, max_in_flight=args.workers, on_progress=show)
+    progress = run_synthesis(job_id, spec, out, max_in_flight=args.workers, on_progress=show)
     if bar is not None:
         bar.close()
     print(
@@ -458,7 +464,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     log.info("ray: %s", settings.ray_address or "local instance")
     if args.demo:
         demo = JobCreate(system="cartpole", samples=100, shard_size=10, seed=0)
-        job, _ = service.jobs.create_job(demo.store_spec(), str(service.store_root), "paampc-demo-v1")
+        job, _ = service.jobs.create_job(demo.to_spec(), str(service.store_root), "paampc-demo-v1")
         log.info("demo job %s: %s/api/v1/jobs/%s", job.id, url, job.id)
     log.info("dashboard %s/ · API %s/api/v1 (docs %s/docs); Ctrl-C stops and re-queues running shards", url, url, url)
     try:

@@ -26,7 +26,8 @@ import uvicorn
 from api.app import create_app
 from services.job_store import as_utc
 from services.service import ServiceSettings, SynthesisService
-from services.synthesis import SynthesisSpec, init_ray, run_synthesis
+from services.synthesis import init_ray, run_synthesis
+from workers.job import JobSpec
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -71,10 +72,10 @@ def throughput(tmp: Path, samples: int) -> tuple[float, float]:
     """Seconds for the same job through the service and through the bare runner."""
     init_ray(num_cpus=2)
     # warm both workers first so neither measurement pays for process start and OCP build
-    run_synthesis(SynthesisSpec("warm", "cartpole", 4, 1, 0, None, 0.0), tmp / "warm", max_in_flight=2)
-    spec = SynthesisSpec("bare", "cartpole", samples, 10, 11, None, 0.05)
+    run_synthesis("warm", JobSpec("cartpole", 4, shard_size=1, check_fraction=0.0), tmp / "warm", max_in_flight=2)
+    spec = JobSpec("cartpole", samples, shard_size=10, seed=11, check_fraction=0.05)
     t0 = time.perf_counter()
-    run_synthesis(spec, tmp / "bare", max_in_flight=2)
+    run_synthesis("bare", spec, tmp / "bare", max_in_flight=2)
     bare = time.perf_counter() - t0
 
     service = SynthesisService(ServiceSettings(data_dir=tmp / "svc", max_in_flight=2))

@@ -32,8 +32,8 @@ def run_instance(instance: int, strategy: str, episodes: int, model_dir: str) ->
     """Rewards of one study on one instance (episode 0 is θ_nom)."""
     warnings.filterwarnings("ignore")
     from api.client import load_policy
-    from services.tuning import study_defaults
     from workers.robot_sim import SimulatedRobot
+    from workers.systems import get_system
     from workers.turbo import TurboSettings, initial_state, sobol_suggest, turbo_suggest, update_state
 
     policy = load_policy(model_dir)
@@ -41,7 +41,7 @@ def run_instance(instance: int, strategy: str, episodes: int, model_dir: str) ->
     nom = policy.theta_nominal
     bound = policy.card.theta_bound
     lo, hi = nom - bound, nom + bound
-    defaults = study_defaults(policy.card.system)
+    defaults = get_system(policy.card.system).study
     settings = TurboSettings(length_init=defaults.length_init, failure_tolerance=defaults.failure_tolerance)
     xs = [np.full(nom.size, 0.5)]
     ys = [robot.run(nom).reward]

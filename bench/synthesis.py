@@ -24,29 +24,19 @@ import numpy as np
 import pyarrow.compute as pc
 
 from services.dataset_store import Dataset
-from services.synthesis import SynthesisSpec, init_ray, run_synthesis
+from services.synthesis import init_ray, run_synthesis
+from workers.job import JobSpec
 from workers.ocp import ParametricOcp
 from workers.sensitivity import compute_sensitivities
 from workers.solve import SUCCESS_STATUSES, OcpSolution, call_solver
-from workers.systems import get_system
-
-TARGETS = {
-    # system: (target accepted samples per core-hour, what the comparison is, its rate)
-    "cartpole": (10_000, "predecessor's ~10/core-hour", 10.0),
-    "wheelbot": (400, "the paper's ~41/core-hour (3.5 M samples in 86,000 core-hours)", 3.5e6 / 86_000),
-}
-DEFAULTS = {
-    # system: (samples of the 1-worker phase, fd samples, shard size, samples of the IPOPT split)
-    "cartpole": (80, 60, 10, 10),
-    "wheelbot": (8, 4, 2, 4),
-}
+from workers.systems import get_system, system_names
 
 
 def _phase(root: Path, system: str, name: str, samples: int, workers: int, check_fraction: float, seed: int):
-    shard_size = DEFAULTS[system][2]
-    spec = SynthesisSpec(name, system, samples, shard_size=shard_size, seed=seed, check_fraction=check_fraction)
+    shard_size = get_system(system).benchmark.shard_size
+    spec = JobSpec(system, samples, shard_size=shard_size, seed=seed, check_fraction=check_fraction)
     t0 = time.perf_counter()
-    progress = run_synthesis(spec, root / name, max_in_flight=workers)
+    progress = run_synthesis(name, spec, root / name, max_in_flight=workers)
     wall = time.perf_counter() - t0
     table = Dataset(root / name).read_table()
     return progress, wall, table
@@ -98,14 +88,15 @@ def _ipopt_split(system_name: str, n: int) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--system", choices=sorted(DEFAULTS), default="cartpole")
+    ap.add_argument("--system", choices=system_names(), default="cartpole")
     ap.add_argument("--samples", type=int, default=None, help="samples of the 1-worker phase (2-worker: twice)")
     ap.add_argument("--check-fraction", type=float, default=0.05, help="as in production (synth's default)")
     ap.add_argument("--fd-samples", type=int, default=None, help="samples of the all-checked agreement phase")
     args = ap.parse_args()
     name = args.system
-    samples = args.samples or DEFAULTS[name][0]
-    fd_samples = args.fd_samples or DEFAULTS[name][1]
+    sizes = get_system(name).benchmark
+    samples = args.samples or sizes.samples
+    fd_samples = args.fd_samples or sizes.fd_samples
     init_ray(num_cpus=2)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
@@ -126,9 +117,9 @@ def main() -> None:
     thr2 = p2.accepted / wall2
     per_core_hour_1 = thr1 * 3600
     per_core_hour_2 = thr2 * 3600 / 2
-    split = _ipopt_split(name, DEFAULTS[name][3])
+    split = _ipopt_split(name, sizes.split_samples)
     settings = get_system(name).ocp_settings
-    target, versus, rate = TARGETS[name]
+    target, versus, rate = sizes.target_rate, sizes.reference, sizes.reference_rate
     print(f"== paampc synthesis benchmark ({name}, N={settings.horizon}, dt={settings.dt} s, {settings.integrator}) ==")
     print(
         f"1 worker : {p1.samples_done} samples in {wall1:.1f} s, {p1.accepted} accepted "
@@ -140,7 +131,7 @@ def main() -> None:
     )
     print(f"scaling efficiency 1 -> 2 workers: {thr2 / thr1 / 2:.2f}  (target >= 0.85)")
     print(
-        f"target >= {target:,} accepted/core-hour: ratio {per_core_hour_2 / target:.2f}; "
+        f"target >= {target:,.0f} accepted/core-hour: ratio {per_core_hour_2 / target:.2f}; "
         f"{versus}: x{per_core_hour_2 / rate:,.1f}"
     )
     print(
@@ -160,7 +151,7 @@ def main() -> None:
         f"({np.median(sens) / np.median(solve):.1%} of the solve)"
     )
     tot = split["t_wall_total"]
-    n_split = DEFAULTS[name][3]
+    n_split = sizes.split_samples
     print(
         f"where IPOPT's time goes (mean per sample over {n_split}, all {settings.starts} starts, "
         f"{split['iterations']:.0f} iterations, {tot * 1e3:.0f} ms):"

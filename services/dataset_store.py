@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from workers.errors import DatasetError
+from workers.job import JobSpec
 
 SHARD_GLOB = "shard-*.json"
 
@@ -78,16 +79,22 @@ class Dataset:
     def spec_path(self) -> Path:
         return self.root / "dataset.json"
 
-    def create_or_verify(self, spec: dict[str, object]) -> None:
-        """Write the dataset's spec, or check that an existing dataset has the same one."""
+    def create_or_verify(self, job_id: str, spec: JobSpec) -> None:
+        """Write the dataset's spec, or check that an existing dataset is of the same job."""
         self.shard_dir.mkdir(parents=True, exist_ok=True)
         self.manifest_dir.mkdir(parents=True, exist_ok=True)
-        data = json.dumps(spec, sort_keys=True, indent=2).encode()
+        data = json.dumps({"job_id": job_id, **spec.to_json()}, sort_keys=True, indent=2).encode()
         if _write_exclusive(self.spec_path, data):
             return
         existing = json.loads(self.spec_path.read_text())
-        if existing != json.loads(data):
-            diff = sorted(k for k in set(existing) | set(spec) if existing.get(k) != spec.get(k))
+        # compared as specs, so that a default written out by an older release still matches
+        try:
+            same = existing.get("job_id") == job_id and JobSpec.from_json(existing) == spec
+        except (TypeError, ValueError, IndexError):  # not a job's spec at all
+            same = False
+        if not same:
+            theirs, ours = existing, json.loads(data)
+            diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
             raise DatasetError(
                 str(self.root), f"holds a dataset with a different specification (differs in: {', '.join(diff)})"
             )

@@ -6,7 +6,6 @@ from the shard records, never kept in memory.
 
 from __future__ import annotations
 
-import math
 import uuid
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -20,6 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from services.idempotency import create_once, request_hash
 from services.models import JobRow, JobState, ShardRow, ShardState, utcnow
 from workers.errors import ConflictError, NotFoundError
+from workers.job import JobSpec
 
 MIGRATIONS = Path(__file__).with_name("migrations")
 
@@ -83,27 +83,21 @@ class JobStore:
 
     # -- jobs -------------------------------------------------------------------------------
 
-    def create_job(self, spec: dict, dataset_root: str, idempotency_key: str | None = None) -> tuple[JobRow, bool]:
+    def create_job(
+        self, spec: JobSpec, dataset_root: str, idempotency_key: str | None = None, priority: int = 0
+    ) -> tuple[JobRow, bool]:
         """Insert a job and its shards; returns (job, created). With an idempotency key that
-        was used before, returns the first job if the body is the same, else ConflictError."""
-        digest = request_hash(spec)
+        was used before, returns the first job if the body is the same, else ConflictError.
+        ``priority``: higher runs first; equal priorities are first come first served."""
+        digest = request_hash({**spec.to_json(), "priority": priority})
 
         def build(s: Session) -> JobRow:
             job_id = uuid.uuid4().hex[:16]
             seq = (s.scalar(select(func.max(JobRow.seq))) or 0) + 1
             job = JobRow(
                 id=job_id,
-                system=spec["system"],
-                samples=spec["samples"],
-                shard_size=spec["shard_size"],
-                seed=spec["seed"],
-                check_fraction=spec["check_fraction"],
-                sampling=spec.get("sampling", "uniform"),
-                rollout_steps=spec.get("rollout_steps", 40),
-                policy_model=spec.get("policy_model"),
-                region=spec.get("region"),
-                options=spec.get("options") or {},
-                priority=spec.get("priority", 0),
+                **JobRow.spec_columns(spec),
+                priority=priority,
                 state=JobState.QUEUED.value,
                 dataset_uri=str(Path(dataset_root) / job_id),
                 idempotency_key=idempotency_key,
@@ -113,15 +107,14 @@ class JobStore:
                 seq=seq,
             )
             s.add(job)
-            n_shards = math.ceil(job.samples / job.shard_size)
-            for i in range(n_shards):
-                first = i * job.shard_size
+            for i in range(spec.n_shards):
+                shard = spec.shard(job_id, i)
                 s.add(
                     ShardRow(
                         job_id=job_id,
                         index=i,
-                        first_sample=first,
-                        n_samples=min(job.shard_size, job.samples - first),
+                        first_sample=shard.first_sample,
+                        n_samples=shard.n_samples,
                         state=ShardState.QUEUED.value,
                         attempts=0,
                         n_rows=0,

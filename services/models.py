@@ -10,6 +10,8 @@ from typing import ClassVar
 from sqlalchemy import JSON, DateTime, ForeignKey, Integer, String, Text, UniqueConstraint
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from workers.job import JobSpec
+
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
@@ -45,8 +47,8 @@ class JobRow(Base):
     shard_size: Mapped[int] = mapped_column(Integer)
     seed: Mapped[int] = mapped_column(Integer)
     check_fraction: Mapped[float]
-    sampling: Mapped[str] = mapped_column(String(32), default="uniform")
-    rollout_steps: Mapped[int] = mapped_column(Integer, default=40)
+    sampling: Mapped[str] = mapped_column(String(32))
+    rollout_steps: Mapped[int] = mapped_column(Integer)
     policy_model: Mapped[str | None] = mapped_column(Text, nullable=True)
     """policy sampling: path of the driving model's directory."""
     region: Mapped[dict | None] = mapped_column(JSON, nullable=True)
@@ -65,6 +67,38 @@ class JobRow(Base):
     """Submission order (first come first served within a priority)."""
 
     shards: Mapped[list[ShardRow]] = relationship(back_populates="job", order_by="ShardRow.index")
+
+    @staticmethod
+    def spec_columns(spec: JobSpec) -> dict[str, object]:
+        """The columns that hold ``spec`` (see :meth:`spec`)."""
+        return {
+            "system": spec.system,
+            "samples": spec.samples,
+            "shard_size": spec.shard_size,
+            "seed": spec.seed,
+            "check_fraction": spec.check_fraction,
+            "sampling": spec.sampling,
+            "rollout_steps": spec.rollout_steps,
+            "policy_model": spec.policy_model,
+            "region": None if spec.region is None else {"lower": list(spec.region[0]), "upper": list(spec.region[1])},
+            "options": dict(spec.solver_options),
+        }
+
+    def spec(self) -> JobSpec:
+        """What the job computes."""
+        region = None if self.region is None else (tuple(self.region["lower"]), tuple(self.region["upper"]))
+        return JobSpec(
+            system=self.system,
+            samples=self.samples,
+            shard_size=self.shard_size,
+            seed=self.seed,
+            region=region,
+            check_fraction=self.check_fraction,
+            sampling=self.sampling,
+            rollout_steps=self.rollout_steps,
+            policy_model=self.policy_model,
+            solver_options=tuple((self.options or {}).items()),
+        )
 
 
 class ShardRow(Base):

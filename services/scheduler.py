@@ -18,32 +18,9 @@ from ray.exceptions import RayError, RayTaskError
 from services.dataset_store import Dataset
 from services.job_store import JobStore
 from services.models import JobRow, ShardRow
-from services.synthesis import SynthesisSpec, scheduled_shard_task
-from workers.shard import ShardSpec
+from services.synthesis import scheduled_shard_task
 
 log = logging.getLogger("paampc.scheduler")
-
-
-def job_spec(job: JobRow) -> SynthesisSpec:
-    region = None if job.region is None else (tuple(job.region["lower"]), tuple(job.region["upper"]))
-    return SynthesisSpec(
-        job.id,
-        job.system,
-        job.samples,
-        job.shard_size,
-        job.seed,
-        region,
-        job.check_fraction,
-        job.sampling,
-        job.rollout_steps,
-        job.policy_model,
-    )
-
-
-def shard_spec(job: JobRow, shard: ShardRow) -> ShardSpec:
-    spec = job_spec(job).shard(shard.index)
-    options = tuple(sorted((k, v) for k, v in (job.options or {}).items()))
-    return ShardSpec(**{**spec.__dict__, "solver_options": options})
 
 
 class Scheduler:
@@ -127,7 +104,7 @@ class Scheduler:
     def _dispatch(self, job: JobRow, shard: ShardRow) -> None:
         dataset = Dataset(Path(job.dataset_uri))
         if job.id not in self._prepared:
-            dataset.create_or_verify({**job_spec(job).to_json(), "options": job.options or {}})
+            dataset.create_or_verify(job.id, job.spec())
             self._prepared.add(job.id)
         committed = dataset.manifest().get(shard.index)
         if committed is not None:
@@ -136,7 +113,7 @@ class Scheduler:
             self.store.mark_succeeded(job.id, shard.index, committed.__dict__)
             return
         self.store.mark_running(job.id, shard.index)
-        ref = scheduled_shard_task.remote(shard_spec(job, shard), str(dataset.root))
+        ref = scheduled_shard_task.remote(job.spec().shard(job.id, shard.index), str(dataset.root))
         self._in_flight[ref] = (job.id, shard.index)
 
     def _collect(self, ref: ray.ObjectRef, job_id: str, index: int) -> None:

@@ -93,16 +93,15 @@ class SynthesisService:
             self.scheduler.stop()
         self.jobs.engine.dispose()
 
-    def job_spec(self, spec: dict) -> dict:
-        """A submitted job spec with its driving model resolved: ``policy_model_id`` (a model of
-        this service, of the job's system) becomes ``policy_model``, the model's directory."""
-        model_id = spec.get("policy_model_id")
+    def policy_model_path(self, model_id: str | None, system: str) -> str | None:
+        """The directory of ``model_id``, a model of this service of ``system`` whose π(s, θ_nom)
+        drives a policy-sampling job; None for None."""
         if model_id is None:
-            return spec
+            return None
         model = self.trainings.get_model(model_id)  # NotFoundError → 404
-        if model.system != spec["system"]:
-            raise InvalidInputError("policy_model_id", f"{model_id} is a {model.system} model, not {spec['system']}")
-        return {**spec, "policy_model": model.path}
+        if model.system != system:
+            raise InvalidInputError("policy_model_id", f"{model_id} is a {model.system} model, not {system}")
+        return model.path
 
     def cancel_job(self, job_id: str) -> JobRow:
         """Record the cancellation, then signal the running shard tasks through the store."""

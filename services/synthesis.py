@@ -8,95 +8,17 @@ dataset without recomputing or duplicating anything.
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import ray
 
 from services.dataset_store import Dataset, ManifestEntry
-from workers.errors import InvalidInputError
-from workers.model_card import load_model_card
-from workers.shard import SAMPLING_MODES, ShardSpec, run_shard, sampling_region
-from workers.systems import get_system
-
-
-@dataclass(frozen=True)
-class SynthesisSpec:
-    """A synthesis job: which samples, from where, how checked."""
-
-    job_id: str
-    """Dataset identifier; the output directory's name by default."""
-    system: str
-    """Registered system name."""
-    samples: int
-    """Total number of samples (rows) in the dataset."""
-    shard_size: int
-    """Samples per shard; the last shard may be smaller."""
-    seed: int = 0
-    """Seed of the whole job."""
-    region: tuple[tuple[float, ...], tuple[float, ...]] | None = None
-    """(lower, upper) of the sampling box; None: the system's default."""
-    check_fraction: float = 0.05
-    """Share of samples checked against finite differences."""
-    sampling: str = "uniform"
-    """uniform | closed_loop (see :class:`workers.shard.ShardSpec`)."""
-    rollout_steps: int = 40
-    """closed_loop, policy: samples (control steps) per run before a fresh state is drawn."""
-    policy_model: str | None = None
-    """policy: the model (directory or model.json) whose π(s, θ_nom) drives the runs."""
-
-    def validate(self) -> None:
-        system = get_system(self.system)
-        if self.samples <= 0:
-            raise InvalidInputError("samples", "must be a positive integer")
-        if self.shard_size <= 0:
-            raise InvalidInputError("shard_size", "must be a positive integer")
-        if not 0.0 <= self.check_fraction <= 1.0:
-            raise InvalidInputError("check_fraction", "must lie in [0, 1]")
-        sampling_region(system, self.region)
-        if self.sampling not in SAMPLING_MODES:
-            raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
-        if self.rollout_steps <= 0:
-            raise InvalidInputError("rollout_steps", "must be a positive integer")
-        if (self.sampling == "policy") != (self.policy_model is not None):
-            raise InvalidInputError("policy_model", "is given exactly when sampling is policy")
-        if self.policy_model is not None:
-            load_model_card(self.policy_model, self.system, field="policy_model")
-
-    @property
-    def n_shards(self) -> int:
-        return math.ceil(self.samples / self.shard_size)
-
-    def shard(self, index: int) -> ShardSpec:
-        first = index * self.shard_size
-        return ShardSpec(
-            job_id=self.job_id,
-            shard_index=index,
-            first_sample=first,
-            n_samples=min(self.shard_size, self.samples - first),
-            seed=self.seed,
-            system=self.system,
-            region=self.region,
-            check_fraction=self.check_fraction,
-            sampling=self.sampling,
-            rollout_steps=self.rollout_steps,
-            policy_model=self.policy_model,
-        )
-
-    def to_json(self) -> dict[str, object]:
-        """The spec as stored in ``dataset.json``. The fields added after the first release are
-        written only where they differ from their defaults, so that datasets written before
-        them still resume."""
-        data = asdict(self)
-        data["region"] = None if self.region is None else [list(self.region[0]), list(self.region[1])]
-        for name, default in (("rollout_steps", 40), ("policy_model", None)):
-            if data[name] == default:
-                del data[name]
-        return data
+from workers.job import JobSpec, ShardSpec
+from workers.shard import run_shard
 
 
 def synthesize_shard(spec: ShardSpec, dataset_root: str) -> dict[str, object]:
@@ -158,15 +80,16 @@ class Progress:
 
 
 def run_synthesis(
-    spec: SynthesisSpec,
+    job_id: str,
+    spec: JobSpec,
     out_dir: Path,
     max_in_flight: int,
     on_progress: Callable[[Progress], None] | None = None,
 ) -> Progress:
-    """Compute every missing shard of ``spec`` into ``out_dir`` on the connected Ray cluster."""
+    """Compute every missing shard of job ``job_id`` into ``out_dir`` on the connected Ray cluster."""
     spec.validate()
     dataset = Dataset(out_dir)
-    dataset.create_or_verify(spec.to_json())
+    dataset.create_or_verify(job_id, spec)
     committed = dataset.manifest()
     progress = Progress(samples_total=spec.samples, shards_total=spec.n_shards)
     for entry in committed.values():
@@ -181,7 +104,7 @@ def run_synthesis(
     while pending or in_flight:
         while pending and len(in_flight) < max_in_flight:
             index = pending.pop(0)
-            in_flight[shard_task.remote(spec.shard(index), root)] = index
+            in_flight[shard_task.remote(spec.shard(job_id, index), root)] = index
         done, _ = ray.wait(list(in_flight), num_returns=1)
         for ref in done:
             in_flight.pop(ref)

@@ -25,33 +25,18 @@ from workers.model_card import ACTIVATIONS, ModelCard, Network, Normalisation, P
 from workers.policy import AmpcPolicy, state_features
 from workers.systems import get_system
 from workers.systems.base import System
-
-
-@dataclass(frozen=True)
-class NetworkSettings:
-    """One MLP."""
-
-    hidden: tuple[int, ...]
-    """Widths of the hidden layers."""
-    activation: str = "tanh"
-    """tanh | relu | gelu | relu-tanh (the paper's mix: ReLU, then tanh; see
-    :func:`workers.policy.layer_activations`)."""
-    lr: float = 3e-3
-    """AdamW learning rate (cosine-decayed to 5% over ``epochs``)."""
-    skip: bool = False
-    """Add a linear map of the input to the output (zero at the start). Not in the paper: it lets
-    a small dataset fix the local linear feedback that balancing needs, which the layers alone
-    learn only from many samples near the equilibrium."""
+from workers.systems.defaults import NetworkSettings
 
 
 @dataclass(frozen=True)
 class TrainingSettings:
-    """Everything that decides a training run; defaults that work for the cartpole."""
+    """Everything that decides a training run. The networks here are a small generic default;
+    the pipeline fills those a request leaves unset from the system's (:attr:`System.networks`)."""
 
     action: NetworkSettings = field(default_factory=lambda: NetworkSettings((64, 64, 64, 64)))
-    """Ũ: the predecessor used 4 hidden layers of 50 (tanh)."""
+    """Ũ(s) ≈ u*_0(s; θ_nom)."""
     sensitivity: NetworkSettings = field(default_factory=lambda: NetworkSettings((64,) * 6, lr=2e-3))
-    """G̃: the predecessor used 7 hidden layers of 50 (tanh)."""
+    """G̃(s) ≈ ∂u*_0/∂θ(s; θ_nom)."""
     epochs: int = 400
     """Upper bound on epochs per network."""
     batch_size: int = 512
@@ -85,23 +70,11 @@ class TrainingSettings:
             raise InvalidInputError("loss", "must be l1.5 or mse")
 
 
-NETWORK_DEFAULTS: dict[str, tuple[NetworkSettings, NetworkSettings]] = {
-    "cartpole": (TrainingSettings().action, TrainingSettings().sensitivity),
-    # the paper's Mini Wheelbot networks: 100 neurons per layer, 4 and 8 layers, tanh/ReLU mix
-    "wheelbot": (NetworkSettings((100,) * 4, "relu-tanh", 2e-3), NetworkSettings((100,) * 8, "relu-tanh", 1e-3)),
-}
-"""(Ũ, G̃) per system, used where a training request leaves the networks unset."""
-
-
-def network_defaults(system: str) -> tuple[NetworkSettings, NetworkSettings]:
-    """(action, sensitivity) network settings for ``system`` (the cartpole's for any other)."""
-    return NETWORK_DEFAULTS.get(system, NETWORK_DEFAULTS["cartpole"])
-
-
 def with_network_defaults(options: dict, system: str) -> dict:
     """Training options (the fields of a training request) with every unset network field
     filled from the system's defaults, so that a stored request says exactly what was trained."""
-    action, sens = network_defaults(system)
+    nets = get_system(system).networks
+    action, sens = nets.action, nets.sensitivity
     filled = {
         "activation": action.activation,
         "action_hidden": list(action.hidden),

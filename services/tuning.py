@@ -11,7 +11,6 @@ import logging
 import math
 import threading
 import uuid
-from dataclasses import dataclass
 from datetime import timedelta
 
 import numpy as np
@@ -28,32 +27,6 @@ from workers.turbo import TurboSettings, replay, sobol_suggest, turbo_suggest
 log = logging.getLogger("paampc.tuning")
 
 PENDING, COMPLETED, FAILED, ABANDONED = "pending", "completed", "failed", "abandoned"
-
-
-@dataclass(frozen=True)
-class StudyDefaults:
-    """The paper's study settings for a system, used where a study request leaves them out."""
-
-    length_init: float
-    """TuRBO's initial base length L in the unit cube."""
-    failure_tolerance: int | None
-    """Consecutive non-improvements that halve L; None: ceil(max(4, d))."""
-    failure_reward: float
-    """Reward recorded for a crashed episode."""
-
-
-STUDY_DEFAULTS = {
-    # paper: L_init = 0.4; a crash scores like a failed swing-up (reward 0)
-    "cartpole": StudyDefaults(length_init=0.4, failure_tolerance=None, failure_reward=0.0),
-    # paper: τ_fail = 3; a crash (|roll| or |pitch| > 0.8 rad) gives R = −1, twice the worst
-    # reward without one; L_init is not given for it, so BoTorch's 0.8
-    "wheelbot": StudyDefaults(length_init=0.8, failure_tolerance=3, failure_reward=-1.0),
-}
-FALLBACK_DEFAULTS = StudyDefaults(length_init=0.8, failure_tolerance=None, failure_reward=0.0)
-
-
-def study_defaults(system_name: str) -> StudyDefaults:
-    return STUDY_DEFAULTS.get(system_name, FALLBACK_DEFAULTS)
 
 
 def default_parameters(system_name: str) -> list[dict]:

@@ -12,13 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workers.episode import Episode, Plant
+from workers.episode import Plant
 from workers.model_card import ModelCard
 from workers.policy import AmpcPolicy
 from workers.systems import get_system
-from workers.tasks import CartpoleSwingUp, EpisodeTask, task_for
-
-HANGING = CartpoleSwingUp().initial_state()
+from workers.tasks import EpisodeTask
 
 
 @dataclass(frozen=True)
@@ -30,13 +28,8 @@ class ValidationSettings:
     random_states: int = 10
     """Random initial states (besides the task's start) on the nominal plant."""
     duration_s: float | None = None
-    """Episode length; None: the task's (the paper's T: 20 s cartpole, 22 s wheelbot)."""
+    """Episode length; None: the task's (the paper's T)."""
     seed: int = 0
-
-
-def swing_up_succeeded(states: np.ndarray, dt: float, hold_s: float) -> bool:
-    """The cartpole's success: upright (±15°) over the last ``hold_s`` s, never off the track."""
-    return CartpoleSwingUp(hold_s).succeeded(Episode(np.asarray(states), np.zeros((0, 1)), dt, False))
 
 
 def _episodes(task: EpisodeTask, policy: AmpcPolicy, plant: Plant, theta, starts, duration: float) -> list[dict]:
@@ -66,7 +59,7 @@ def validate_closed_loop(card: ModelCard, settings: ValidationSettings | None = 
     """The (a)–(c) figures of a model card."""
     st = settings or ValidationSettings()
     system = get_system(card.system)
-    task = task_for(system.name)
+    task = system.task()
     duration = st.duration_s or task.duration_s
     policy = AmpcPolicy(card)
     dt = card.control_dt

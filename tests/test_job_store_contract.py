@@ -7,11 +7,11 @@ import pytest
 from services.job_store import JobStore
 from services.models import JobState, ShardState
 from workers.errors import ConflictError, NotFoundError
+from workers.job import JobSpec
 
 
-def spec(**over):
-    base = {"system": "cartpole", "samples": 5, "shard_size": 2, "seed": 0, "check_fraction": 0.0, "priority": 0}
-    return {**base, **over}
+def spec(**over) -> JobSpec:
+    return JobSpec(**{"system": "cartpole", "samples": 5, "shard_size": 2, "seed": 0, "check_fraction": 0.0, **over})
 
 
 @pytest.fixture
@@ -74,7 +74,7 @@ def test_list_filter_and_pagination(store):
 
 def test_fcfs_within_priority(store):
     a = store.create_job(spec(samples=2), "/data")[0]
-    b = store.create_job(spec(samples=2, priority=5), "/data")[0]
+    b = store.create_job(spec(samples=2), "/data", priority=5)[0]
     c = store.create_job(spec(samples=2), "/data")[0]
     order = [(j.id, s.index) for j, s in store.next_shards(10)]
     assert [jid for jid, _ in order] == [b.id, a.id, c.id]

@@ -24,7 +24,7 @@ from tests.conftest import _fresh_postgres_database
 from tests.test_serve_restart import ROOT, _free_port, _wait_up
 
 RAY = str(Path(sys.executable).parent / "ray")
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_USAGE_STATS_ENABLED": "0"}
+ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
 
 
 def _start(args: list[str], log: Path) -> subprocess.Popen:

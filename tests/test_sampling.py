@@ -8,21 +8,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.synthesis import SynthesisSpec
 from workers.episode import Plant
 from workers.errors import InvalidInputError
+from workers.job import JobSpec, closed_loop_noise
 from workers.model_card import load_model_card
 from workers.policy import AmpcPolicy
-from workers.shard import ShardSpec, run_shard, sample_rng
+from workers.shard import run_shard, sample_rng
 from workers.systems import get_system
 
 CARTPOLE_MODEL = Path(__file__).resolve().parents[1] / "models" / "cartpole"
 
 
-def _next_state(system, spec: ShardSpec, k: int, x_prev: np.ndarray, u_run: np.ndarray) -> np.ndarray:
+def _next_state(system, spec: JobSpec, k: int, x_prev: np.ndarray, u_run: np.ndarray) -> np.ndarray:
     rng = sample_rng(spec.seed, k)
     spec.sampling_region(system).sample(rng)  # the draw a fresh run would have used
-    u = np.clip(u_run + rng.normal(0.0, spec.noise_std(system), size=system.nu), system.u_min, system.u_max)
+    u = np.clip(u_run + rng.normal(0.0, closed_loop_noise(system), size=system.nu), system.u_min, system.u_max)
     x = Plant(system, control_dt=system.ocp_settings.dt).step(x_prev, u)
     for a in system.angle_states:
         x[a] = (x[a] + np.pi) % (2 * np.pi) - np.pi
@@ -33,8 +33,8 @@ def _next_state(system, spec: ShardSpec, k: int, x_prev: np.ndarray, u_run: np.n
 def test_runs_follow_the_plant_under_the_driving_input(mode):
     system = get_system("cartpole")
     model = str(CARTPOLE_MODEL) if mode == "policy" else None
-    spec = ShardSpec("s", 0, 0, 4, seed=3, sampling=mode, rollout_steps=3, policy_model=model, check_fraction=0.0)
-    table, _ = run_shard(spec)
+    spec = JobSpec("cartpole", 4, seed=3, sampling=mode, rollout_steps=3, policy_model=model, check_fraction=0.0)
+    table, _ = run_shard(spec.shard("s", 0))
     x0 = table.column("x0").combine_chunks().to_numpy_ndarray()
     u = table.column("u_opt").combine_chunks().to_numpy_ndarray()[:, 0, :]
     policy = AmpcPolicy(load_model_card(CARTPOLE_MODEL, "cartpole"))
@@ -48,11 +48,11 @@ def test_runs_follow_the_plant_under_the_driving_input(mode):
 
 def test_policy_sampling_needs_a_model_of_the_same_system(tmp_path):
     with pytest.raises(InvalidInputError) as err:
-        SynthesisSpec("j", "cartpole", 4, 2, sampling="policy").validate()
+        JobSpec("cartpole", 4, 2, sampling="policy").validate()
     assert err.value.field == "policy_model"
     with pytest.raises(InvalidInputError, match="cannot read a model"):
-        SynthesisSpec("j", "cartpole", 4, 2, sampling="policy", policy_model=str(tmp_path)).validate()
+        JobSpec("cartpole", 4, 2, sampling="policy", policy_model=str(tmp_path)).validate()
     with pytest.raises(InvalidInputError, match="cartpole model, not wheelbot"):
-        SynthesisSpec("j", "wheelbot", 4, 2, sampling="policy", policy_model=str(CARTPOLE_MODEL)).validate()
+        JobSpec("wheelbot", 4, 2, sampling="policy", policy_model=str(CARTPOLE_MODEL)).validate()
     with pytest.raises(InvalidInputError, match="exactly when"):
-        SynthesisSpec("j", "cartpole", 4, 2, policy_model=str(CARTPOLE_MODEL)).validate()
+        JobSpec("cartpole", 4, 2, policy_model=str(CARTPOLE_MODEL)).validate()

@@ -46,7 +46,7 @@ def _serve(data_dir: Path, port: int, database_url: str) -> subprocess.Popen:
     return subprocess.Popen(
         args,
         cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        env=dict(os.environ),
         start_new_session=True,
         stdout=log,
         stderr=subprocess.STDOUT,

@@ -11,12 +11,15 @@ import pytest
 
 from services.dataset_store import Dataset
 from workers.errors import DatasetError, InvalidInputError
-from workers.shard import ShardSpec, run_shard
+from workers.job import JobSpec
+from workers.shard import run_shard
+
+SPEC = JobSpec("cartpole", 6, shard_size=3, seed=11, check_fraction=1.0)
 
 
 @pytest.fixture(scope="module")
 def shard():
-    return run_shard(ShardSpec("t", shard_index=1, first_sample=3, n_samples=3, seed=11, check_fraction=1.0))
+    return run_shard(SPEC.shard("t", 1))
 
 
 def test_rows_schema_and_tensors_survive_parquet(shard, tmp_path):
@@ -42,7 +45,7 @@ def test_rows_schema_and_tensors_survive_parquet(shard, tmp_path):
 
 
 def test_shard_is_deterministic(shard):
-    again, _ = run_shard(ShardSpec("t", shard_index=1, first_sample=3, n_samples=3, seed=11, check_fraction=1.0))
+    again, _ = run_shard(SPEC.shard("t", 1))
     a, b = shard[0], again
     np.testing.assert_array_equal(
         a.column("x0").combine_chunks().to_numpy_ndarray(), b.column("x0").combine_chunks().to_numpy_ndarray()
@@ -53,7 +56,7 @@ def test_shard_is_deterministic(shard):
 def test_commit_is_exclusive_and_orphans_are_invisible(shard, tmp_path):
     table, summary = shard
     ds = Dataset(tmp_path / "d")
-    ds.create_or_verify({"samples": 3})
+    ds.create_or_verify("t", SPEC)
     first = ds.commit_shard(1, table, summary.to_json())
     second = ds.commit_shard(1, table.slice(0, 1), summary.to_json())  # a late duplicate attempt
     assert second == first
@@ -66,15 +69,29 @@ def test_commit_is_exclusive_and_orphans_are_invisible(shard, tmp_path):
 
 def test_dataset_spec_mismatch_is_refused(tmp_path):
     ds = Dataset(tmp_path / "d")
-    ds.create_or_verify({"samples": 10, "seed": 0})
-    ds.create_or_verify({"samples": 10, "seed": 0})
+    ds.create_or_verify("d", JobSpec("cartpole", 10, seed=0))
+    ds.create_or_verify("d", JobSpec("cartpole", 10, seed=0))
     with pytest.raises(DatasetError, match="seed"):
-        ds.create_or_verify({"samples": 10, "seed": 1})
+        ds.create_or_verify("d", JobSpec("cartpole", 10, seed=1))
+    with pytest.raises(DatasetError, match="job_id"):
+        ds.create_or_verify("other", JobSpec("cartpole", 10, seed=0))
+
+
+def test_a_dataset_written_before_later_fields_still_resumes(tmp_path):
+    ds = Dataset(tmp_path / "d")
+    spec = JobSpec("cartpole", 10, seed=0)
+    # an older release wrote the later fields out at their defaults, and options as {}
+    old = {"job_id": "d", **spec.to_json(), "rollout_steps": 40, "policy_model": None, "options": {}}
+    ds.spec_path.parent.mkdir(parents=True)
+    ds.spec_path.write_text(json.dumps(old))
+    ds.create_or_verify("d", spec)
+    with pytest.raises(DatasetError, match="rollout_steps"):
+        ds.create_or_verify("d", JobSpec("cartpole", 10, seed=0, sampling="closed_loop", rollout_steps=5))
 
 
 def test_bad_region_is_rejected():
     with pytest.raises(InvalidInputError) as err:
-        run_shard(ShardSpec("t", 0, 0, 1, 0, region=((0.1, -1, -1, -1), (-0.1, 1, 1, 1))))
+        run_shard(JobSpec("cartpole", 1, region=((0.1, -1, -1, -1), (-0.1, 1, 1, 1))).shard("t", 0))
     assert err.value.field == "region.x" and "below" in err.value.reason
 
 
@@ -83,7 +100,7 @@ def test_histograms_are_kept_until_a_shard_commits(shard, tmp_path):
 
     table, summary = shard
     ds = Dataset(tmp_path / "ds")
-    ds.create_or_verify({"samples": 6})
+    ds.create_or_verify("t", SPEC)
     ds.commit_shard(0, table, summary.to_json())
     first = dataset_histograms(ds, bins=5)
     assert first["rows"] == 3 and len(first["states"]) == 4

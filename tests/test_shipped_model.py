@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from api.client import load_policy
-from services.validation import HANGING, swing_up_succeeded
-from workers.episode import Plant, run_episode
+from workers.episode import Plant
 from workers.systems import get_system
 from workers.systems.cartpole import episode_reward
 
@@ -23,8 +22,9 @@ def policy():
 
 def test_shipped_model_swings_up_from_hanging_on_the_nominal_plant(policy):
     system = get_system("cartpole")
-    ep = run_episode(Plant(system, control_dt=policy.card.control_dt), policy, HANGING, 20.0)
-    assert swing_up_succeeded(ep.states, ep.dt, hold_s=5.0)
+    task = system.task()  # 20 s from hanging; success: upright over the last 5 s, on the track
+    ep = task.run(Plant(system, control_dt=policy.card.control_dt), policy)
+    assert task.succeeded(ep)
     assert episode_reward(ep.states) > 0.6
 
 
@@ -34,8 +34,8 @@ def test_shipped_model_adapts_to_a_heavier_cart(policy):
     theta = system.theta_nominal.copy()
     theta[1] += 0.3
     plant = Plant(system, theta, control_dt=policy.card.control_dt)
-    adapted = run_episode(plant, lambda s: policy(s, theta), HANGING, 20.0)
-    assert swing_up_succeeded(adapted.states, adapted.dt, hold_s=5.0)
+    task = system.task()
+    assert task.succeeded(task.run(plant, lambda s: policy(s, theta)))
 
 
 def test_shipped_artifacts_agree(policy):

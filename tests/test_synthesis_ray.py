@@ -14,16 +14,19 @@ import pyarrow.compute as pc
 import pytest
 
 from services.dataset_store import Dataset
-from services.synthesis import SynthesisSpec, run_synthesis
+from services.synthesis import run_synthesis
+from workers.job import JobSpec
 
 PAAMPC = [sys.executable, "-m", "api.cli"]
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_run_synthesis_on_ray_commits_every_shard(ray_cluster, tmp_path):
-    spec = SynthesisSpec("jobA", "cartpole", samples=6, shard_size=2, seed=5, check_fraction=0.0)
+    spec = JobSpec("cartpole", samples=6, shard_size=2, seed=5, check_fraction=0.0)
     seen = []
-    progress = run_synthesis(spec, tmp_path / "jobA", max_in_flight=2, on_progress=lambda p: seen.append(p.shards_done))
+    progress = run_synthesis(
+        "jobA", spec, tmp_path / "jobA", max_in_flight=2, on_progress=lambda p: seen.append(p.shards_done)
+    )
     assert progress.samples_done == 6 and progress.shards_done == 3
     assert seen[-1] == 3
     table = Dataset(tmp_path / "jobA").read_table()
@@ -31,7 +34,7 @@ def test_run_synthesis_on_ray_commits_every_shard(ray_cluster, tmp_path):
     entries = Dataset(tmp_path / "jobA").manifest()
     assert all(e.summary["node_id"] for e in entries.values())
     # running again finds nothing to do and changes nothing
-    again = run_synthesis(spec, tmp_path / "jobA", max_in_flight=2)
+    again = run_synthesis("jobA", spec, tmp_path / "jobA", max_in_flight=2)
     assert again.samples_done == 6 and Dataset(tmp_path / "jobA").manifest() == entries
 
 
@@ -55,7 +58,7 @@ def test_synth_killed_with_sigkill_resumes_without_duplicates(tmp_path):
         "0",
         "--no-progress",
     ]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = dict(os.environ)
     proc = subprocess.Popen(
         args, cwd=ROOT, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )

@@ -13,9 +13,10 @@ from services.dataset_store import Dataset
 from services.training import NetworkSettings, TrainingSettings, load_training_data, torch_policy, train
 from workers.errors import DatasetError, InvalidInputError
 from workers.export_c import export_c
+from workers.job import JobSpec
 from workers.model_card import layer_activations, load_model_card
 from workers.policy import AmpcPolicy
-from workers.shard import ShardSpec, run_shard
+from workers.shard import run_shard
 
 
 @pytest.fixture(scope="module")
@@ -23,9 +24,10 @@ def dataset_dir(tmp_path_factory):
     """A real 80-sample cartpole dataset in two committed shards."""
     root = tmp_path_factory.mktemp("train") / "ds"
     ds = Dataset(root)
-    ds.create_or_verify({"samples": 80})
-    for i in range(2):
-        table, summary = run_shard(ShardSpec("train", i, 40 * i, 40, seed=21, check_fraction=0.0))
+    spec = JobSpec("cartpole", 80, shard_size=40, seed=21, check_fraction=0.0)
+    ds.create_or_verify("train", spec)
+    for i in range(spec.n_shards):
+        table, summary = run_shard(spec.shard("train", i))
         ds.commit_shard(i, table, summary.to_json())
     return root
 
@@ -133,7 +135,7 @@ def test_relu_tanh_puts_relu_first_and_tanh_last():
 
 def test_bad_training_inputs(tmp_path):
     empty = Dataset(tmp_path / "empty")
-    empty.create_or_verify({"samples": 1})
+    empty.create_or_verify("empty", JobSpec("cartpole", 1))
     with pytest.raises(DatasetError, match="no finished shard"):
         load_training_data(tmp_path / "empty")
     with pytest.raises(InvalidInputError) as err:

@@ -28,7 +28,7 @@ TINY = {
 
 def _start(args: list[str], log_path) -> subprocess.Popen:
     log = open(log_path, "w")  # noqa: SIM115 - lives with the process
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = dict(os.environ)
     return subprocess.Popen(
         [sys.executable, "-m", "api.cli", *args],
         cwd=ROOT,

@@ -23,7 +23,7 @@ def _robot_sim(study: str, base: str, *extra: str) -> subprocess.CompletedProces
         capture_output=True,
         text=True,
         timeout=300,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        env=dict(os.environ),
     )
 
 

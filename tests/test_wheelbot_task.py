@@ -13,7 +13,6 @@ from workers.policy import AmpcPolicy
 from workers.robot_sim import SimulatedRobot
 from workers.systems import get_system
 from workers.systems.wheelbot import episode_reward, reference_state, settled_yaw_error, yaw_reference
-from workers.tasks import task_for
 
 K = 1100  # 22 s at 20 ms
 
@@ -82,10 +81,10 @@ def test_simulated_wheelbot_runs_the_task_and_crash_scores_minus_one(wheelbot):
     assert not result.crashed
     # balanced through the first two windows without turning: yaw error π/2 over (5, 10] s
     assert result.reward == pytest.approx(-((np.pi / 2) ** 2) * 250 / 550, rel=0.02)
-    tilted = task_for("wheelbot").run(robot.plant, lambda s: np.array([0.35, 0.35]), duration_s=5.0)
-    assert tilted.stopped and task_for("wheelbot").outcome(tilted).reward == -1.0
+    tilted = get_system("wheelbot").task().run(robot.plant, lambda s: np.array([0.35, 0.35]), duration_s=5.0)
+    assert tilted.stopped and get_system("wheelbot").task().outcome(tilted).reward == -1.0
     assert tilted.states.shape[0] < 250  # stopped at the crash, not simulated on
-    upright = task_for("wheelbot").metrics(tilted)["upright_s"]
+    upright = get_system("wheelbot").task().metrics(tilted)["upright_s"]
     assert upright == pytest.approx((tilted.states.shape[0] - 1) * 0.02) and upright < 5.0
     report = validate_closed_loop(policy.card, ValidationSettings(instances=1, random_states=0, duration_s=6.0))
     assert report["nominal_upright"]["success_rate"] == 0.0  # it never reaches the +π/2 setpoint

@@ -49,6 +49,19 @@ class UnknownSystemError(InvalidInputError):
         self.known = known
 
 
+class SystemRegistrationError(PaampcError):
+    """A system plugin that is incomplete or inconsistent, found when the registry loads.
+
+    Attributes:
+        name: the entry point's name; problems: what is missing or wrong, one item each.
+    """
+
+    def __init__(self, name: str, problems: list[str]) -> None:
+        super().__init__(f"system {name!r} cannot be registered: {'; '.join(problems)}")
+        self.name = name
+        self.problems = problems
+
+
 class DatasetError(PaampcError):
     """A dataset directory or shard is inconsistent with what was asked of it.
 

@@ -10,7 +10,6 @@ import numpy as np
 from workers.episode import Plant
 from workers.policy import AmpcPolicy
 from workers.systems import get_system
-from workers.tasks import task_for
 
 
 @dataclass(frozen=True)
@@ -22,9 +21,8 @@ class EpisodeResult:
 
 class SimulatedRobot:
     """A robot of the model's system whose true parameters are drawn in the paper's bounds from
-    ``instance_seed`` (None: the nominal plant). Every episode is the system's task (the
-    cartpole: 20 s from hanging; the wheelbot: 22 s of yaw steps) at the model's rate;
-    ``duration_s`` overrides the task's length."""
+    ``instance_seed`` (None: the nominal plant). Every episode is the system's task
+    (:meth:`System.task`) at the model's rate; ``duration_s`` overrides the task's length."""
 
     def __init__(self, policy: AmpcPolicy, instance_seed: int | None = None, duration_s: float | None = None) -> None:
         system = get_system(policy.card.system)
@@ -35,7 +33,7 @@ class SimulatedRobot:
         )
         self.plant = Plant(system, theta_true, control_dt=policy.card.control_dt)
         self.policy = policy
-        self.task = task_for(system.name)
+        self.task = system.task()
         self.duration_s = duration_s or self.task.duration_s
 
     @property

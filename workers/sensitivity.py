@@ -131,7 +131,7 @@ def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityRe
     null_dim = n_f - m
     if licq:
         # one pivoted QR of J_Aᵀ gives LICQ and a null-space basis for the second-order check;
-        # it costs a tenth of an SVD at the wheelbot's size (n_f ≈ 1300: 0.15 s against 1.3 s)
+        # it costs a tenth of an SVD at n_f ≈ 1300 (0.15 s against 1.3 s)
         q, r, _ = sla.qr(j_a.T, mode="full", pivoting=True)
         diag = np.abs(np.diag(r))
         licq = bool(diag.size == 0 or diag[-1] > LICQ_TOL * diag[0])
@@ -147,7 +147,7 @@ def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityRe
     du = dx = None
     if licq and second_order:
         # the KKT matrix of an OCP is sparse (banded by node): a sparse LU is ~10× faster than
-        # a dense solve at the wheelbot's size (n_f + m ≈ 2500)
+        # a dense solve at n_f + m ≈ 2500
         j_sp = sp.csc_matrix(j_a)
         kkt = sp.bmat([[sp.csc_matrix(h_ff), j_sp.T], [j_sp, None]], format="csc")
         rhs = -np.vstack([d2_wt[free], dg_dt[rows]])

@@ -19,72 +19,15 @@ import pyarrow as pa
 import workers
 from workers.episode import Plant
 from workers.errors import InvalidInputError
+from workers.job import ShardSpec, closed_loop_noise
 from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
 from workers.policy import AmpcPolicy
 from workers.sample import FD_TOLERANCE, SampleResult, SampleStatus, solve_sample
 from workers.systems import get_system
-from workers.systems.base import SamplingRegion, System
 
 SCHEMA_VERSION = 1
 """Version of the sample-row layout below; stored in the schema metadata."""
-SAMPLING_MODES = ("uniform", "closed_loop", "policy")
-
-
-@dataclass(frozen=True)
-class ShardSpec:
-    """What one shard task computes."""
-
-    job_id: str
-    """Dataset / job identifier the rows belong to."""
-    shard_index: int
-    """Position of the shard in the job (0-based)."""
-    first_sample: int
-    """Global index of the shard's first sample."""
-    n_samples: int
-    """Number of samples (rows) in the shard."""
-    seed: int
-    """The job's seed; with the global sample index it fixes every sample."""
-    system: str = "cartpole"
-    """Registered system name."""
-    region: tuple[tuple[float, ...], tuple[float, ...]] | None = None
-    """(lower, upper) corners of the sampling box; None: the system's default region."""
-    check_fraction: float = 0.05
-    """Share of samples whose sensitivities are checked against finite differences."""
-    solver_options: tuple[tuple[str, float], ...] = ()
-    """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs."""
-    sampling: str = "uniform"
-    """uniform: every state uniform in the region. closed_loop: states along noisy closed-loop
-    runs of the MPC itself (see :func:`closed_loop_states`), where its policy will be used."""
-    policy_model: str | None = None
-    """policy: path of the model.json whose π(s, θ_nom) drives the runs (DAgger: the MPC labels
-    the states the learned policy visits, where its own errors take it)."""
-    rollout_steps: int = 40
-    """closed_loop: samples per run before a fresh initial state is drawn (40 × 0.1 s = 4 s)."""
-    input_noise: float | None = None
-    """closed_loop: std of the Gaussian noise added to the applied input [input units], so that
-    the runs visit the neighbourhood of the MPC's trajectories, not only the trajectories;
-    None: a sixth of the largest input bound (1.5 V for the cartpole, 0.058 N·m for the wheelbot)."""
-
-    def noise_std(self, system: System) -> float:
-        """The input noise of closed-loop sampling for ``system`` [input units]."""
-        if self.input_noise is not None:
-            return self.input_noise
-        return float(np.max(np.abs(np.concatenate([system.u_min, system.u_max])))) / 6
-
-    @property
-    def shard_id(self) -> str:
-        return f"{self.job_id}/{self.shard_index:06d}"
-
-    def sampling_region(self, system: System) -> SamplingRegion:
-        return sampling_region(system, self.region)
-
-
-def sampling_region(system: System, region: tuple[tuple[float, ...], tuple[float, ...]] | None) -> SamplingRegion:
-    """The validated sampling box (lower, upper), or the system's default for None."""
-    box = system.default_region if region is None else SamplingRegion(tuple(region[0]), tuple(region[1]))
-    box.validate(system.state_names)
-    return box
 
 
 @dataclass
@@ -121,13 +64,7 @@ def sample_rng(seed: int, sample_index: int) -> np.random.Generator:
 def cached_ocp(system_name: str, solver_options: tuple[tuple[str, float], ...] = ()) -> ParametricOcp:
     """One OCP (and its compiled solvers) per worker process, system and solver options."""
     system = get_system(system_name)
-    settings = system.ocp_settings
-    if solver_options:
-        unknown = sorted(set(dict(solver_options)) - set(settings.as_dict()))
-        if unknown:
-            raise InvalidInputError("options", f"unknown solver options: {', '.join(unknown)}")
-        settings = replace(settings, **dict(solver_options))
-    return ParametricOcp(system, settings)
+    return ParametricOcp(system, replace(system.ocp_settings, **dict(solver_options)))
 
 
 def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
@@ -161,7 +98,8 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         pa.field("fd_max_rel_error", f64),
         pa.field("error", pa.string()),
     ]
-    region = spec.sampling_region(sys)
+    job = spec.job
+    region = job.sampling_region(sys)
     meta = {
         **sys.metadata(),
         "dt": ocp.settings.dt,
@@ -169,13 +107,13 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         "solver_options": ocp.settings.as_dict(),
         "region": {"lower": list(region.lower), "upper": list(region.upper)},
         "sampling": {
-            "mode": spec.sampling,
-            "rollout_steps": spec.rollout_steps,
-            "input_noise": spec.noise_std(sys),
-            "policy_model": spec.policy_model,
+            "mode": job.sampling,
+            "rollout_steps": job.rollout_steps,
+            "input_noise": closed_loop_noise(sys),
+            "policy_model": job.policy_model,
         },
         "job_id": spec.job_id,
-        "seed": spec.seed,
+        "seed": job.seed,
         "code_version": workers.__version__,
         "schema_version": SCHEMA_VERSION,
     }
@@ -202,7 +140,7 @@ def rows_to_table(schema: pa.Schema, spec: ShardSpec, results: list[SampleResult
         "job_id": pa.array([spec.job_id] * len(results), pa.string()),
         "shard_index": pa.array([spec.shard_index] * len(results), pa.int32()),
         "sample_index": pa.array(idx, pa.int64()),
-        "seed": pa.array([spec.seed] * len(results), pa.int64()),
+        "seed": pa.array([spec.job.seed] * len(results), pa.int64()),
     }
     for name in ("x0", "u_opt", "x_opt", "du_dtheta"):
         cols[name] = _tensor_column([getattr(r, name) for r in results], schema.field(name).type)
@@ -217,11 +155,12 @@ def rows_to_table(schema: pa.Schema, spec: ShardSpec, results: list[SampleResult
 
 def _driving_policy(spec: ShardSpec) -> Callable[[np.ndarray], np.ndarray] | None:
     """π(·, θ_nom) of ``spec.policy_model`` for policy sampling; None for the other modes."""
-    if spec.sampling != "policy":
+    job = spec.job
+    if job.sampling != "policy":
         return None
-    if not spec.policy_model:
+    if not job.policy_model:
         raise InvalidInputError("policy_model", "policy sampling needs the model that drives the runs")
-    policy = AmpcPolicy(load_model_card(spec.policy_model, spec.system, field="policy_model"))
+    policy = AmpcPolicy(load_model_card(job.policy_model, job.system, field="policy_model"))
     return lambda x: policy(x, None)
 
 
@@ -231,34 +170,35 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
     ``should_stop`` is polled between samples; when it returns True the shard stops early and
     the partial table is returned (the caller decides whether to commit it).
     """
-    ocp = cached_ocp(spec.system, spec.solver_options)
+    job = spec.job
+    job.validate()
+    ocp = cached_ocp(job.system, job.solver_options)
     sys = ocp.system
-    region = spec.sampling_region(sys)
+    region = job.sampling_region(sys)
+    noise = closed_loop_noise(sys)
     t0 = time.perf_counter()
     results: list[SampleResult] = []
-    if spec.sampling not in SAMPLING_MODES:
-        raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
-    plant = Plant(sys, control_dt=ocp.settings.dt) if spec.sampling != "uniform" else None
+    plant = Plant(sys, control_dt=ocp.settings.dt) if job.sampling != "uniform" else None
     driver = _driving_policy(spec)
     lo, hi = np.asarray(sys.u_min), np.asarray(sys.u_max)
     for i in range(spec.n_samples):
         if should_stop is not None and should_stop():
             break
         k = spec.first_sample + i
-        rng = sample_rng(spec.seed, k)
+        rng = sample_rng(job.seed, k)
         x0 = region.sample(rng)
         prev = results[-1] if results else None
-        if plant is not None and i % spec.rollout_steps and prev is not None and (driver or prev.u_opt is not None):
+        if plant is not None and i % job.rollout_steps and prev is not None and (driver or prev.u_opt is not None):
             # continue the run: the plant under the MPC's (or the driving policy's) input plus noise
             u_run = driver(prev.x0) if driver else prev.u_opt[0]
-            u = np.clip(u_run + rng.normal(0.0, spec.noise_std(sys), size=sys.nu), lo, hi)
+            u = np.clip(u_run + rng.normal(0.0, noise, size=sys.nu), lo, hi)
             x_next = plant.step(prev.x0, u)
             for a in sys.angle_states:  # the OCP is 2π-periodic in its angles: keep them in [-π, π)
                 x_next[a] = (x_next[a] + np.pi) % (2 * np.pi) - np.pi
             if np.all(np.isfinite(x_next)) and region.contains(x_next, margin=1.0):
                 x0 = x_next
         solver_seed = int(rng.integers(0, 2**31 - 1))
-        check = bool(rng.random() < spec.check_fraction)
+        check = bool(rng.random() < job.check_fraction)
         results.append(solve_sample(ocp, x0, solver_seed, check_fd=check))
     table = rows_to_table(arrow_schema(ocp, spec), spec, results)
     counts: dict[str, int] = {s.value: 0 for s in SampleStatus}

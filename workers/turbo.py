@@ -20,7 +20,7 @@ class TurboSettings:
     """TuRBO's knobs; defaults are BoTorch's tutorial values unless the paper says otherwise."""
 
     length_init: float = 0.8
-    """Initial base side length L of the trust region in the unit cube (paper, cartpole: 0.4)."""
+    """Initial base side length L of the trust region in the unit cube (a system's study sets its own)."""
     length_min: float = 0.5**7
     """Below this the region has collapsed onto a local optimum."""
     length_max: float = 1.6

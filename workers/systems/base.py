@@ -7,11 +7,16 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
 from workers.errors import InvalidInputError
+from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
+
+if TYPE_CHECKING:
+    from workers.tasks import EpisodeTask
 
 
 @dataclass(frozen=True)
@@ -113,7 +118,9 @@ class SoftStateLimit:
 
 
 class System(ABC):
-    """A controlled system with parametric dynamics ẋ = f(x, u; θ)."""
+    """A controlled system with parametric dynamics ẋ = f(x, u; θ), and everything the pipeline
+    needs of it: its OCP, sampling region, episode task, networks, study and benchmark sizes.
+    Register a subclass through the ``paampc.systems`` entry points (:mod:`workers.systems`)."""
 
     name: str
     state_names: tuple[str, ...]
@@ -138,6 +145,12 @@ class System(ABC):
     free_states: tuple[int, ...] = ()
     """States u* does not depend on (cyclic and absent from cost and constraints). Training
     redraws them in the mirror images, so that the networks learn to ignore them."""
+    networks: NetworkDefaults
+    """The networks a training gets where its request leaves them unset."""
+    study: StudyDefaults
+    """A study's settings where its request leaves them unset."""
+    benchmark: BenchmarkSizes
+    """Sizes of ``bench/synthesis.py`` for the system."""
 
     @property
     def nx(self) -> int:
@@ -175,6 +188,11 @@ class System(ABC):
         The default is ẋ − f. A mechanical system can return its equations of motion in
         implicit form instead, M(q) q̈ + h(q, q̇, u) (scaled), which avoids the symbolic M⁻¹."""
         return xdot - self.dynamics(x, u, theta)
+
+    @abstractmethod
+    def task(self) -> EpisodeTask:
+        """The fine-tuning episode (start, length, setpoints, crash, reward, success) that the
+        simulated robot, closed-loop validation and simulation studies run."""
 
     @abstractmethod
     def stage_cost(self, x: ca.SX, u: ca.SX) -> ca.SX:

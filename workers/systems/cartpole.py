@@ -11,7 +11,10 @@ from collections.abc import Callable
 import casadi as ca
 import numpy as np
 
+from workers.episode import Episode
 from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
+from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
+from workers.tasks import EpisodeOutcome, EpisodeTask
 
 G = 9.81
 """Gravitational acceleration [m/s²]."""
@@ -59,6 +62,21 @@ class Cartpole(System):
     # max_iter 80: a start that needs more is almost always heading for a poor optimum (bench/synthesis.py)
     ocp_settings = OcpSettings(dt=0.1, horizon=40, substeps=1, starts=3, max_iter=80)
     angle_states = (1,)
+    # the predecessor used 4 x 50 (Ũ) and 7 x 50 (G̃) tanh layers; these train faster and as well
+    networks = NetworkDefaults(
+        action=NetworkSettings((64, 64, 64, 64)), sensitivity=NetworkSettings((64,) * 6, lr=2e-3)
+    )
+    # paper: L_init = 0.4; a crash scores like a failed swing-up (reward 0)
+    study = StudyDefaults(length_init=0.4, failure_tolerance=None, failure_reward=0.0)
+    benchmark = BenchmarkSizes(
+        samples=80,
+        fd_samples=60,
+        shard_size=10,
+        split_samples=10,
+        target_rate=10_000,
+        reference="predecessor's ~10/core-hour",
+        reference_rate=10.0,
+    )
 
     # Cost weights: a periodic angle term so that a swing-up to θ = ±2π costs the same as to 0.
     w_angle = 10.0
@@ -67,6 +85,9 @@ class Cartpole(System):
     w_omega = 0.05
     w_u = 0.01
     terminal_factor = 10.0
+
+    def task(self) -> CartpoleSwingUp:
+        return CartpoleSwingUp()
 
     def dynamics(self, x: ca.SX, u: ca.SX, theta: ca.SX) -> ca.SX:
         _pos, ang, vel, omg = x[0], x[1], x[2], x[3]
@@ -195,3 +216,30 @@ def episode_reward(states: np.ndarray) -> float:
     t_up = n_steps - k_up
     w_pos = 5.0 / EPISODE_TRACK_LIMIT
     return t_up / n_steps - w_pos * float(np.mean(states[k_up:, 0] ** 2))
+
+
+class CartpoleSwingUp(EpisodeTask):
+    """The cartpole's episode: 20 s from hanging at rest; the paper's R_cartpole."""
+
+    duration_s = 20.0
+    start_label = "hanging"
+
+    def __init__(self, hold_s: float = 5.0) -> None:
+        self.hold_s = hold_s
+        """A swing-up succeeds when the pole is within ±15° for at least the last ``hold_s``."""
+
+    def initial_state(self) -> np.ndarray:
+        return np.array([0.0, np.pi, 0.0, 0.0])
+
+    def outcome(self, episode: Episode) -> EpisodeOutcome:
+        if episode.diverged:
+            return EpisodeOutcome(0.0, True, "the simulation diverged")
+        return EpisodeOutcome(episode_reward(episode.states), False)
+
+    def succeeded(self, episode: Episode) -> bool:
+        """Upright (±15°) over the last ``hold_s`` seconds and never beyond the track limit."""
+        if episode.diverged:
+            return False
+        k = max(1, round(self.hold_s / episode.dt))
+        upright = np.abs(wrap_angle(episode.states[-k:, 1])) <= UPRIGHT_BAND
+        return bool(np.all(upright) and np.all(np.abs(episode.states[:, 0]) <= EPISODE_TRACK_LIMIT))

@@ -24,7 +24,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg as sla
 
+from workers.episode import Episode
 from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
+from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
+from workers.tasks import EpisodeOutcome, EpisodeTask
 
 G0 = 9.81
 """Gravitational acceleration [m/s²] (the model's 981/100)."""
@@ -253,6 +256,24 @@ class Wheelbot(System):
         ((-1, -1, 1, -1, -1, 1, 1, -1, 1, -1), (1, -1)),
     )
     free_states = (7,)  # q_R: cyclic, unweighted (Q = 0) and not in the LQR terminal cost
+    # the paper's networks: 100 neurons per layer, 4 and 8 layers, tanh/ReLU mix
+    networks = NetworkDefaults(
+        action=NetworkSettings((100,) * 4, "relu-tanh", 2e-3),
+        sensitivity=NetworkSettings((100,) * 8, "relu-tanh", 1e-3),
+    )
+    # paper: τ_fail = 3; a crash (|roll| or |pitch| > 0.8 rad) gives R = −1, twice the worst
+    # reward without one; L_init is not given for it, so BoTorch's 0.8
+    study = StudyDefaults(length_init=0.8, failure_tolerance=3, failure_reward=-1.0)
+    # a sample takes seconds: small phases
+    benchmark = BenchmarkSizes(
+        samples=8,
+        fd_samples=4,
+        shard_size=2,
+        split_samples=4,
+        target_rate=400,
+        reference="the paper's ~41/core-hour (3.5 M samples in 86,000 core-hours)",
+        reference_rate=3.5e6 / 86_000,
+    )
 
     # Q: yaw error dominates (the task), tilt next; wheel angle keeps the robot in place;
     # wheel speeds lightly, so that the reaction wheel does not spin up without bound.
@@ -260,6 +281,9 @@ class Wheelbot(System):
     r_weights = (20.0, 20.0)
     terminal_yaw_factor = 5.0
     """Terminal yaw weight = this × Q_ψ [per rad²]: the turn must be (nearly) done in 1.2 s."""
+
+    def task(self) -> WheelbotYawSteps:
+        return WheelbotYawSteps()
 
     def dynamics(self, x: ca.SX, u: ca.SX, theta: ca.SX) -> ca.SX:
         mass, bias, gravity, friction = model_terms(x, u, theta)
@@ -446,3 +470,45 @@ def settled_yaw_error(states: np.ndarray, references: np.ndarray, dt: float, win
     k = max(1, round(window_s / dt))
     chunks = [err[max(0, e - k + 1) : e + 1] for e in sorted(set(ends)) if e < n]
     return float(np.mean(np.concatenate(chunks)))
+
+
+class WheelbotYawSteps(EpisodeTask):
+    """The wheelbot's episode: 22 s balancing in place from upright at rest through the four
+    90° yaw steps of the robot's BO experiment; the paper's reward, −1 on a crash."""
+
+    duration_s = EPISODE_DURATION
+    start_label = "upright"
+    success_yaw_error = 0.1
+    """An episode succeeds without a crash and with a settled yaw error below this [rad]."""
+
+    def initial_state(self) -> np.ndarray:
+        return np.zeros(10)
+
+    def reference(self) -> Callable[[float], np.ndarray]:
+        return reference_state
+
+    def stop(self) -> Callable[[np.ndarray], bool]:
+        return lambda x: bool(np.any(np.abs(x[1:3]) > CRASH_ANGLE))
+
+    def outcome(self, episode: Episode) -> EpisodeOutcome:
+        if episode.diverged:
+            return EpisodeOutcome(-1.0, True, "the simulation diverged")
+        if crashed(episode.states):
+            return EpisodeOutcome(-1.0, True, f"crashed: |roll| or |pitch| > {CRASH_ANGLE} rad")
+        return EpisodeOutcome(episode_reward(episode.states, episode.references), False)
+
+    def succeeded(self, episode: Episode) -> bool:
+        if episode.diverged or crashed(episode.states):
+            return False
+        return self.metrics(episode)["settled_yaw_error"] < self.success_yaw_error
+
+    def metrics(self, episode: Episode) -> dict[str, float]:
+        """settled_yaw_error [rad] (see :func:`settled_yaw_error`), NaN after a crash;
+        upright_s: time until the crash (the whole episode without one) [s]."""
+        upright = (len(episode.states) - 1) * episode.dt
+        if episode.diverged or crashed(episode.states):
+            return {"settled_yaw_error": float("nan"), "upright_s": upright}
+        return {
+            "settled_yaw_error": settled_yaw_error(episode.states, episode.references, episode.dt),
+            "upright_s": upright,
+        }

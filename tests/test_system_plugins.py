@@ -1,0 +1,123 @@
+"""Systems are plugins: every registered system is complete, an incomplete one fails when it is
+registered, and a system from outside paampc (tests/plugins) goes through the whole pipeline
+of a real `paampc serve`: synthesis, training, a study and the simulated robot."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.test_serve_restart import ROOT, _free_port, _serve, _wait_up
+from workers.errors import SystemRegistrationError
+from workers.systems import check_system, get_system, system_names
+from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
+from workers.tasks import EpisodeTask
+
+
+def test_the_outside_system_is_found_through_its_entry_point():
+    from importlib.metadata import entry_points
+
+    (ep,) = [ep for ep in entry_points(group="paampc.systems") if ep.name == "pointmass"]
+    assert ep.dist is not None and ep.dist.name == "paampc-pointmass"  # not paampc's own entry
+    assert {"cartpole", "wheelbot", "pointmass"} <= set(system_names())
+
+
+@pytest.mark.parametrize("name", system_names())
+def test_every_registered_system_has_what_the_pipeline_needs(name):
+    system = get_system(name)
+    check_system(type(system), name)
+    assert isinstance(system.networks, NetworkDefaults) and isinstance(system.study, StudyDefaults)
+    assert isinstance(system.benchmark, BenchmarkSizes)
+    task = system.task()
+    assert isinstance(task, EpisodeTask) and task.initial_state().shape == (system.nx,)
+    assert system.theta_nominal.shape == (system.n_theta,)
+    assert system.default_region.contains(system.default_region.sample(np.random.default_rng(0)))
+
+
+def test_an_incomplete_system_fails_at_registration():
+    cartpole = type(get_system("cartpole"))
+
+    class NoStudy(cartpole):  # everything but the study defaults
+        study = None
+
+    with pytest.raises(SystemRegistrationError) as err:
+        check_system(NoStudy, "cartpole")
+    assert err.value.name == "cartpole" and any("study" in p for p in err.value.problems)
+
+    class Misnamed(cartpole):
+        name = "cart"
+
+    with pytest.raises(SystemRegistrationError, match="differs from the entry point"):
+        check_system(Misnamed, "cartpole")
+    with pytest.raises(SystemRegistrationError, match="not a subclass"):
+        check_system(dict, "dict")
+
+
+def _wait(base: str, path: str, states: set[str], timeout: float = 300.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        row = httpx.get(f"{base}{path}").json()
+        if row["state"] in states:
+            return row
+        time.sleep(0.5)
+    raise AssertionError(row)
+
+
+@pytest.mark.slow
+def test_an_outside_system_goes_through_the_whole_pipeline(tmp_path):
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    proc = _serve(tmp_path, port, f"sqlite:///{tmp_path / 'jobs.db'}")
+    try:
+        _wait_up(base, proc)
+        systems = httpx.get(f"{base}/api/v1/systems").json()
+        names = [s["system"] for s in systems]
+        assert "pointmass" in names
+        body = {"system": "pointmass", "samples": 400, "shard_size": 100, "seed": 3, "check_fraction": 0.05}
+        job = httpx.post(f"{base}/api/v1/jobs", json=body).json()
+        job = _wait(base, f"/api/v1/jobs/{job['id']}", {"succeeded", "failed"})
+        assert job["state"] == "succeeded", job
+        dataset = httpx.get(f"{base}/api/v1/datasets/{job['id']}").json()
+        assert dataset["metadata"]["parameter_names"] == ["m", "c"]
+        assert dataset["status_counts"]["ok"] >= 390  # a convex OCP: (almost) every solve regular
+
+        training = httpx.post(
+            f"{base}/api/v1/trainings",
+            json={"dataset_id": job["id"], "epochs": 300, "batch_size": 64, "validation_instances": 5},
+        ).json()
+        assert training["options"]["action_hidden"] == [32, 32]  # the plugin's network defaults
+        training = _wait(base, f"/api/v1/trainings/{training['id']}", {"succeeded", "failed"})
+        assert training["state"] == "succeeded", training
+        model = httpx.get(f"{base}/api/v1/models/{training['model_id']}").json()
+        assert model["system"] == "pointmass"
+        assert model["validation"]["nominal_offset"]["success_rate"] == 1.0  # the plugin's own task
+        model_json = tmp_path / "model.json"
+        model_json.write_bytes(httpx.get(f"{base}{model['artifacts']['json']}").content)
+
+        study = httpx.post(f"{base}/api/v1/studies", json={"system": "pointmass", "seed": 1}).json()
+        assert study["settings"]["length_init"] == 0.8  # the plugin's study defaults
+        robot = ["robot-sim", "--study", study["id"], "--url", base, "--model", str(model_json)]
+        sim = subprocess.run(
+            [sys.executable, "-m", "api.cli", *robot, "--instance-seed", "4", "--episodes", "5"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=dict(os.environ),
+        )
+        assert sim.returncode == 0, sim.stderr
+        episodes = [json.loads(line) for line in sim.stdout.splitlines() if line.startswith("{")]
+        assert len(episodes) == 5 and all(-1.0 <= e["reward"] <= 0.0 for e in episodes)
+        after = httpx.get(f"{base}/api/v1/studies/{study['id']}").json()
+        assert len([t for t in after["trials"] if t["status"] in ("completed", "failed")]) == 5
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=60)

@@ -1,0 +1,163 @@
+"""What a synthesis job computes, from the REST request to the shard task: one :class:`JobSpec`,
+cut into :class:`ShardSpec` s. Every default of a job is written here once; the REST schema, the
+CLI, the job store and ``dataset.json`` take theirs from this class."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from workers.errors import InvalidInputError
+from workers.model_card import load_model_card
+from workers.systems import get_system
+from workers.systems.base import SamplingRegion, System
+
+SAMPLING_MODES = ("uniform", "closed_loop", "policy")
+"""How a job draws its initial states (see :attr:`JobSpec.sampling`)."""
+
+Box = tuple[tuple[float, ...], tuple[float, ...]]
+"""(lower, upper) corners of a sampling box, one entry per state."""
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """A synthesis job: which samples, from where, how solved and how checked."""
+
+    system: str
+    """Registered system name."""
+    samples: int
+    """Total number of samples (rows) in the dataset."""
+    shard_size: int = 100
+    """Samples per shard; the last shard may be smaller."""
+    seed: int = 0
+    """Seed of the whole job; with a sample's global index it fixes that sample."""
+    region: Box | None = None
+    """Sampling box; None: the system's default region."""
+    check_fraction: float = 0.05
+    """Share of samples whose sensitivities are checked against finite differences."""
+    sampling: str = "uniform"
+    """uniform: every state uniform in the region. closed_loop: states along noisy closed-loop
+    runs of the MPC itself, where its policy will be used. policy: runs driven by a trained
+    model's π(s, θ_nom), labelled by the MPC (DAgger: the states the learned policy's own errors
+    take it to)."""
+    rollout_steps: int = 40
+    """closed_loop, policy: samples (control steps) per run before a fresh state is drawn."""
+    policy_model: str | None = None
+    """policy: the model (directory or model.json) whose π(s, θ_nom) drives the runs."""
+    solver_options: tuple[tuple[str, float], ...] = ()
+    """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs (JSON and
+    REST: ``options``, a mapping)."""
+
+    def __post_init__(self) -> None:
+        # sorted and hashable whatever the caller passed: the OCP cache is keyed by them
+        object.__setattr__(self, "solver_options", tuple(sorted(dict(self.solver_options).items())))
+        if self.region is not None:
+            object.__setattr__(self, "region", (tuple(self.region[0]), tuple(self.region[1])))
+
+    def validate(self) -> None:
+        """Raise :class:`InvalidInputError` (with the field) for a job that cannot run."""
+        system = get_system(self.system)
+        if self.samples <= 0:
+            raise InvalidInputError("samples", "must be a positive integer")
+        if self.shard_size <= 0:
+            raise InvalidInputError("shard_size", "must be a positive integer")
+        if not 0.0 <= self.check_fraction <= 1.0:
+            raise InvalidInputError("check_fraction", "must lie in [0, 1]")
+        self.sampling_region(system)
+        if self.sampling not in SAMPLING_MODES:
+            raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
+        if self.rollout_steps <= 0:
+            raise InvalidInputError("rollout_steps", "must be a positive integer")
+        if (self.sampling == "policy") != (self.policy_model is not None):
+            raise InvalidInputError("policy_model", "is given exactly when sampling is policy")
+        unknown = sorted(set(dict(self.solver_options)) - set(system.ocp_settings.as_dict()))
+        if unknown:
+            raise InvalidInputError("options", f"unknown solver options: {', '.join(unknown)}")
+        if self.policy_model is not None:
+            load_model_card(self.policy_model, self.system, field="policy_model")
+
+    def sampling_region(self, system: System) -> SamplingRegion:
+        """The validated sampling box of the job (the system's default for None)."""
+        box = system.default_region if self.region is None else SamplingRegion(*self.region)
+        box.validate(system.state_names)
+        return box
+
+    @property
+    def n_shards(self) -> int:
+        return math.ceil(self.samples / self.shard_size)
+
+    def shard(self, job_id: str, index: int) -> ShardSpec:
+        """The ``index``-th shard of this job, whose rows carry ``job_id``."""
+        if not 0 <= index < self.n_shards:
+            raise InvalidInputError("shard_index", f"must lie in [0, {self.n_shards})")
+        return ShardSpec(job_id, self, index)
+
+    def to_json(self) -> dict[str, object]:
+        """The spec as JSON (``dataset.json``, the request hash). Fields added after the first
+        release are written only where they differ from their defaults, so that a dataset written
+        before them compares equal and resumes."""
+        data: dict[str, object] = {
+            "system": self.system,
+            "samples": self.samples,
+            "shard_size": self.shard_size,
+            "seed": self.seed,
+            "region": None if self.region is None else [list(self.region[0]), list(self.region[1])],
+            "check_fraction": self.check_fraction,
+            "sampling": self.sampling,
+        }
+        for name in _LATER_FIELDS:
+            if getattr(self, name) != _DEFAULTS[name]:
+                data[name] = getattr(self, name)
+        if self.solver_options:
+            data["options"] = dict(self.solver_options)
+        return data
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, object]) -> JobSpec:
+        """Inverse of :meth:`to_json`; ignores the keys that are not the spec's (``job_id``)."""
+        known = {f.name for f in fields(cls)}
+        kwargs = {k: v for k, v in data.items() if k in known}
+        region = data.get("region")
+        kwargs["region"] = None if region is None else (tuple(region[0]), tuple(region[1]))  # type: ignore[index]
+        kwargs["solver_options"] = tuple(dict(data.get("options") or {}).items())  # type: ignore[call-overload]
+        return cls(**kwargs)  # type: ignore[arg-type]
+
+
+_DEFAULTS = {f.name: f.default for f in fields(JobSpec)}
+_LATER_FIELDS = ("rollout_steps", "policy_model")
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """What one shard task computes: a contiguous range of the job's global sample indices."""
+
+    job_id: str
+    """Dataset / job identifier the rows belong to."""
+    job: JobSpec
+    """The whole job."""
+    shard_index: int
+    """Position of the shard in the job (0-based)."""
+
+    @property
+    def first_sample(self) -> int:
+        """Global index of the shard's first sample."""
+        return self.shard_index * self.job.shard_size
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples (rows) in the shard."""
+        return min(self.job.shard_size, self.job.samples - self.first_sample)
+
+    @property
+    def shard_id(self) -> str:
+        return f"{self.job_id}/{self.shard_index:06d}"
+
+
+def closed_loop_noise(system: System) -> float:
+    """Std of the Gaussian noise on the applied input in closed-loop and policy sampling [input
+    units]: a sixth of the largest input bound, so that the runs visit the neighbourhood of the
+    trajectories, not only the trajectories."""
+    return float(np.max(np.abs(np.concatenate([system.u_min, system.u_max])))) / 6
