@@ -7,7 +7,7 @@ from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from services.tuning import study_defaults
+from workers.job import JobSpec
 from workers.systems import get_system, system_names
 
 JobStateName = Literal["queued", "running", "succeeded", "failed", "cancelled"]
@@ -56,15 +56,19 @@ class JobCreate(Strict):
 
     system: str = Field(description="registered system name", examples=["cartpole"])
     samples: int = Field(gt=0, le=50_000_000, description="number of sampled states (rows)")
-    shard_size: int = Field(100, gt=0, le=100_000, description="samples per shard")
-    seed: int = Field(0, ge=0, lt=2**31, description="seed of the whole job")
+    shard_size: int = Field(JobSpec.shard_size, gt=0, le=100_000, description="samples per shard")
+    seed: int = Field(JobSpec.seed, ge=0, lt=2**31, description="seed of the whole job")
     region: Region | None = Field(None, description="sampling box; default: the system's")
-    check_fraction: float = Field(0.05, ge=0.0, le=1.0, description="share of samples checked by finite differences")
+    check_fraction: float = Field(
+        JobSpec.check_fraction, ge=0.0, le=1.0, description="share of samples checked by finite differences"
+    )
     sampling: Literal["uniform", "closed_loop", "policy"] = Field(
-        "uniform",
+        JobSpec.sampling,
         description="uniform in the region, along noisy closed-loop runs of the MPC, or of a trained model (DAgger)",
     )
-    rollout_steps: int = Field(40, ge=1, le=100_000, description="closed_loop, policy: control steps per run")
+    rollout_steps: int = Field(
+        JobSpec.rollout_steps, ge=1, le=100_000, description="closed_loop, policy: control steps per run"
+    )
     policy_model_id: str | None = Field(
         None, max_length=64, description="policy: the model whose π(s, θ_nom) drives the runs"
     )
@@ -86,10 +90,22 @@ class JobCreate(Strict):
                 raise ValueError(f"region needs {len(names)} values per corner ({', '.join(names)})")
         return self
 
-    def store_spec(self) -> dict[str, Any]:
-        data = self.model_dump()
-        data["options"] = self.options.overrides()
-        return data
+    def to_spec(self, policy_model: str | None = None) -> JobSpec:
+        """The job this request describes; ``policy_model``: the directory of the model named by
+        ``policy_model_id``, resolved by the service."""
+        region = None if self.region is None else (tuple(self.region.lower), tuple(self.region.upper))
+        return JobSpec(
+            system=self.system,
+            samples=self.samples,
+            shard_size=self.shard_size,
+            seed=self.seed,
+            region=region,
+            check_fraction=self.check_fraction,
+            sampling=self.sampling,
+            rollout_steps=self.rollout_steps,
+            policy_model=policy_model,
+            solver_options=tuple(self.options.overrides().items()),
+        )
 
     @model_validator(mode="after")
     def _policy_model_with_policy_sampling(self) -> JobCreate:
@@ -302,7 +318,7 @@ class StudyCreate(Strict):
         return registered_system(value)
 
     def store_spec(self) -> dict[str, Any]:
-        defaults = study_defaults(self.system)
+        defaults = get_system(self.system).study
         spec = self.model_dump(exclude={"length_init", "success_tolerance", "failure_tolerance", "noise_max"})
         if spec["failure_reward"] is None:
             spec["failure_reward"] = defaults.failure_reward
