@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Query, Request
+from fastapi import Depends, Header, Query, Request
 
 from api.schemas import ErrorOut
 from services.service import SynthesisService
@@ -22,3 +22,7 @@ def get_service(request: Request) -> SynthesisService:
 Service = Annotated[SynthesisService, Depends(get_service)]
 Limit = Annotated[int, Query(ge=1, le=500, description="items per page")]
 Offset = Annotated[int, Query(ge=0, description="items to skip, newest first")]
+IdempotencyKey = Annotated[
+    str | None,
+    Header(max_length=200, description="a repeat with this key returns the first record (200)"),
+]

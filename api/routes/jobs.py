@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from fastapi import APIRouter, Response
 
-from fastapi import APIRouter, Header, Response
-
-from api.routes import ERRORS, Limit, Offset, Service
+from api.routes import ERRORS, IdempotencyKey, Limit, Offset, Service
 from api.schemas import JobCreate, JobOut, JobStateName, Page
 from services.job_store import as_utc
 from services.models import JobRow
@@ -63,11 +61,12 @@ def submit_job(
     body: JobCreate,
     service: Service,
     response: Response,
-    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    idempotency_key: IdempotencyKey = None,
 ) -> JobOut:
     """Queue a synthesis job. With an ``Idempotency-Key`` a repeat returns the first job (200)."""
-    spec = body.to_spec(service.policy_model_path(body.policy_model_id, body.system))
-    job, created = service.jobs.create_job(spec, str(service.store_root), idempotency_key, body.priority)
+    job, created = service.jobs.create_job(
+        service.job_spec(body.store_spec()), str(service.store_root), idempotency_key
+    )
     if not created:
         response.status_code = 200
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"

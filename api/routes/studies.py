@@ -7,10 +7,10 @@ import io
 from dataclasses import asdict
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Header, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import PlainTextResponse
 
-from api.routes import ERRORS, Limit, Offset
+from api.routes import ERRORS, IdempotencyKey, Limit, Offset
 from api.schemas import (
     AskIn,
     AskOut,
@@ -104,7 +104,7 @@ def create_study(
     body: StudyCreate,
     eng: Engine,
     response: Response,
-    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    idempotency_key: IdempotencyKey = None,
 ) -> StudyOut:
     """Open a study. With an ``Idempotency-Key`` a repeat returns the first study (200)."""
     study, created = eng.create_study(body.store_spec(), idempotency_key)

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from fastapi import APIRouter, Response
 
-from fastapi import APIRouter, Header, Response
-
-from api.routes import ERRORS, Limit, Offset, Service
+from api.routes import ERRORS, IdempotencyKey, Limit, Offset, Service
 from api.schemas import Page, TrainingCreate, TrainingOut
 from services.job_store import as_utc
 from services.models import TrainingRow
@@ -39,7 +37,7 @@ def submit_training(
     body: TrainingCreate,
     service: Service,
     response: Response,
-    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    idempotency_key: IdempotencyKey = None,
 ) -> TrainingOut:
     """Queue a training on a dataset with at least one finished shard (else 409). With an
     ``Idempotency-Key`` a repeat returns the first training (200)."""
