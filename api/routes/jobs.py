@@ -64,9 +64,8 @@ def submit_job(
     idempotency_key: IdempotencyKey = None,
 ) -> JobOut:
     """Queue a synthesis job. With an ``Idempotency-Key`` a repeat returns the first job (200)."""
-    job, created = service.jobs.create_job(
-        service.job_spec(body.store_spec()), str(service.store_root), idempotency_key
-    )
+    spec = body.to_spec(service.policy_model_path(body.policy_model_id, body.system))
+    job, created = service.jobs.create_job(spec, str(service.store_root), idempotency_key, body.priority)
     if not created:
         response.status_code = 200
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"
