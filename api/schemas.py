@@ -93,19 +93,8 @@ class JobCreate(Strict):
     def to_spec(self, policy_model: str | None = None) -> JobSpec:
         """The job this request describes; ``policy_model``: the directory of the model named by
         ``policy_model_id``, resolved by the service."""
-        region = None if self.region is None else (tuple(self.region.lower), tuple(self.region.upper))
-        return JobSpec(
-            system=self.system,
-            samples=self.samples,
-            shard_size=self.shard_size,
-            seed=self.seed,
-            region=region,
-            check_fraction=self.check_fraction,
-            sampling=self.sampling,
-            rollout_steps=self.rollout_steps,
-            policy_model=policy_model,
-            solver_options=tuple(self.options.overrides().items()),
-        )
+        fields = self.model_dump(exclude={"priority", "policy_model_id", "options"})
+        return JobSpec.from_json({**fields, "options": self.options.overrides(), "policy_model": policy_model})
 
     @model_validator(mode="after")
     def _policy_model_with_policy_sampling(self) -> JobCreate:

@@ -38,6 +38,21 @@ class Base(DeclarativeBase):
     type_annotation_map: ClassVar[dict] = {datetime: DateTime(timezone=True)}
 
 
+JOB_SPEC_COLUMNS = (
+    "system",
+    "samples",
+    "shard_size",
+    "seed",
+    "check_fraction",
+    "sampling",
+    "rollout_steps",
+    "policy_model",
+    "region",
+    "options",
+)
+"""The columns of ``jobs`` that hold a :class:`JobSpec` (the JSON names of its fields)."""
+
+
 class JobRow(Base):
     __tablename__ = "jobs"
 
@@ -86,19 +101,7 @@ class JobRow(Base):
 
     def spec(self) -> JobSpec:
         """What the job computes."""
-        region = None if self.region is None else (tuple(self.region["lower"]), tuple(self.region["upper"]))
-        return JobSpec(
-            system=self.system,
-            samples=self.samples,
-            shard_size=self.shard_size,
-            seed=self.seed,
-            region=region,
-            check_fraction=self.check_fraction,
-            sampling=self.sampling,
-            rollout_steps=self.rollout_steps,
-            policy_model=self.policy_model,
-            solver_options=tuple((self.options or {}).items()),
-        )
+        return JobSpec.from_json({name: getattr(self, name) for name in JOB_SPEC_COLUMNS})
 
 
 class ShardRow(Base):

@@ -9,12 +9,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import httpx
 import numpy as np
 import pytest
 
+from tests.test_api_jobs import wait_for
+from tests.test_api_trainings import wait_training
 from tests.test_serve_restart import ROOT, _free_port, _serve, _wait_up
 from workers.errors import SystemRegistrationError
 from workers.systems import check_system, get_system, system_names
@@ -61,16 +62,6 @@ def test_an_incomplete_system_fails_at_registration():
         check_system(dict, "dict")
 
 
-def _wait(base: str, path: str, states: set[str], timeout: float = 300.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        row = httpx.get(f"{base}{path}").json()
-        if row["state"] in states:
-            return row
-        time.sleep(0.5)
-    raise AssertionError(row)
-
-
 @pytest.mark.slow
 def test_an_outside_system_goes_through_the_whole_pipeline(tmp_path):
     port = _free_port()
@@ -78,31 +69,31 @@ def test_an_outside_system_goes_through_the_whole_pipeline(tmp_path):
     proc = _serve(tmp_path, port, f"sqlite:///{tmp_path / 'jobs.db'}")
     try:
         _wait_up(base, proc)
-        systems = httpx.get(f"{base}/api/v1/systems").json()
+        api = httpx.Client(base_url=base, timeout=30)
+        systems = api.get("/api/v1/systems").json()
         names = [s["system"] for s in systems]
         assert "pointmass" in names
         body = {"system": "pointmass", "samples": 400, "shard_size": 100, "seed": 3, "check_fraction": 0.05}
-        job = httpx.post(f"{base}/api/v1/jobs", json=body).json()
-        job = _wait(base, f"/api/v1/jobs/{job['id']}", {"succeeded", "failed"})
+        job = wait_for(api, api.post("/api/v1/jobs", json=body).json()["id"], {"succeeded", "failed"})
         assert job["state"] == "succeeded", job
-        dataset = httpx.get(f"{base}/api/v1/datasets/{job['id']}").json()
+        dataset = api.get(f"/api/v1/datasets/{job['id']}").json()
         assert dataset["metadata"]["parameter_names"] == ["m", "c"]
         assert dataset["status_counts"]["ok"] >= 390  # a convex OCP: (almost) every solve regular
 
-        training = httpx.post(
-            f"{base}/api/v1/trainings",
+        training = api.post(
+            "/api/v1/trainings",
             json={"dataset_id": job["id"], "epochs": 300, "batch_size": 64, "validation_instances": 5},
         ).json()
         assert training["options"]["action_hidden"] == [32, 32]  # the plugin's network defaults
-        training = _wait(base, f"/api/v1/trainings/{training['id']}", {"succeeded", "failed"})
+        training = wait_training(api, training["id"], {"succeeded", "failed"})
         assert training["state"] == "succeeded", training
-        model = httpx.get(f"{base}/api/v1/models/{training['model_id']}").json()
+        model = api.get(f"/api/v1/models/{training['model_id']}").json()
         assert model["system"] == "pointmass"
         assert model["validation"]["nominal_offset"]["success_rate"] == 1.0  # the plugin's own task
         model_json = tmp_path / "model.json"
-        model_json.write_bytes(httpx.get(f"{base}{model['artifacts']['json']}").content)
+        model_json.write_bytes(api.get(model["artifacts"]["json"]).content)
 
-        study = httpx.post(f"{base}/api/v1/studies", json={"system": "pointmass", "seed": 1}).json()
+        study = api.post("/api/v1/studies", json={"system": "pointmass", "seed": 1}).json()
         assert study["settings"]["length_init"] == 0.8  # the plugin's study defaults
         robot = ["robot-sim", "--study", study["id"], "--url", base, "--model", str(model_json)]
         sim = subprocess.run(
@@ -116,7 +107,7 @@ def test_an_outside_system_goes_through_the_whole_pipeline(tmp_path):
         assert sim.returncode == 0, sim.stderr
         episodes = [json.loads(line) for line in sim.stdout.splitlines() if line.startswith("{")]
         assert len(episodes) == 5 and all(-1.0 <= e["reward"] <= 0.0 for e in episodes)
-        after = httpx.get(f"{base}/api/v1/studies/{study['id']}").json()
+        after = api.get(f"/api/v1/studies/{study['id']}").json()
         assert len([t for t in after["trials"] if t["status"] in ("completed", "failed")]) == 5
     finally:
         os.killpg(proc.pid, signal.SIGTERM)

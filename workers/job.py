@@ -117,10 +117,13 @@ class JobSpec:
 
     @classmethod
     def from_json(cls, data: Mapping[str, object]) -> JobSpec:
-        """Inverse of :meth:`to_json`; ignores the keys that are not the spec's (``job_id``)."""
+        """Inverse of :meth:`to_json`; ignores the keys that are not the spec's (``job_id``).
+        ``region`` may also be the REST's and the job store's ``{"lower": [...], "upper": [...]}``."""
         known = {f.name for f in fields(cls)}
         kwargs = {k: v for k, v in data.items() if k in known}
         region = data.get("region")
+        if isinstance(region, Mapping):
+            region = (region["lower"], region["upper"])
         kwargs["region"] = None if region is None else (tuple(region[0]), tuple(region[1]))  # type: ignore[index]
         kwargs["solver_options"] = tuple(dict(data.get("options") or {}).items())  # type: ignore[call-overload]
         return cls(**kwargs)  # type: ignore[arg-type]
