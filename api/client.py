@@ -18,7 +18,7 @@ from pathlib import Path
 
 import httpx
 
-from workers.errors import PaampcError
+from workers.errors import PaampcError, ServiceUnavailableError
 from workers.model_card import load_model_card
 from workers.policy import AmpcPolicy
 
@@ -39,21 +39,45 @@ class TuningError(PaampcError):
     """The service refused a request (4xx), or still failed (5xx) after the retries.
 
     Attributes:
-        status: the HTTP status; body: the error body the service sent (see api.errors).
+        status: the HTTP status; body: the error body the service sent (see api.errors), or its
+        text where it was not JSON.
     """
 
     def __init__(self, status: int, body: object) -> None:
-        super().__init__(f"HTTP {status}: {body}")
+        super().__init__(f"HTTP {status}: {_describe(body)}")
         self.status = status
         self.body = body
         # a refusal stays a refusal; a server error may pass
         self.retryable = status >= 500
 
 
+def _describe(body: object) -> str:
+    """The service's error body (``{error, detail}``, detail a text or ``[{field, reason}]``)
+    in one line, so that the CLI can show what the server said without a dict repr."""
+    if not isinstance(body, dict) or "error" not in body:
+        return " ".join(str(body).split())
+    detail = body.get("detail")
+    if isinstance(detail, list):
+        detail = "; ".join(
+            f"{d.get('field')}: {d.get('reason')}" if isinstance(d, dict) and "field" in d else str(d) for d in detail
+        )
+    return f"{body['error']}: {detail}" if detail else str(body["error"])
+
+
+def _error_body(res: httpx.Response) -> object:
+    # a proxy in front of the service may answer in HTML: keep its text rather than fail on it
+    try:
+        return res.json()
+    except ValueError:
+        return res.text
+
+
 class TuningClient:
     """ask/tell for one robot on one study.
 
-    Connection errors and 5xx answers are retried with exponential backoff. Every tell carries a
+    Connection errors and 5xx answers are retried with exponential backoff; after the last try a
+    connection error is a :class:`ServiceUnavailableError`, a 5xx a :class:`TuningError` with the
+    server's error body (a 4xx is one at once). Every tell carries a
     request id fixed before the first try, so a retry of a tell that did reach the service is a
     no-op there: a reward is never counted twice.
     """
@@ -69,6 +93,7 @@ class TuningClient:
         timeout_s: float = 30.0,
     ) -> None:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.base_url = base_url
         self._http = httpx.Client(base_url=base_url.rstrip("/") + "/api/v1", headers=headers, timeout=timeout_s)
         self.study_id = study_id
         self.client_id = client_id
@@ -89,16 +114,16 @@ class TuningClient:
         for attempt in range(self.retries + 1):
             try:
                 res = self._http.post(path, json=body)
-            except httpx.TransportError:
+            except httpx.TransportError as exc:
                 if attempt == self.retries:
-                    raise
+                    raise ServiceUnavailableError("tuning service", self.base_url, _transport_reason(exc)) from None
             else:
                 if res.status_code < 500:
                     if res.status_code >= 400:
-                        raise TuningError(res.status_code, res.json())
+                        raise TuningError(res.status_code, _error_body(res))
                     return res.json()
                 if attempt == self.retries:
-                    raise TuningError(res.status_code, res.text)
+                    raise TuningError(res.status_code, _error_body(res))
             time.sleep(delay)
             delay *= 2
         raise AssertionError("unreachable")
@@ -115,6 +140,13 @@ class TuningClient:
     def tell_failed(self, trial_id: int, reason: str) -> dict:
         body = {"failed": True, "reason": reason, "request_id": uuid.uuid4().hex}
         return self._post(f"/studies/{self.study_id}/trials/{trial_id}/tell", body)
+
+
+def _transport_reason(exc: httpx.TransportError) -> str:
+    # httpx's timeouts often carry no text; a refused connection carries the OS's words
+    if isinstance(exc, httpx.TimeoutException):
+        return f"no answer in time ({type(exc).__name__})"
+    return str(exc) or type(exc).__name__
 
 
 __all__ = ["AmpcPolicy", "Trial", "TuningClient", "TuningError", "load_policy"]

@@ -14,6 +14,7 @@ CASES = [
     errors.DatasetError("/data/ds", "has only 3 ok samples"),
     errors.NotFoundError("job", "abc"),
     errors.ConflictError("job", "abc", "succeeded", "already finished"),
+    errors.ServiceUnavailableError("database", "postgresql+psycopg://postgres@127.0.0.1:1/x", "Connection refused"),
 ]
 
 

@@ -135,3 +135,21 @@ class PermissionDeniedError(PaampcError):
         super().__init__(f"{scope} token: {reason}")
         self.scope = scope
         self.reason = reason
+
+
+class ServiceUnavailableError(PaampcError):
+    """A service paampc talks to did not answer: the connection was refused, the name did not
+    resolve, or no answer came in time.
+
+    Attributes:
+        service: what was asked (``"tuning service"``, ``"database"``, ``"Ray cluster"``);
+        url: where, without a password; reason: the transport's own words.
+    """
+
+    retryable = True  # a service that is restarting answers again
+
+    def __init__(self, service: str, url: str, reason: str) -> None:
+        super().__init__(f"{service} at {url} is unreachable: {reason}")
+        self.service = service
+        self.url = url
+        self.reason = reason
