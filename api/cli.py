@@ -1,7 +1,9 @@
 """The ``paampc`` command line: solve one OCP, synthesise a dataset, run the service.
 
-Bad arguments print ``paampc: error: ...`` and exit with status 2; a run that fails for
-another reason exits with status 1.
+Every command ends an error with one line ``paampc: error: ...`` on stderr and exit status 2
+where it could not start (a bad argument, a missing or unreadable file, an unreachable service
+or database), 1 where a run that started failed, 130 on Ctrl-C; ``PAAMPC_DEBUG=1`` shows the
+traceback of an unexpected error as well.
 """
 
 from __future__ import annotations
@@ -9,18 +11,29 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import socket
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
-from workers.errors import PaampcError
+from workers.errors import (
+    AuthenticationError,
+    DatasetError,
+    InvalidInputError,
+    NotFoundError,
+    PaampcError,
+    PermissionDeniedError,
+    ServiceUnavailableError,
+)
 from workers.job import SAMPLING_MODES, JobSpec
 from workers.systems import get_system, system_names
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # argparse's own exit code 2, our prefix
-        self.print_usage(sys.stderr)
-        self.exit(2, f"paampc: error: {message}\n")
+    def error(self, message: str) -> None:  # argparse's own exit code 2; one line like every other error
+        self.exit(2, f"paampc: error: {message} (see {self.prog} --help)\n")
 
 
 def _floats(text: str) -> list[float]:
@@ -276,9 +289,9 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     from services.synthesis import init_ray, run_synthesis
 
     if (args.region_lower is None) != (args.region_upper is None):
-        raise SystemExit(_usage_error("--region-lower and --region-upper go together"))
+        raise InvalidInputError("region", "--region-lower and --region-upper go together")
     region = None if args.region_lower is None else (tuple(args.region_lower), tuple(args.region_upper))
-    out: Path = args.out
+    out = _output_dir(args.out, "--out")
     spec = JobSpec(
         system=args.system,
         samples=args.samples,
@@ -293,6 +306,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     spec.validate()
     job_id = out.resolve().name
     Dataset(out).create_or_verify(job_id, spec)  # refuse a mismatching directory before starting Ray
+    _check_ray(args.ray_address)
     init_ray(args.ray_address, num_cpus=args.workers)
     bar = None if args.no_progress else tqdm(total=spec.samples, unit="sample", dynamic_ncols=True)
 
@@ -319,6 +333,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from services.model_store import train_validate_save
     from services.training import load_training_data
 
+    for d in args.dataset:
+        if not d.is_dir():
+            raise InvalidInputError("--dataset", f"{d} is not a dataset directory ({_missing_or_file(d)})")
+    out = _output_dir(args.out, "--out")  # before the training, not after it
     data = load_training_data([d.resolve() for d in args.dataset])
     options = {
         "activation": args.activation,
@@ -340,7 +358,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
-    card, path = train_validate_save(data, options, args.out, on_epoch=show)
+    card, path = train_validate_save(data, options, out, on_epoch=show)
     print(json.dumps({"model": str(path), "metrics": card.metrics, "validation": card.validation}, indent=2))
     return 0
 
@@ -357,12 +375,11 @@ def _cmd_robot_sim(args: argparse.Namespace) -> int:
             trial = client.ask()
             if set(trial.theta) != set(policy.parameter_names):
                 # the trial's lease runs out on the server: nothing is told for a wrong model
-                print(
-                    f"error: --model: {args.model} is a {policy.card.system} policy with parameters "
+                raise InvalidInputError(
+                    "--model",
+                    f"{args.model} is a {policy.card.system} policy with parameters "
                     f"{', '.join(policy.parameter_names)}; study {args.study} tunes {', '.join(trial.theta)}",
-                    file=sys.stderr,
                 )
-                return 2
             result = robot.run(trial.theta)
             if result.crashed:
                 client.tell_failed(trial.trial_id, result.reason or "crashed")
@@ -387,9 +404,9 @@ def _cmd_token(args: argparse.Namespace) -> int:
     from services.service import ServiceSettings
     from services.tokens import TokenStore
 
-    settings = ServiceSettings(data_dir=args.data_dir, database_url=args.database_url)
-    args.data_dir.mkdir(parents=True, exist_ok=True)
-    jobs = JobStore(settings.resolved_database_url)
+    settings = ServiceSettings(data_dir=_data_dir(args.data_dir), database_url=args.database_url)
+    with _database(settings.resolved_database_url):
+        jobs = JobStore(settings.resolved_database_url)
     store = TokenStore(jobs)
     try:
         if args.token_command == "list":
@@ -418,8 +435,8 @@ def _admin_tokens(settings) -> int:
     from services.job_store import JobStore
     from services.tokens import TokenStore
 
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
-    jobs = JobStore(settings.resolved_database_url)
+    with _database(settings.resolved_database_url):
+        jobs = JobStore(settings.resolved_database_url)
     try:
         return TokenStore(jobs).count_admin()
     finally:
@@ -447,17 +464,22 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         max_attempts=args.max_attempts,
         run_training=not args.no_training,
     )
-    _ = settings.store_root  # reject an unsupported store before starting anything
+    _output_dir(settings.store_root, "--store")  # reject an unsupported store before starting anything
     if args.host not in LOOPBACK and not args.auth:
-        return _usage_error(
-            f"--host {args.host} is reachable from other machines: run with --auth "
-            "(and an admin token from `paampc token create --scope admin`)"
+        raise InvalidInputError(
+            "--host",
+            f"{args.host} is reachable from other machines: run with --auth "
+            "(and an admin token from `paampc token create --scope admin`)",
         )
+    _data_dir(settings.data_dir)  # made once the arguments are known to be good
+    _check_ray(settings.ray_address)
     if args.auth and _admin_tokens(settings) == 0:
-        return _usage_error(
-            f"--auth needs at least one admin token: `paampc token create --scope admin --data-dir {args.data_dir}`"
+        raise InvalidInputError(
+            "--auth",
+            f"needs at least one admin token: `paampc token create --scope admin --data-dir {args.data_dir}`",
         )
-    service = SynthesisService(settings)
+    with _database(settings.resolved_database_url):
+        service = SynthesisService(settings)
     url = f"http://{args.host}:{args.port}"
     log.info("job store: %s", settings.resolved_database_url)
     log.info("dataset store: %s", service.store_root)
@@ -492,8 +514,12 @@ def _cmd_training_service(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("paampc.training-service")
-    settings = ServiceSettings(data_dir=args.data_dir, database_url=args.database_url, ray_address=args.ray_address)
-    jobs = JobStore(settings.resolved_database_url)
+    settings = ServiceSettings(
+        data_dir=_data_dir(args.data_dir), database_url=args.database_url, ray_address=args.ray_address
+    )
+    _check_ray(settings.ray_address)  # before the database, whose migrations log
+    with _database(settings.resolved_database_url):
+        jobs = JobStore(settings.resolved_database_url)
     init_ray(settings.ray_address, num_cpus=args.num_cpus)
     runner = TrainingRunner(TrainingStore(jobs), max_attempts=args.max_attempts)
     stop = threading.Event()
@@ -508,34 +534,112 @@ def _cmd_training_service(args: argparse.Namespace) -> int:
     return 0
 
 
-def _usage_error(message: str) -> int:
-    print(f"paampc: error: {message}", file=sys.stderr)
-    return 2
+def _missing_or_file(path: Path) -> str:
+    return "a file" if path.exists() else "no such directory"
+
+
+def _output_dir(path: Path, option: str) -> Path:
+    """A directory to write: refused before any work where a file stands in its place."""
+    if path.exists() and not path.is_dir():
+        raise InvalidInputError(option, f"{path} is a file, not a directory")
+    return path
+
+
+def _data_dir(path: Path) -> Path:
+    """--data-dir, created where it is missing (the SQLite file lives below it)."""
+    _output_dir(path, "--data-dir")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError("--data-dir", f"cannot create {path}: {exc.strerror or exc}") from None
+    return path
+
+
+@contextmanager
+def _database(url: str) -> Iterator[None]:
+    """Opening the job store: SQLAlchemy's errors become paampc's (a malformed URL is a bad
+    --database-url, a database that does not answer an unreachable service)."""
+    import sqlalchemy.exc
+    from sqlalchemy.engine import make_url
+
+    try:
+        yield
+    except sqlalchemy.exc.ArgumentError as exc:  # no such dialect, or not a URL at all
+        raise InvalidInputError("--database-url", _one_line(exc)) from None
+    except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError) as exc:
+        shown = make_url(url).render_as_string(hide_password=True)
+        raise ServiceUnavailableError("database", shown, _one_line(exc.orig or exc)) from None
+
+
+def _check_ray(address: str | None) -> None:
+    """Fails at once where nothing listens on the Ray address: ray.init retries it for minutes.
+
+    Only HOST:PORT and ray://HOST:PORT are probed; anything else ("auto", none) is Ray's to judge.
+    """
+    address = address or os.environ.get("RAY_ADDRESS")
+    host, _, port = (address or "").removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
+    except OSError as exc:
+        raise ServiceUnavailableError("Ray cluster", str(address), exc.strerror or str(exc)) from None
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+_CANNOT_START = (
+    InvalidInputError,
+    DatasetError,
+    NotFoundError,
+    ServiceUnavailableError,
+    AuthenticationError,
+    PermissionDeniedError,
+)
+"""Errors that mean the command could not start: the user fixes an argument, a file or a service."""
+
+
+def _exit_status(exc: PaampcError) -> int:
+    """The one mapping of errors to exit statuses: 2 where the command could not start, 1 where
+    a run that started failed."""
+    from api.client import TuningError
+
+    if isinstance(exc, TuningError):  # the service refused the request (4xx) or failed (5xx)
+        return 1 if exc.retryable else 2
+    return 2 if isinstance(exc, _CANNOT_START) else 1
+
+
+COMMANDS = {
+    "solve": _cmd_solve,
+    "synth": _cmd_synth,
+    "train": _cmd_train,
+    "robot-sim": _cmd_robot_sim,
+    "token": _cmd_token,
+    "serve": _cmd_serve,
+    "training-service": _cmd_training_service,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
-        if args.command == "solve":
-            return _cmd_solve(args)
-        if args.command == "synth":
-            return _cmd_synth(args)
-        if args.command == "train":
-            return _cmd_train(args)
-        if args.command == "robot-sim":
-            return _cmd_robot_sim(args)
-        if args.command == "token":
-            return _cmd_token(args)
-        if args.command == "serve":
-            return _cmd_serve(args)
-        if args.command == "training-service":
-            return _cmd_training_service(args)
+        args = build_parser().parse_args(argv)
+        return COMMANDS[args.command](args)
+    except KeyboardInterrupt:
+        print("paampc: error: interrupted", file=sys.stderr)
+        return 130
     except PaampcError as exc:
-        if isinstance(exc, ValueError):  # invalid input: a usage error
-            return _usage_error(str(exc))
-        print(f"paampc: {exc}", file=sys.stderr)
+        print(f"paampc: error: {_one_line(exc)}", file=sys.stderr)
+        return _exit_status(exc)
+    except Exception as exc:  # a bug: still one line, the traceback on request
+        if os.environ.get("PAAMPC_DEBUG"):
+            raise
+        print(
+            f"paampc: error: unexpected {type(exc).__name__}: {_one_line(exc)} (PAAMPC_DEBUG=1 shows where)",
+            file=sys.stderr,
+        )
         return 1
-    return 2
 
 
 if __name__ == "__main__":

@@ -128,7 +128,7 @@ def test_serve_refuses_other_addresses_without_auth(tmp_path):
         text=True,
         timeout=60,
     )
-    assert bad.returncode == 1 and "not found" in bad.stderr
+    assert bad.returncode == 2 and "study 'nope' not found" in bad.stderr
 
 
 def test_a_revoked_token_is_refused_from_the_next_request(server, tmp_path):
@@ -158,4 +158,4 @@ def test_token_list_and_revoke_on_the_command_line(tmp_path):
     assert cli("revoke", token_id).returncode == 0
     assert "revoked" in cli("list").stdout
     missing = cli("revoke", "nope")
-    assert missing.returncode == 1 and "not found" in missing.stderr
+    assert missing.returncode == 2 and "token 'nope' not found" in missing.stderr
