@@ -238,6 +238,7 @@ def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, m
     two = slice(0, 2)
     tiny = held_out_metrics(model.card, data.states[two], data.u0[two], data.g0[two], (data.u0, data.g0))
     assert tiny["rmse_u_rel"] == pytest.approx(tiny["rmse_u"] / data.u0.std())
-    # against two held-out rows' own spread the same error looks arbitrarily large or small
+    # against one held-out row's own spread (none) the same kind of error looks arbitrarily large
     alone = held_out_metrics(model.card, data.states[:1], data.u0[:1], data.g0[:1])
-    assert alone["rmse_u_rel"] > 1e6 * tiny["rmse_u_rel"] or alone["rmse_u"] == 0
+    assert alone["rmse_u"] > 0  # a network trained for a few epochs does not hit a sample exactly
+    assert alone["rmse_u_rel"] == pytest.approx(alone["rmse_u"] / 1e-12)
