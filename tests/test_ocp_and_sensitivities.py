@@ -87,4 +87,4 @@ def test_bound_touching_the_unconstrained_optimum_is_flagged_degenerate(cartpole
     assert touched.converged
     sens = compute_sensitivities(ocp, touched)
     assert not sens.strict_complementarity and sens.n_weakly_active >= 1
-    assert sens.du_dtheta is None or not sens.regular
+    assert not sens.regular  # with or without a (one-sided) ∂u*/∂θ, the sample counts as degenerate
