@@ -1,6 +1,6 @@
 """The Mini Wheelbot model against the reference's numeric self-check, and its parameter data.
 
-Reference values are kept as the strings printed in ``shared/reference/wheelbot.md`` §6.2, so
+Reference values are kept as the strings printed by the published self-check of the model, so
 each is compared to within half a unit of its last printed digit: what the printed digits allow.
 That is a relative tolerance of at most 5e-11 for M, b and ẋ (11 significant digits) and
 of at most 1e-9 for g (10 decimals), the entries printed as short exact numbers (3.8513e-3, 0)
