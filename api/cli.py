@@ -164,6 +164,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="add a linear map of the state to both networks (default: the system's)",
     )
+    tr.add_argument(
+        "--structure",
+        choices=["system", "ampc"],
+        default="system",
+        help="around the networks: the system's own controller (wheelbot: its LQR plus a bounded residual) or the "
+        "plain AMPC (default: system)",
+    )
     tr.add_argument("--instances", type=int, default=20, help="random plant instances for validation (0: none)")
 
     robot = sub.add_parser("robot-sim", help="a simulated robot (the model's system) that runs episodes for a study")
@@ -343,6 +350,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "action_hidden": args.action_hidden,
         "sensitivity_hidden": args.sensitivity_hidden,
         "linear_skip": args.linear_skip,
+        "structure": args.structure,
         "epochs": args.epochs,
         "batch_size": args.batch_size,
         "patience": args.patience,

@@ -7,6 +7,7 @@ from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from services.training import TrainingSettings
 from workers.job import JobSpec
 from workers.systems import get_system, system_names
 
@@ -194,25 +195,32 @@ class TrainingCreate(Strict):
     """A training run on a dataset (the dataset of a synthesis job, by its id)."""
 
     dataset_id: str = Field(description="id of the dataset (= its synthesis job)")
-    seed: int = Field(0, ge=0, lt=2**31)
-    epochs: int = Field(400, ge=1, le=100_000, description="upper bound per network (early stopping)")
-    batch_size: int = Field(512, ge=1, le=1_000_000)
-    patience: int = Field(40, ge=1, le=10_000)
-    loss: Literal["l1.5", "mse"] = "l1.5"
+    seed: int = Field(TrainingSettings.seed, ge=0, lt=2**31)
+    epochs: int = Field(
+        TrainingSettings.epochs, ge=1, le=100_000, description="upper bound per network (early stopping)"
+    )
+    batch_size: int = Field(TrainingSettings.batch_size, ge=1, le=1_000_000)
+    patience: int = Field(TrainingSettings.patience, ge=1, le=10_000)
+    loss: Literal["l1.5", "mse"] = TrainingSettings.loss
     activation: Literal["tanh", "relu", "gelu", "relu-tanh"] | None = Field(
-        None, description="None: the system's (cartpole tanh; wheelbot relu-tanh, the paper's mix)"
+        None, description="None: the system's (GET /systems)"
     )
     action_hidden: list[int] | None = Field(
-        None, min_length=1, max_length=32, description="None: the system's (cartpole 64 x 4, wheelbot 100 x 4)"
+        None, min_length=1, max_length=32, description="widths of Ũ's hidden layers; None: the system's"
     )
     sensitivity_hidden: list[int] | None = Field(
-        None, min_length=1, max_length=32, description="None: the system's (cartpole 64 x 6, wheelbot 100 x 8)"
+        None, min_length=1, max_length=32, description="widths of G̃'s hidden layers; None: the system's"
     )
     action_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
     linear_skip: bool | None = Field(
         None, description="a linear map of the state added to both networks' outputs; None: the system's"
     )
     sensitivity_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
+    structure: Literal["system", "ampc"] = Field(
+        "system",
+        description="around the networks: the system's own controller (wheelbot: its deployed LQR plus the networks' "
+        "residual clipped to 0.1 N m, every 6 ms) or the plain AMPC at the OCP's dt",
+    )
     validation_instances: int = Field(20, ge=0, le=1000, description="random plant instances, (b) and (c)")
     validation_states: int = Field(10, ge=0, le=1000, description="random initial states on the nominal plant")
     follow: bool = Field(
@@ -279,7 +287,7 @@ class StudyCreate(Strict):
     """A tuning study; parameters default to every MPC parameter within the paper's bounds."""
 
     model_config = ConfigDict(allow_inf_nan=False)
-    system: str = Field("cartpole", description="registered system name")
+    system: str = Field(description="registered system name", examples=["cartpole"])
     model_id: str | None = Field(None, description="the model whose θ is tuned (informational)")
     parameters: list[StudyParameter] | None = Field(None, min_length=1, max_length=64)
     strategy: Literal["turbo", "sobol"] = "turbo"
@@ -288,15 +296,15 @@ class StudyCreate(Strict):
         None,
         gt=0,
         le=1.6,
-        description="TuRBO's initial base length; default: the paper's for the system (cartpole 0.4)",
+        description="TuRBO's initial base length; default: the system's",
     )
     success_tolerance: int = Field(3, ge=1, le=100)
     failure_tolerance: int | None = Field(
-        None, ge=1, le=100, description="default: the paper's for the system (wheelbot 3), else ceil(max(4, d))"
+        None, ge=1, le=100, description="non-improvements that halve L; default: the system's, else ceil(max(4, d))"
     )
     noise_max: float = Field(0.1, gt=0, le=10)
     failure_reward: float | None = Field(
-        None, description="reward recorded for a crashed episode; default: the system's (cartpole 0, wheelbot −1)"
+        None, description="reward recorded for a crashed episode; default: the system's"
     )
     lease_s: float = Field(600.0, gt=0, le=86_400, description="a pending trial is abandoned after this")
     grace_s: float = Field(300.0, ge=0, le=86_400, description="an abandoned trial still accepts a tell this long")

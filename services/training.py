@@ -4,6 +4,10 @@ Action network Ũ: state features → the first input u*_0 (nu). The first input
 robot applies at every control step; the N-step trajectory would spend the network's capacity
 on inputs that are never applied. Sensitivity network G̃: state features → ∂u*_0/∂θ
 (nu × n_theta), trained on normalised targets (mean, 3·std per entry, clipped to ±clip).
+
+In an ``lqr_residual`` structure (a system's :attr:`System.policy_structure`) Ũ learns the
+residual r* = u*_0 − u_fb(x0) instead, computed here from the stored u*_0 (u_fb = −K x0, K fixed,
+so G̃'s label ∂r*/∂θ = ∂u*_0/∂θ is unchanged), and the card runs at the system's period.
 """
 
 from __future__ import annotations
@@ -21,11 +25,24 @@ import pyarrow.compute as pc
 
 from services.dataset_store import Dataset
 from workers.errors import DatasetError, InvalidInputError
-from workers.model_card import ACTIVATIONS, ModelCard, Network, Normalisation, Provenance, layer_activations
-from workers.policy import AmpcPolicy, state_features
+from workers.model_card import (
+    ACTIVATIONS,
+    AmpcStructure,
+    LqrResidualStructure,
+    ModelCard,
+    Network,
+    Normalisation,
+    PolicyStructure,
+    Provenance,
+    layer_activations,
+)
+from workers.policy import AmpcPolicy, feedback_input, state_features
 from workers.systems import get_system
 from workers.systems.base import System
 from workers.systems.defaults import NetworkSettings
+
+STRUCTURE_OPTIONS = ("system", "ampc")
+"""Values of the training option ``structure`` (see :attr:`TrainingSettings.structure`)."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +66,10 @@ class TrainingSettings:
     sensitivity_clip: float = 2.0
     """Normalised sensitivity targets are clipped to ±this (outliers at active-set changes)."""
     weight_decay: float = 1e-4
+    structure: str = "system"
+    """The structure around the networks: ``system`` the system's own (:attr:`System.policy_structure`
+    at :attr:`System.policy_dt`, e.g. the wheelbot's deployed LQR plus the bounded residual), or
+    ``ampc`` the plain AMPC at the OCP's dt, for comparison."""
     augment: bool = True
     """Add the mirror images of the training samples under the system's symmetries
     (:attr:`System.symmetries`; exact labels, free states redrawn). No effect without any."""
@@ -68,6 +89,8 @@ class TrainingSettings:
             raise InvalidInputError("val_fraction", "must lie in (0, 0.5)")
         if self.loss not in ("l1.5", "mse"):
             raise InvalidInputError("loss", "must be l1.5 or mse")
+        if self.structure not in STRUCTURE_OPTIONS:
+            raise InvalidInputError("structure", f"must be one of {', '.join(STRUCTURE_OPTIONS)}")
 
 
 def with_network_defaults(options: dict, system: str) -> dict:
@@ -96,7 +119,10 @@ def settings_from_options(options: dict) -> TrainingSettings:
         sensitivity=NetworkSettings(
             tuple(options["sensitivity_hidden"]), options["activation"], options["sensitivity_lr"], skip
         ),
-        **{k: options.get(k, getattr(base, k)) for k in ("epochs", "batch_size", "patience", "loss", "seed")},
+        **{
+            k: options.get(k, getattr(base, k))
+            for k in ("epochs", "batch_size", "patience", "loss", "structure", "seed")
+        },
     )
 
 
@@ -310,6 +336,27 @@ def system_card(
     )
 
 
+def policy_structure(system: System, option: str, ocp_dt: float) -> tuple[PolicyStructure, float]:
+    """(structure, control period [s]) of a training's ``structure`` option (see
+    :attr:`TrainingSettings.structure`) for ``system`` whose data were solved at ``ocp_dt``."""
+    if option == "ampc":
+        return AmpcStructure(), ocp_dt
+    return system.policy_structure, system.policy_dt or ocp_dt
+
+
+def action_labels(structure: PolicyStructure, states: np.ndarray, u0: np.ndarray) -> np.ndarray:
+    """What Ũ learns at states (M, nx) from the optimal first inputs u0 (M, nu): u0 itself for the
+    plain AMPC, the residual u0 − u_fb(states) around an ``lqr_residual`` structure's feedback."""
+    return u0 - feedback_input(structure, states, u0.shape[-1])
+
+
+def _action_scale(system: System, structure: PolicyStructure) -> np.ndarray:
+    """(nu,) normalisation of Ũ's outputs: the residual's clip, or the input bounds."""
+    if isinstance(structure, LqrResidualStructure):
+        return np.asarray(structure.residual_limit)
+    return np.maximum(np.abs(np.asarray(system.u_min)), np.abs(np.asarray(system.u_max)))
+
+
 @dataclass
 class TrainedModel:
     """Result of a training run: the model card (networks, metrics, history; no validation yet)
@@ -345,11 +392,14 @@ def train(
         region = meta.get("region") or {"lower": system.default_region.lower, "upper": system.default_region.upper}
         x_tr, u_tr, g_tr = mirror_images(x_tr, u_tr, g_tr, system, rng, (region["lower"], region["upper"]))
     f_tr, f_va = state_features(x_tr, angles), state_features(data.states[va], angles)
+    structure, control_dt = policy_structure(system, st.structure, meta["dt"])
+    # the labels at the (mirrored) states themselves: u_fb depends on the redrawn free states
+    r_tr, r_va = action_labels(structure, x_tr, u_tr), action_labels(structure, data.states[va], data.u0[va])
 
     in_mean, in_scale = f_tr.mean(0), f_tr.std(0) + 1e-9
     nu, nt = data.g0.shape[1], data.g0.shape[2]
     u_mean = np.zeros(nu)
-    u_scale = np.maximum(np.abs(np.asarray(system.u_min)), np.abs(np.asarray(system.u_max)))
+    u_scale = _action_scale(system, structure)
     g_flat_tr, g_flat_va = g_tr.reshape(len(x_tr), nu * nt), data.g0[va].reshape(len(va), nu * nt)
     g_mean, g_scale = g_flat_tr.mean(0), 3 * g_flat_tr.std(0) + 1e-12
 
@@ -357,8 +407,8 @@ def train(
         yg = np.clip((g_flat - g_mean) / g_scale, -st.sensitivity_clip, st.sensitivity_clip)
         return (feats - in_mean) / in_scale, (u - u_mean) / u_scale, yg
 
-    z_tr, yu_tr, yg_tr = targets(f_tr, u_tr, g_flat_tr)
-    z_va, yu_va, yg_va = targets(f_va, data.u0[va], g_flat_va)
+    z_tr, yu_tr, yg_tr = targets(f_tr, r_tr, g_flat_tr)
+    z_va, yu_va, yg_va = targets(f_va, r_va, g_flat_va)
 
     t0 = time.perf_counter()
     action, hist_u = _fit(st.action, z_tr, yu_tr, z_va, yu_va, st, "action", on_epoch)
@@ -367,15 +417,16 @@ def train(
 
     card = system_card(
         system,
-        meta["dt"],
+        control_dt,
         Normalisation(in_mean, in_scale, u_mean, u_scale, g_mean, g_scale),
         card_network(action, st.action.activation),
         card_network(sens, st.sensitivity.activation),
+        structure=structure,
         settings=_settings_json(st),
         history=tuple(hist_u + hist_g),
         provenance=provenance,
     )
-    metrics = held_out_metrics(card, data.states[va], data.u0[va], data.g0[va], (u_tr, g_tr))
+    metrics = held_out_metrics(card, data.states[va], data.u0[va], data.g0[va], (r_tr, g_tr))
     metrics.update(
         {
             "n_train": len(tr),
@@ -404,12 +455,15 @@ def held_out_metrics(
     g0: np.ndarray,
     reference: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict:
-    """RMSE of Ũ and G̃ on held-out samples, absolute and relative to the std of ``reference``
-    (u0 (M, nu), g0 (M, nu, n_theta): the training targets; default the held-out ones). The
-    training split's spread is the yardstick: a hold-out of a few rows has next to none."""
-    ref_u, ref_g = reference if reference is not None else (u0, g0)
+    """RMSE of Ũ and G̃ on held-out samples (states (M, nx), optimal first inputs u0 (M, nu),
+    g0 (M, nu, n_theta)) against their labels (see :func:`action_labels`: u0, or the residual
+    around the card's feedback), absolute and relative to the std of ``reference`` (the training
+    labels of Ũ and G̃; default the held-out ones). The training split's spread is the
+    yardstick: a hold-out of a few rows has next to none."""
+    labels = action_labels(card.structure, states, u0)
+    ref_u, ref_g = reference if reference is not None else (labels, g0)
     pol = AmpcPolicy(card)
-    eu = pol.nominal_action(states) - u0
+    eu = pol.nominal_action(states) - labels
     eg = pol.sensitivity(states) - g0
     rmse_u = float(np.sqrt(np.mean(eu**2)))
     rmse_g = np.sqrt(np.mean(eg**2, axis=(0, 1)))
@@ -424,7 +478,8 @@ def held_out_metrics(
 
 def torch_policy(card: ModelCard):
     """π(s, θ) as a torch module (state (B, nx), θ (B, n_theta)) → u (B, nu), rebuilt from a
-    card: the reference the numpy, ONNX and C evaluators are checked against."""
+    card with its structure (see :class:`workers.policy.AmpcPolicy`): the reference the numpy,
+    ONNX and C evaluators are checked against."""
     import torch
 
     def tensor(values) -> torch.Tensor:
@@ -445,6 +500,9 @@ def torch_policy(card: ModelCard):
                 model.skip.weight.copy_(tensor(net.skip))
         return model
 
+    structure = card.structure
+    residual = isinstance(structure, LqrResidualStructure)
+
     class Ampc(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
@@ -457,6 +515,11 @@ def torch_policy(card: ModelCard):
             self.register_buffer("u_max", tensor(card.u_max))
             for k, v in card.normalisation.to_json().items():
                 self.register_buffer(k, tensor(v))
+            if residual:
+                self.register_buffer("gain", tensor(structure.gain_matrix(self.nx)))
+                self.register_buffer("residual_limit", tensor(structure.residual_limit))
+                self.cutoff_states = list(structure.cutoff_states)
+                self.cutoff_angle = structure.cutoff_angle
 
         def forward(self, state, theta):
             cols = []
@@ -469,6 +532,11 @@ def torch_policy(card: ModelCard):
             u = self.action(z) * self.u_scale + self.u_mean
             g = (self.sensitivity(z) * self.g_scale + self.g_mean).reshape(-1, nu, nt)
             u = u + torch.einsum("bij,bj->bi", g, theta - self.theta_nominal)
-            return torch.maximum(torch.minimum(u, self.u_max), self.u_min)
+            if not residual:
+                return torch.maximum(torch.minimum(u, self.u_max), self.u_min)
+            r = torch.maximum(torch.minimum(u, self.residual_limit), -self.residual_limit)
+            u = torch.maximum(torch.minimum(-(state @ self.gain.T) + r, self.u_max), self.u_min)
+            tilt = state[:, self.cutoff_states].abs().amax(dim=1, keepdim=True)
+            return torch.where(tilt > self.cutoff_angle, torch.zeros_like(u), u)
 
     return Ampc().double().eval()

@@ -1,8 +1,9 @@
 """The parameter-adaptive AMPC π(s, θ) = Ũ(s) + G̃(s)(θ − θ_nom), evaluated with numpy alone.
 
 A model is described by its card (:class:`workers.model_card.ModelCard`): the system's names and
-θ_nom, the input features, the normalisation, both MLPs and the structure around them. The same
-card feeds the numpy evaluator here, the torch, ONNX and C exporters and the robot client.
+θ_nom, the input features, the normalisation, both MLPs and the structure around them (the plain
+AMPC, or a fixed feedback plus the networks' bounded residual). The same card feeds the numpy
+evaluator here, the torch, ONNX and C exporters and the robot client.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from workers.errors import InvalidInputError
-from workers.model_card import ModelCard, Network, layer_activations
+from workers.model_card import LqrResidualStructure, ModelCard, Network, PolicyStructure, layer_activations
 
 
 def state_features(states: np.ndarray, angle_states: tuple[int, ...] | list[int]) -> np.ndarray:
@@ -26,6 +27,15 @@ def state_features(states: np.ndarray, angle_states: tuple[int, ...] | list[int]
         else:
             cols.append(states[..., i])
     return np.stack(cols, axis=-1)
+
+
+def feedback_input(structure: PolicyStructure, states: np.ndarray, nu: int) -> np.ndarray:
+    """u_fb(s) = −K s of an ``lqr_residual`` structure for states (..., nx) → (..., nu), input
+    units, before any clip; zeros for the plain AMPC (whose networks give the whole input)."""
+    states = np.asarray(states, dtype=float)
+    if not isinstance(structure, LqrResidualStructure):
+        return np.zeros((*states.shape[:-1], nu))
+    return -(states @ structure.gain_matrix(states.shape[-1]).T)
 
 
 _ACTIVATIONS = {
@@ -49,7 +59,9 @@ def mlp(net: Network, z: np.ndarray) -> np.ndarray:
 class AmpcPolicy:
     """π(s, θ) of a model card; numpy only, allocation-light for one state.
 
-    u = clip(Ũ(s) + G̃(s) (θ − θ_nom), u_min, u_max); Ũ: (nu,), G̃: (nu, n_theta).
+    Plain AMPC: u = clip(Ũ(s) + G̃(s) (θ − θ_nom), u_min, u_max); Ũ: (nu,), G̃: (nu, n_theta).
+    ``lqr_residual``: u = clip(−K s + clip(Ũ + G̃ Δθ, ±residual_limit), u_min, u_max), and 0 beyond
+    the angle cut-off (see :class:`workers.model_card.LqrResidualStructure`).
     """
 
     def __init__(self, card: ModelCard) -> None:
@@ -93,6 +105,15 @@ class AmpcPolicy:
 
     def __call__(self, state: np.ndarray, theta: Mapping[str, float] | np.ndarray | None = None) -> np.ndarray:
         """u for one state (nx,) or a batch (..., nx) at parameters θ (default θ_nom)."""
+        state = np.asarray(state, dtype=float)
         dtheta = self.theta_vector(theta) - self.theta_nominal
         u = self.nominal_action(state) + np.einsum("...ij,j->...i", self.sensitivity(state), dtheta)
-        return np.clip(u, self.card.u_min, self.card.u_max)
+        structure = self.card.structure
+        if not isinstance(structure, LqrResidualStructure):
+            return np.clip(u, self.card.u_min, self.card.u_max)
+        limit = np.asarray(structure.residual_limit)
+        u = np.clip(
+            feedback_input(structure, state, self.nu) + np.clip(u, -limit, limit), self.card.u_min, self.card.u_max
+        )
+        cut = np.any(np.abs(state[..., list(structure.cutoff_states)]) > structure.cutoff_angle, axis=-1)
+        return np.where(cut[..., None], 0.0, u)

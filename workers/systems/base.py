@@ -13,6 +13,7 @@ import casadi as ca
 import numpy as np
 
 from workers.errors import InvalidInputError
+from workers.model_card import AmpcStructure, PolicyStructure
 from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
 
 if TYPE_CHECKING:
@@ -145,6 +146,13 @@ class System(ABC):
     free_states: tuple[int, ...] = ()
     """States u* does not depend on (cyclic and absent from cost and constraints). Training
     redraws them in the mirror images, so that the networks learn to ignore them."""
+    policy_structure: PolicyStructure = AmpcStructure()
+    """The structure around the networks of the system's policies, what its robot runs (a
+    training's default ``structure`` "system"): the plain AMPC, or e.g. the robot's own feedback
+    plus the networks' bounded residual (:class:`workers.model_card.LqrResidualStructure`)."""
+    policy_dt: float | None = None
+    """Period [s] at which the robot evaluates a policy of :attr:`policy_structure`, the input held
+    in between (the card's ``control_dt``); None: the OCP's dt."""
     networks: NetworkDefaults
     """The networks a training gets where its request leaves them unset."""
     study: StudyDefaults

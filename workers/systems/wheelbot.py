@@ -25,6 +25,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from workers.episode import Episode
+from workers.model_card import LqrResidualStructure, StateFeedback
+from workers.policy import feedback_input
 from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
 from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
 from workers.tasks import EpisodeOutcome, EpisodeTask
@@ -44,6 +46,21 @@ DEPLOYED_K_PITCH = np.array([-0.4, -0.04, -0.004, -0.003])
 """Deployed pitch gains on (θ, θ̇, q_W, ω_W): τ_W = −K e (reference §5.2, default.json)."""
 DEPLOYED_K_ROLL = np.array([-1.3, -0.16, -8e-5, -4e-4])
 """Deployed roll gains on (φ, φ̇, q_R, ω_R): τ_R = −K e (reference §5.2, default.json)."""
+RESIDUAL_LIMIT = 0.1
+"""|Ũ + G̃ Δθ| ≤ 0.1 N·m: the deployed clip of the networks' correction (reference §5.2, step 4)."""
+CONTROL_PERIOD = 0.006
+"""The robot evaluates its controller every 6 ms, the torque held in between (reference §5.1)."""
+CRASH_ANGLE = 0.8
+"""|φ| or |θ| beyond this [rad] is a crash: the deployed controller cuts its torque there
+(reference §5.2, α_max) and the paper's reward is −1."""
+DEPLOYED_STRUCTURE = LqrResidualStructure(
+    feedback=(StateFeedback((2, 5, 6, 8), DEPLOYED_K_PITCH), StateFeedback((1, 4, 7, 9), DEPLOYED_K_ROLL)),
+    residual_limit=(RESIDUAL_LIMIT, RESIDUAL_LIMIT),
+    cutoff_states=(1, 2),
+    cutoff_angle=CRASH_ANGLE,
+)
+"""The robot's controller around the networks (reference §5.2): u = clip(u_lqr(e) + clip(Ũ + G̃ Δθ,
+±0.1), ±0.35), the decoupled deployed gains, u = 0 beyond 0.8 rad of roll or pitch."""
 
 # The nominal values are the identified set of the robot's sysid (reference §3.2, the
 # full-precision values of sysid_parameters.json); the bounds are the paper's Appendix 2.
@@ -245,6 +262,10 @@ class Wheelbot(System):
         dt=0.02, horizon=60, integrator="collocation", collocation_degree=2, starts=3, max_iter=150
     )
     angle_states = ()  # ψ − ψ_ref is not wrapped (as on the robot); φ, θ stay small
+    # what the robot runs: its deployed LQR stabilises, the networks add a bounded correction that
+    # turns it (near upright the expert is that LQR: u*_0 − u_lqr is 0.002 N·m at the 90th percentile)
+    policy_structure = DEPLOYED_STRUCTURE
+    policy_dt = CONTROL_PERIOD
     plant_integrator = "cvodes"
     # The model's three reflections (found by checking all 128 sign patterns of (q, q̇, u) on
     # the dynamics; the diagonal cost, LQR terminal cost and symmetric limits keep them):
@@ -347,11 +368,9 @@ class Wheelbot(System):
         return np.clip(-k @ np.asarray(x)[self.balance_states], self.u_min, self.u_max)
 
     def deployed_lqr_input(self, x: np.ndarray) -> np.ndarray:
-        """The robot's decoupled feedback of §5.2 (default.json gains) on the model state: (2,) N·m."""
-        x = np.asarray(x)
-        tau_w = -DEPLOYED_K_PITCH @ x[[2, 5, 6, 8]]
-        tau_r = -DEPLOYED_K_ROLL @ x[[1, 4, 7, 9]]
-        return np.clip(np.array([tau_w, tau_r]), self.u_min, self.u_max)
+        """The robot's decoupled feedback of §5.2 (default.json gains) on the model state, clipped
+        to the torque limits: (2,) N·m."""
+        return np.clip(feedback_input(DEPLOYED_STRUCTURE, x, self.nu), self.u_min, self.u_max)
 
     def homotopy(self, theta: np.ndarray) -> list[np.ndarray]:
         """θ with the friction slope f_s raised in steps 10 → 25 → 50 → 85 → f_s s/rad.
@@ -407,9 +426,6 @@ class Wheelbot(System):
         return guesses[:count]
 
 
-CRASH_ANGLE = 0.8
-"""|φ| or |θ| beyond this [rad] is a crash: the deployed controller cuts its torque there
-(reference §5.2, α_max) and the paper's reward is −1."""
 W_YAW_ROLL_PITCH = (1.0, 0.001, 0.01)
 """w_yrp of the paper's reward, per rad², for (yaw, roll, pitch) errors."""
 W_WHEEL = 0.1
