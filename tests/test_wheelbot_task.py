@@ -12,7 +12,13 @@ from workers.model_card import ModelCard, Network, Normalisation
 from workers.policy import AmpcPolicy
 from workers.robot_sim import SimulatedRobot
 from workers.systems import get_system
-from workers.systems.wheelbot import episode_reward, reference_state, settled_yaw_error, yaw_reference
+from workers.systems.wheelbot import (
+    episode_reward,
+    paper_reward,
+    reference_state,
+    settled_yaw_error,
+    yaw_reference,
+)
 
 K = 1100  # 22 s at 20 ms
 
@@ -34,27 +40,54 @@ def test_setpoints_are_the_robots_sequence_of_four_90_degree_steps():
     assert np.count_nonzero(np.diff(refs[:, 0])) == 4 and np.all(refs[:, 1:] == 0)
 
 
+def _bounded(r: float) -> float:
+    return r / (1 - r)
+
+
 def test_reward_of_hand_made_trajectories():
     refs = _references()
     perfect = refs.copy()
-    assert episode_reward(perfect, refs) == 0.0
+    assert episode_reward(perfect, refs) == paper_reward(perfect, refs) == 0.0
     offset = refs.copy()
     offset[:, 0] += 0.1  # yaw 0.1 rad off all the time
     offset[:, 2] = 0.2  # pitch 0.2 rad
     offset[:, 6] = -1.0  # the drive wheel one radian back
-    assert episode_reward(offset, refs) == pytest.approx(-(1.0 * 0.01 + 0.01 * 0.04 + 0.1 * 1.0), rel=1e-12)
+    r_offset = -(1.0 * 0.01 + 0.01 * 0.04 + 0.1 * 1.0)
+    assert paper_reward(offset, refs) == pytest.approx(r_offset, rel=1e-12)
+    assert episode_reward(offset, refs) == pytest.approx(_bounded(r_offset), rel=1e-12)
     late = refs.copy()
     late[1:, 0] = 0.0  # never turns: |ψ − ψ_ref| = π/2 in 500 of the 1100 steps
-    assert episode_reward(late, refs) == pytest.approx(-((np.pi / 2) ** 2) * 500 / 1100, rel=1e-12)
+    r_late = -((np.pi / 2) ** 2) * 500 / 1100
+    assert paper_reward(late, refs) == pytest.approx(r_late, rel=1e-12)
+    assert episode_reward(late, refs) == pytest.approx(_bounded(r_late), rel=1e-12)
     for angle in (1, 2):
         crash = perfect.copy()
         crash[700, angle] = -0.81
         assert episode_reward(crash, refs) == -1.0
     roll_only = perfect.copy()
     roll_only[1:, 1] = 0.79  # leaning hard but within the crash limit
-    assert episode_reward(roll_only, refs) == pytest.approx(-0.001 * 0.79**2, rel=1e-12)
+    assert episode_reward(roll_only, refs) == pytest.approx(_bounded(-0.001 * 0.79**2), rel=1e-12)
     assert settled_yaw_error(offset, refs, 0.02) == pytest.approx(0.1)
     assert settled_yaw_error(late, refs, 0.02) == pytest.approx((np.pi / 2) * 2 / 5)
+
+
+def test_a_crash_ranks_below_every_run_that_stays_up():
+    """The paper's R is unbounded below: a robot that balances without turning (R = −1.12 here)
+    or spins (yaw 10 rad off) would score below the crash's −1. The bounded reward keeps the
+    order of the runs that stay up and puts every one of them above a crash."""
+    refs = _references()
+    runs = []
+    for yaw_error in (0.0, 0.3, 1.0, np.pi / 2, 10.0, 100.0, 1e4):
+        run = refs.copy()
+        run[1:, 0] += yaw_error
+        runs.append(run)
+    papers = [paper_reward(r, refs) for r in runs]
+    rewards = [episode_reward(r, refs) for r in runs]
+    assert papers[-3] < -1.0  # R alone ranks a 10 rad yaw error below a crash
+    assert all(np.diff(papers) < 0) and all(np.diff(rewards) < 0)  # the same order
+    assert all(-1.0 < r <= 0.0 for r in rewards)
+    # the paper's runs keep rewards close to their R
+    assert _bounded(-0.2) == pytest.approx(-0.1667, abs=1e-4) and _bounded(-0.1) == pytest.approx(-0.0909, abs=1e-4)
 
 
 def _lqr_model(wheelbot) -> ModelCard:
@@ -80,7 +113,8 @@ def test_simulated_wheelbot_runs_the_task_and_crash_scores_minus_one(wheelbot):
     result = robot.run({})
     assert not result.crashed
     # balanced through the first two windows without turning: yaw error π/2 over (5, 10] s
-    assert result.reward == pytest.approx(-((np.pi / 2) ** 2) * 250 / 550, rel=0.02)
+    assert result.reward == pytest.approx(_bounded(-((np.pi / 2) ** 2) * 250 / 550), rel=0.02)
+    assert result.reward > -1.0
     tilted = get_system("wheelbot").task().run(robot.plant, lambda s: np.array([0.35, 0.35]), duration_s=5.0)
     assert tilted.stopped and get_system("wheelbot").task().outcome(tilted).reward == -1.0
     assert tilted.states.shape[0] < 250  # stopped at the crash, not simulated on
@@ -90,4 +124,6 @@ def test_simulated_wheelbot_runs_the_task_and_crash_scores_minus_one(wheelbot):
     assert report["nominal_upright"]["success_rate"] == 0.0  # it never reaches the +π/2 setpoint
     assert report["nominal_upright"]["mean_settled_yaw_error"] > 0.5
     assert report["nominal_upright"]["mean_upright_s"] == pytest.approx(6.0)  # no crash: the whole episode
+    paper = report["nominal_upright"]["mean_paper_reward"]  # the unbounded R, reported beside the reward
+    assert report["nominal_upright"]["mean_reward"] == pytest.approx(_bounded(paper), rel=1e-12) and paper < 0
     assert report["instances_theta_true"]["episodes"] == 1

@@ -282,8 +282,9 @@ class Wheelbot(System):
         action=NetworkSettings((100,) * 4, "relu-tanh", 2e-3),
         sensitivity=NetworkSettings((100,) * 8, "relu-tanh", 1e-3),
     )
-    # paper: τ_fail = 3; a crash (|roll| or |pitch| > 0.8 rad) gives R = −1, twice the worst
-    # reward without one; L_init is not given for it, so BoTorch's 0.8
+    # paper: τ_fail = 3; a crash (|roll| or |pitch| > 0.8 rad) gives −1, below the bounded reward
+    # R / (1 − R) > −1 of every run that stays up (see episode_reward); L_init is not given for
+    # it, so BoTorch's 0.8
     study = StudyDefaults(length_init=0.8, failure_tolerance=3, failure_reward=-1.0)
     # a sample takes seconds: small phases
     benchmark = BenchmarkSizes(
@@ -460,21 +461,37 @@ def crashed(states: np.ndarray) -> bool:
     return bool(not np.all(np.isfinite(states)) or np.any(np.abs(states[:, 1:3]) > CRASH_ANGLE))
 
 
-def episode_reward(states: np.ndarray, references: np.ndarray) -> float:
-    """The paper's fine-tuning reward R of one wheelbot episode.
+def paper_reward(states: np.ndarray, references: np.ndarray) -> float:
+    """The paper's fine-tuning reward R of one wheelbot episode that stays up, unbounded below.
 
     states, references: (K+1, 10) at the control instants 0, dt, …, K·dt.
     R = −(1/K) Σ_{k=1..K} [w_yrp · (s_yrp(k) − s_yrp,ref(k))² + w_wheel · s_wheel(k)²], the mean
     over the states the controller produced (k ≥ 1), with s_yrp = (ψ, φ, θ) and s_wheel the
-    drive-wheel angle error q_W − q_W,ref (the robot is to turn in place). R = −1 on a crash.
+    drive-wheel angle error q_W − q_W,ref (the robot is to turn in place).
+    """
+    err = np.asarray(states, dtype=float)[1:] - np.asarray(references, dtype=float)[1:]
+    w = np.asarray(W_YAW_ROLL_PITCH)
+    per_step = err[:, :3] ** 2 @ w + W_WHEEL * err[:, 6] ** 2
+    return -float(np.mean(per_step))
+
+
+def episode_reward(states: np.ndarray, references: np.ndarray) -> float:
+    """The reward of one wheelbot episode: R_b = R / (1 − R) ∈ (−1, 0] of the paper's R
+    (:func:`paper_reward`) for a run that stays up, −1 on a crash.
+
+    The paper scores a crash −1 and a run R; its runs lay at R ≈ −0.2…−0.1, far above −1. But R is
+    unbounded below: the deployed LQR alone, balancing without turning, gets R = −1.12, and runs
+    that stay up with R = −31 and −139 were measured, so with R itself a tuner would prefer a crash
+    to a robot that balances. R_b is monotone in R (the same ranking of runs that stay up), close
+    to R where R is small (−0.2…−0.1 becomes −0.17…−0.09; the LQR alone −0.53) and reaches −1
+    only as R → −∞: the paper's crash reward −1 is kept and ranks below every run that stays up.
+    (exp(R) − 1 bounds R as well, but it rounds to −1.0, a crash's, for every R below −37.)
     """
     states = np.asarray(states, dtype=float)
     if states.shape[0] < 2 or crashed(states):
         return -1.0
-    err = states[1:] - np.asarray(references, dtype=float)[1:]
-    w = np.asarray(W_YAW_ROLL_PITCH)
-    per_step = err[:, :3] ** 2 @ w + W_WHEEL * err[:, 6] ** 2
-    return -float(np.mean(per_step))
+    r = paper_reward(states, references)
+    return r / (1.0 - r)
 
 
 def settled_yaw_error(states: np.ndarray, references: np.ndarray, dt: float, window_s: float = 1.0) -> float:
@@ -490,7 +507,8 @@ def settled_yaw_error(states: np.ndarray, references: np.ndarray, dt: float, win
 
 class WheelbotYawSteps(EpisodeTask):
     """The wheelbot's episode: 22 s balancing in place from upright at rest through the four
-    90° yaw steps of the robot's BO experiment; the paper's reward, −1 on a crash."""
+    90° yaw steps of the robot's BO experiment; the paper's reward bounded, R / (1 − R), −1 on a
+    crash (see :func:`episode_reward`)."""
 
     duration_s = EPISODE_DURATION
     start_label = "upright"
@@ -519,12 +537,14 @@ class WheelbotYawSteps(EpisodeTask):
         return self.metrics(episode)["settled_yaw_error"] < self.success_yaw_error
 
     def metrics(self, episode: Episode) -> dict[str, float]:
-        """settled_yaw_error [rad] (see :func:`settled_yaw_error`), NaN after a crash;
-        upright_s: time until the crash (the whole episode without one) [s]."""
+        """settled_yaw_error [rad] (see :func:`settled_yaw_error`) and paper_reward (the paper's
+        unbounded R, see :func:`paper_reward`), both NaN after a crash; upright_s: time until
+        the crash (the whole episode without one) [s]."""
         upright = (len(episode.states) - 1) * episode.dt
         if episode.diverged or crashed(episode.states):
-            return {"settled_yaw_error": float("nan"), "upright_s": upright}
+            return {"settled_yaw_error": float("nan"), "paper_reward": float("nan"), "upright_s": upright}
         return {
             "settled_yaw_error": settled_yaw_error(episode.states, episode.references, episode.dt),
+            "paper_reward": paper_reward(episode.states, episode.references),
             "upright_s": upright,
         }
