@@ -61,7 +61,9 @@ def client(ray_cluster, tmp_path_factory):
 
 @pytest.mark.parametrize("path", LISTS)
 def test_every_list_answers_with_the_envelope(client, path):
-    client.post("/api/v1/studies", json={"strategy": "sobol"}, headers={"Idempotency-Key": "one-study"})
+    client.post(
+        "/api/v1/studies", json={"system": "cartpole", "strategy": "sobol"}, headers={"Idempotency-Key": "one-study"}
+    )
     page = client.get(path, params={"limit": 1, "offset": 0}).json()
     assert set(page) == ENVELOPE and (page["limit"], page["offset"]) == (1, 0)
     assert len(page["items"]) == min(1, page["total"])

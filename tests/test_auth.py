@@ -55,8 +55,8 @@ def test_scopes(server):
     _, admin = service.tokens.create("admin", "ops")
     a = {"Authorization": f"Bearer {admin}"}
     assert httpx.get(f"{base}/jobs", headers=a).status_code == 200
-    study = httpx.post(f"{base}/studies", json={"seed": 0}, headers=a).json()["id"]
-    other = httpx.post(f"{base}/studies", json={"seed": 1}, headers=a).json()["id"]
+    study = httpx.post(f"{base}/studies", json={"system": "cartpole", "seed": 0}, headers=a).json()["id"]
+    other = httpx.post(f"{base}/studies", json={"system": "cartpole", "seed": 1}, headers=a).json()["id"]
     _, robot = service.tokens.create("robot", "cartpole-1", study)
     r = {"Authorization": f"Bearer {robot}"}
     trial = httpx.post(f"{base}/studies/{study}/ask", json={"client_id": "c1"}, headers=r)

@@ -223,7 +223,9 @@ def test_model_and_study_pages(server, browser):
     wait_until(browser, lambda d: row["model_id"] in d.find_element(By.ID, "view").text, 30, "the models list")
     assert training["id"] in browser.find_element(By.ID, "view").text
 
-    study = httpx.post(f"{base}/api/v1/studies", json={"seed": 2, "strategy": "sobol"}, headers=h).json()
+    study = httpx.post(
+        f"{base}/api/v1/studies", json={"system": "cartpole", "seed": 2, "strategy": "sobol"}, headers=h
+    ).json()
     for k in range(6):
         trial = httpx.post(f"{base}/api/v1/studies/{study['id']}/ask", json={"client_id": "bench"}, headers=h).json()
         tell = {"failed": True, "reason": "crash"} if k == 2 else {"reward": 0.1 * k}

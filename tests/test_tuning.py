@@ -141,7 +141,7 @@ def client(tmp_path_factory):
 
 
 def test_http_ask_tell_and_errors(client):
-    study = client.post("/api/v1/studies", json={"seed": 1, "failure_reward": -1}).json()
+    study = client.post("/api/v1/studies", json={"system": "cartpole", "seed": 1, "failure_reward": -1}).json()
     assert len(study["parameters"]) == 5 and study["trust_region"]["length"] == 0.4
     sid = study["id"]
     trial = client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "bench-robot"}).json()
@@ -156,7 +156,7 @@ def test_http_ask_tell_and_errors(client):
     assert client.post(url, json={"reward": 0.8}).status_code == 409
     assert client.post(f"/api/v1/studies/{sid}/trials/77/tell", json={"reward": 1}).status_code == 404
     assert client.post("/api/v1/studies/nope/ask", json={"client_id": "r"}).status_code == 404
-    bad_params = {"parameters": [{"name": "mass", "lower": 0, "upper": 1}]}
+    bad_params = {"system": "cartpole", "parameters": [{"name": "mass", "lower": 0, "upper": 1}]}
     res = client.post("/api/v1/studies", json=bad_params)
     assert res.status_code == 422 and res.json()["detail"][0]["field"] == "parameters.mass"
     got = client.get(f"/api/v1/studies/{sid}").json()
@@ -168,7 +168,7 @@ def test_http_ask_tell_and_errors(client):
 
 
 def test_study_defaults_follow_the_paper_per_system(client):
-    cart = client.post("/api/v1/studies", json={"seed": 3}).json()
+    cart = client.post("/api/v1/studies", json={"system": "cartpole", "seed": 3}).json()
     assert cart["settings"]["length_init"] == 0.4 and cart["failure_reward"] == 0.0
     wheel = client.post("/api/v1/studies", json={"seed": 3, "system": "wheelbot"}).json()
     assert wheel["settings"]["failure_tolerance"] == 3 and wheel["failure_reward"] == -1.0

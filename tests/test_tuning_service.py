@@ -35,7 +35,7 @@ def test_robot_sim_concurrent_clients_and_restart(tmp_path):
     proc = _serve(tmp_path, port, url)
     try:
         _wait_up(base, proc)
-        study = httpx.post(f"{base}/api/v1/studies", json={"seed": 5}).json()
+        study = httpx.post(f"{base}/api/v1/studies", json={"system": "cartpole", "seed": 5}).json()
         sid = study["id"]
         # the first trial is θ_nom; on the nominal plant the shipped policy swings up
         res = _robot_sim(sid, base, "--nominal", "--episodes", "1")
