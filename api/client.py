@@ -1,8 +1,8 @@
 """What a robot needs: the tuning client (ask/tell over HTTP) and the numpy policy evaluator.
 
 from api.client import TuningClient, load_policy
-policy = load_policy("models/cartpole")
-client = TuningClient("http://127.0.0.1:8000", study_id="...", client_id="cartpole-1")
+policy = load_policy("MODEL_DIR")
+client = TuningClient("http://127.0.0.1:8000", study_id="...", client_id="robot-1")
 while True:
     trial = client.ask()
     reward = run_episode_on_the_robot(lambda s: policy(s, trial.theta))

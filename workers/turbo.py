@@ -27,7 +27,7 @@ class TurboSettings:
     success_tolerance: int = 3
     """Consecutive improvements that double L (the paper's original code: 3)."""
     failure_tolerance: int | None = None
-    """Consecutive non-improvements that halve L; None: ceil(max(4, d)) (Mini Wheelbot: 3)."""
+    """Consecutive non-improvements that halve L; None: ceil(max(4, d)) (a system's study may set its own)."""
     n_candidates: int | None = None
     """Sobol candidates per step; None: min(5000, max(2000, 200 d))."""
     noise_min: float = 1e-6
