@@ -12,7 +12,7 @@ from fastapi.staticfiles import StaticFiles
 
 import workers
 from api.auth import authorize, install_body_limit
-from api.errors import install_error_handlers
+from api.errors import install_error_handlers, problems
 from api.routes import datasets, jobs, meta, models, studies, trainings
 from services.service import ServiceSettings, SynthesisService
 
@@ -47,7 +47,8 @@ def create_app(
     app.state.auth_required = auth_required
     install_error_handlers(app)
     install_body_limit(app, MAX_BODY_BYTES)
-    api = APIRouter(prefix="/api/v1", dependencies=[Depends(authorize)])
+    # every operation may meet the body limit, a fault, and (with auth on) a refused token
+    api = APIRouter(prefix="/api/v1", dependencies=[Depends(authorize)], responses=problems(401, 403, 413, 500))
     for resource in (jobs, datasets, trainings, models, studies, meta):
         api.include_router(resource.router)
     app.include_router(api)

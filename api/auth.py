@@ -9,8 +9,8 @@ from __future__ import annotations
 import re
 
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
 
+from api.errors import problem_response
 from workers.errors import AuthenticationError, PermissionDeniedError
 
 ROBOT_CALL = re.compile(r"^/api/v1/studies/(?P<study>[^/]+)/(ask|trials/[^/]+/tell)$")
@@ -41,13 +41,13 @@ def authorize(request: Request) -> None:
 def install_body_limit(app: FastAPI, max_bytes: int) -> None:
     """413 for request bodies above ``max_bytes``: by the declared length, or, for a body sent
     without one (chunked), by what arrives (Starlette replays a body read here downstream)."""
-    too_large = {"error": "too_large", "detail": f"request bodies are limited to {max_bytes} bytes"}
+    detail = f"request bodies are limited to {max_bytes} bytes"
 
     @app.middleware("http")
     async def _limit(request: Request, call_next):
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > max_bytes:
-            return JSONResponse(too_large, status_code=413)
+            return problem_response(413, detail)
         if declared is None and request.method in ("POST", "PUT", "PATCH") and len(await request.body()) > max_bytes:
-            return JSONResponse(too_large, status_code=413)
+            return problem_response(413, detail)
         return await call_next(request)

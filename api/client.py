@@ -39,7 +39,7 @@ class TuningError(PaampcError):
     """The service refused a request (4xx), or still failed (5xx) after the retries.
 
     Attributes:
-        status: the HTTP status; body: the error body the service sent (see api.errors), or its
+        status: the HTTP status; body: the problem the service sent (see api.errors), or its
         text where it was not JSON.
     """
 
@@ -52,16 +52,15 @@ class TuningError(PaampcError):
 
 
 def _describe(body: object) -> str:
-    """The service's error body (``{error, detail}``, detail a text or ``[{field, reason}]``)
-    in one line, so that the CLI can show what the server said without a dict repr."""
-    if not isinstance(body, dict) or "error" not in body:
+    """The service's problem body (api.schemas.Problem: title, detail, errors ``[{field, reason}]``)
+    in one line, so that the CLI can show what the server said without a dict repr; any other
+    body (a proxy's page) as its text."""
+    if not isinstance(body, dict) or "title" not in body:
         return " ".join(str(body).split())
-    detail = body.get("detail")
-    if isinstance(detail, list):
-        detail = "; ".join(
-            f"{d.get('field')}: {d.get('reason')}" if isinstance(d, dict) and "field" in d else str(d) for d in detail
-        )
-    return f"{body['error']}: {detail}" if detail else str(body["error"])
+    fields = "; ".join(
+        f"{e['field']}: {e['reason']}" if e.get("field") else str(e.get("reason")) for e in body.get("errors") or []
+    )
+    return f"{body['title']}: {fields or body.get('detail', '')}"
 
 
 def _error_body(res: httpx.Response) -> object:

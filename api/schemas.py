@@ -184,11 +184,31 @@ class DatasetOut(BaseModel):
     metadata: dict[str, Any]
 
 
-class ErrorOut(BaseModel):
-    """Every 4xx body: what failed, where, and why."""
+class FieldError(BaseModel):
+    """One invalid input: where it is and why it was refused."""
 
-    error: str
-    detail: list[dict[str, Any]] | str
+    field: str = Field(
+        description="dotted name of the input (body fields bare, others prefixed: 'query.limit', 'path.job_id'); "
+        "empty where the body as a whole was refused",
+        examples=["samples"],
+    )
+    reason: str = Field(description="why, in words a user can act on", examples=["Input should be greater than 0"])
+
+
+class Problem(BaseModel):
+    """Every error body (RFC 9457 problem details, media type application/problem+json)."""
+
+    type: str = Field(
+        description="URI naming the kind of problem: urn:paampc:problem:<kind>, or about:blank for a plain HTTP "
+        "status (an unknown path, a method a path does not allow)",
+        examples=["urn:paampc:problem:invalid-input"],
+    )
+    title: str = Field(description="short summary of the kind, the same for every problem of a type")
+    status: int = Field(ge=400, le=599, description="the HTTP status code")
+    detail: str = Field(description="what went wrong with this request")
+    errors: list[FieldError] = Field(
+        default_factory=list, description="invalid input (422): one entry per refused field; empty otherwise"
+    )
 
 
 class TrainingCreate(Strict):

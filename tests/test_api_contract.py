@@ -67,3 +67,56 @@ def test_every_list_answers_with_the_envelope(client, path):
     page = client.get(path, params={"limit": 1, "offset": 0}).json()
     assert set(page) == ENVELOPE and (page["limit"], page["offset"]) == (1, 0)
     assert len(page["items"]) == min(1, page["total"])
+
+
+PROBLEM_KEYS = {"type", "title", "status", "detail", "errors"}
+
+
+def test_every_error_response_is_documented_as_a_problem(openapi):
+    for path, ops in openapi["paths"].items():
+        for method, operation in ops.items():
+            for status, response in operation["responses"].items():
+                if status[0] in "45":
+                    assert set(response["content"]) == {"application/problem+json"}, (method, path, status)
+    assert "HTTPValidationError" not in openapi["components"]["schemas"]
+
+
+@pytest.fixture(scope="module")
+def guarded(tmp_path_factory):
+    """An app with auth on and no scheduler: refusals only, nothing runs."""
+    service = SynthesisService(ServiceSettings(data_dir=tmp_path_factory.mktemp("problems")), start_scheduler=False)
+    with TestClient(create_app(service=service, auth_required=True)) as c:
+        _, admin = service.tokens.create("admin", "contract")
+        c.headers["Authorization"] = f"Bearer {admin}"
+        yield c, service
+    service.close()
+
+
+def _problem(res, status: int) -> dict:
+    assert res.status_code == status, res.text
+    assert res.headers["content-type"] == "application/problem+json"
+    body = res.json()
+    assert set(body) == PROBLEM_KEYS and body["status"] == status and body["detail"], body
+    return body
+
+
+def test_one_error_shape_for_every_status(guarded):
+    client, service = guarded
+    assert _problem(client.get("/api/v1/nowhere"), 404)["type"] == "about:blank"
+    not_allowed = client.delete("/api/v1/jobs")
+    assert _problem(not_allowed, 405)["title"] == "Method Not Allowed"
+    assert not_allowed.headers["allow"] == "GET, POST"
+    assert _problem(client.get("/api/v1/jobs/nope"), 404)["type"] == "urn:paampc:problem:not-found"
+    invalid = _problem(client.post("/api/v1/jobs", json={"system": "cartpole", "samples": 0}), 422)
+    assert invalid["errors"] == [{"field": "samples", "reason": "Input should be greater than 0"}]
+    assert _problem(client.get("/api/v1/jobs", params={"limit": 0}), 422)["errors"][0]["field"] == "query.limit"
+    big = b'{"pad": "' + b"x" * (2 << 20) + b'"}'
+    too_large = client.post("/api/v1/jobs", content=big, headers={"content-type": "application/json"})
+    assert _problem(too_large, 413)["type"] == "urn:paampc:problem:too-large"
+    anonymous = client.get("/api/v1/jobs", headers={"Authorization": ""})
+    assert _problem(anonymous, 401)["title"] == "Unauthorized" and anonymous.headers["www-authenticate"] == "Bearer"
+    study = client.post("/api/v1/studies", json={"system": "cartpole", "strategy": "sobol"}).json()["id"]
+    _, robot = service.tokens.create("robot", "contract-robot", study)
+    _problem(client.get("/api/v1/jobs", headers={"Authorization": f"Bearer {robot}"}), 403)
+    client.post(f"/api/v1/studies/{study}/close")
+    _problem(client.post(f"/api/v1/studies/{study}/ask", json={"client_id": "r"}), 409)

@@ -88,8 +88,8 @@ def test_invalid_jobs_get_422_with_field_and_reason(client, body, field, reason)
     before = client.get("/api/v1/jobs").json()["total"]
     res = client.post("/api/v1/jobs", json=body)
     assert res.status_code == 422
-    detail = res.json()["detail"]
-    assert any(d["field"] == field and reason in d["reason"] for d in detail), detail
+    errors = res.json()["errors"]
+    assert any(e["field"] == field and reason in e["reason"] for e in errors), errors
     assert client.get("/api/v1/jobs").json()["total"] == before
 
 

@@ -78,7 +78,7 @@ def test_bad_training_requests(client, dataset_id):
         ({"colour": 1}, "colour"),
     ]:
         res = client.post("/api/v1/trainings", json={"dataset_id": dataset_id, **bad})
-        assert res.status_code == 422 and any(d["field"] == field for d in res.json()["detail"]), res.json()
+        assert res.status_code == 422 and any(e["field"] == field for e in res.json()["errors"]), res.json()
     job = client.post("/api/v1/jobs", json={"system": "cartpole", "samples": 30, "shard_size": 30}).json()
     res = client.post("/api/v1/trainings", json={"dataset_id": job["id"]})
     assert res.status_code == 409 and "no finished shard" in res.json()["detail"]

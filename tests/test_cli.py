@@ -177,7 +177,7 @@ def service_url(tmp_path_factory) -> Iterator[str]:
 
 def test_a_refusal_of_the_service_shows_its_error_body(service_url, tmp_path):
     res = paampc("robot-sim", "--study", "nope", "--url", service_url, cwd=tmp_path)
-    assert_fails_with(res, 2, "HTTP 404: not_found: study 'nope' not found")
+    assert_fails_with(res, 2, "HTTP 404: Not found: study 'nope' not found")
     assert httpx.get(f"{service_url}/api/v1/health").status_code == 200  # refused, not down
 
 

@@ -172,7 +172,7 @@ def test_a_refused_form_says_which_field_and_why(server, browser):
     form.find_element(By.CSS_SELECTOR, "button[type=submit]").click()
     error = browser.find_element(By.ID, "error")
     wait_until(browser, lambda d: error.is_displayed() and error.text, 30, "the refusal on the page")
-    assert error.text == "422 invalid_input samples: Input should be less than or equal to 50000000"
+    assert error.text == "422 Invalid input samples: Input should be less than or equal to 50000000"
     assert browser.current_url.endswith("#/jobs") and service.jobs.list_jobs()[1] == before
     browser.save_screenshot(str(ARTIFACTS / "dashboard-refused-form.png"))
 

@@ -158,7 +158,7 @@ def test_http_ask_tell_and_errors(client):
     assert client.post("/api/v1/studies/nope/ask", json={"client_id": "r"}).status_code == 404
     bad_params = {"system": "cartpole", "parameters": [{"name": "mass", "lower": 0, "upper": 1}]}
     res = client.post("/api/v1/studies", json=bad_params)
-    assert res.status_code == 422 and res.json()["detail"][0]["field"] == "parameters.mass"
+    assert res.status_code == 422 and res.json()["errors"][0]["field"] == "parameters.mass"
     got = client.get(f"/api/v1/studies/{sid}").json()
     assert got["best"]["reward"] == 0.7 and got["trials"][0]["status"] == "completed"
     csv_text = client.get(f"/api/v1/studies/{sid}/trials.csv").text

@@ -1,6 +1,6 @@
 """The REST resources under /api/v1, one module each (jobs, datasets, trainings, models,
-studies, meta), and what their routes share: the service they act on, the error responses
-they document and the paging parameters of their lists."""
+studies, meta), and what their routes share: the service they act on and the paging parameters
+of their lists. The error statuses each operation documents come from api.errors.problems."""
 
 from __future__ import annotations
 
@@ -8,11 +8,7 @@ from typing import Annotated
 
 from fastapi import Depends, Header, Query, Request
 
-from api.schemas import ErrorOut
 from services.service import SynthesisService
-
-ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}}
-"""The error bodies every resource documents (api.errors writes them)."""
 
 
 def get_service(request: Request) -> SynthesisService:

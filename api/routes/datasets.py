@@ -7,10 +7,11 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse
 
-from api.routes import ERRORS, Service
+from api.errors import problems
+from api.routes import Service
 from api.schemas import DatasetOut
 
-router = APIRouter(prefix="/datasets", tags=["datasets"], responses=ERRORS)
+router = APIRouter(prefix="/datasets", tags=["datasets"], responses=problems(404))
 
 
 @router.get("/{dataset_id}", response_model=DatasetOut)

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from api.routes import ERRORS, IdempotencyKey, Limit, Offset, Service
+from api.errors import problems
+from api.routes import IdempotencyKey, Limit, Offset, Service
 from api.schemas import JobCreate, JobOut, JobStateName, Page
 from services.job_store import as_utc
 from services.models import JobRow
 from services.service import SynthesisService
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], responses=ERRORS)
+router = APIRouter(prefix="/jobs", tags=["jobs"])
 
 
 def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -> JobOut:
@@ -56,7 +57,7 @@ def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -
     )
 
 
-@router.post("", status_code=201, response_model=JobOut)
+@router.post("", status_code=201, response_model=JobOut, responses=problems(404, 409))
 def submit_job(
     body: JobCreate,
     service: Service,
@@ -81,13 +82,13 @@ def list_jobs(
     return Page(items=[job_out(service, j) for j in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{job_id}", response_model=JobOut)
+@router.get("/{job_id}", response_model=JobOut, responses=problems(404))
 def get_job(job_id: str, service: Service) -> JobOut:
     """A job with its shards and progress."""
     return job_out(service, service.jobs.get_job(job_id), with_shards=True)
 
 
-@router.post("/{job_id}/cancel", response_model=JobOut)
+@router.post("/{job_id}/cancel", response_model=JobOut, responses=problems(404, 409))
 def cancel_job(job_id: str, service: Service) -> JobOut:
     """Cancel a queued or running job; running shards stop between samples, committed
     shards stay readable. A finished job gives 409."""

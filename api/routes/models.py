@@ -8,14 +8,15 @@ from typing import Any
 from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
-from api.routes import ERRORS, Limit, Offset, Service
+from api.errors import problems
+from api.routes import Limit, Offset, Service
 from api.schemas import ModelOut, Page
 from services.job_store import as_utc
 from services.model_store import load_model_description
 from services.models import ModelRow
 from services.service import SynthesisService
 
-router = APIRouter(prefix="/models", tags=["models"], responses=ERRORS)
+router = APIRouter(prefix="/models", tags=["models"])
 
 
 def model_out(service: SynthesisService, row: ModelRow) -> ModelOut:
@@ -43,19 +44,19 @@ def list_models(service: Service, limit: Limit = 50, offset: Offset = 0) -> Page
     return Page(items=[model_out(service, m) for m in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{model_id}", response_model=ModelOut)
+@router.get("/{model_id}", response_model=ModelOut, responses=problems(404))
 def get_model(model_id: str, service: Service) -> ModelOut:
     """A model's metrics, closed-loop validation, θ names and nominal values, normalisation."""
     return model_out(service, service.trainings.get_model(model_id))
 
 
-@router.get("/{model_id}/history")
+@router.get("/{model_id}/history", responses=problems(404))
 def get_model_history(model_id: str, service: Service) -> list[dict[str, Any]]:
     """Training curves: one record per epoch and network (network, epoch, train_loss, val_loss)."""
     return service.model_history(model_id)
 
 
-@router.get("/{model_id}/artifacts/{fmt}", response_class=FileResponse)
+@router.get("/{model_id}/artifacts/{fmt}", response_class=FileResponse, responses=problems(404))
 def get_artifact(model_id: str, fmt: str, service: Service) -> FileResponse:
     """json (description with weights: what the robot client loads), pytorch, c-source, c-header."""
     path, media = service.model_artifact(model_id, fmt)

@@ -10,7 +10,8 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import PlainTextResponse
 
-from api.routes import ERRORS, IdempotencyKey, Limit, Offset
+from api.errors import problems
+from api.routes import IdempotencyKey, Limit, Offset
 from api.schemas import (
     AskIn,
     AskOut,
@@ -29,7 +30,7 @@ from services.models import StudyRow, TrialRow
 from services.tuning import COMPLETED, FAILED, TuningEngine, turbo_settings
 from workers.systems import get_system
 
-router = APIRouter(prefix="/studies", tags=["studies"], responses=ERRORS)
+router = APIRouter(prefix="/studies", tags=["studies"])
 
 
 def engine(request: Request) -> TuningEngine:
@@ -99,7 +100,7 @@ def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
     )
 
 
-@router.post("", status_code=201, response_model=StudyOut)
+@router.post("", status_code=201, response_model=StudyOut, responses=problems(409))
 def create_study(
     body: StudyCreate,
     eng: Engine,
@@ -120,20 +121,20 @@ def list_studies(eng: Engine, limit: Limit = 50, offset: Offset = 0) -> Page[Stu
     return Page(items=[study_summary(eng, r) for r in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{study_id}", response_model=StudyOut)
+@router.get("/{study_id}", response_model=StudyOut, responses=problems(404))
 def get_study(study_id: str, eng: Engine) -> StudyOut:
     """A study with every trial, the best one and the trust region."""
     return study_out(eng, eng.get_study(study_id))
 
 
-@router.post("/{study_id}/ask", response_model=AskOut)
+@router.post("/{study_id}/ask", response_model=AskOut, responses=problems(404, 409))
 def ask(study_id: str, body: AskIn, eng: Engine) -> AskOut:
     """θ for the robot's next episode: the same pending trial again if this client has one."""
     t = eng.ask(study_id, body.client_id)
     return AskOut(trial_id=t.number, theta=t.theta)
 
 
-@router.post("/{study_id}/trials/{trial_id}/tell", response_model=TrialOut)
+@router.post("/{study_id}/trials/{trial_id}/tell", response_model=TrialOut, responses=problems(404, 409))
 def tell(study_id: str, trial_id: int, body: TellIn, eng: Engine) -> TrialOut:
     """Record the episode's reward or crash; a repeat (same request id or value) is a no-op,
     a different value for a told trial gives 409."""
@@ -141,13 +142,13 @@ def tell(study_id: str, trial_id: int, body: TellIn, eng: Engine) -> TrialOut:
     return trial_out(t)
 
 
-@router.post("/{study_id}/close", response_model=StudyOut)
+@router.post("/{study_id}/close", response_model=StudyOut, responses=problems(404))
 def close(study_id: str, eng: Engine) -> StudyOut:
     """Close the study: pending trials are abandoned, no more are asked."""
     return study_out(eng, eng.close_study(study_id))
 
 
-@router.get("/{study_id}/trials.csv", response_class=PlainTextResponse)
+@router.get("/{study_id}/trials.csv", response_class=PlainTextResponse, responses=problems(404))
 def trials_csv(study_id: str, eng: Engine) -> str:
     """Every trial as CSV: id, status, reward, client, one column per parameter, failure reason."""
     study = eng.get_study(study_id)

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from api.routes import ERRORS, IdempotencyKey, Limit, Offset, Service
+from api.errors import problems
+from api.routes import IdempotencyKey, Limit, Offset, Service
 from api.schemas import Page, TrainingCreate, TrainingOut
 from services.job_store import as_utc
 from services.models import TrainingRow
 from services.service import SynthesisService
 
-router = APIRouter(prefix="/trainings", tags=["trainings"], responses=ERRORS)
+router = APIRouter(prefix="/trainings", tags=["trainings"])
 
 
 def training_out(service: SynthesisService, row: TrainingRow) -> TrainingOut:
@@ -32,7 +33,7 @@ def training_out(service: SynthesisService, row: TrainingRow) -> TrainingOut:
     )
 
 
-@router.post("", status_code=201, response_model=TrainingOut)
+@router.post("", status_code=201, response_model=TrainingOut, responses=problems(404, 409))
 def submit_training(
     body: TrainingCreate,
     service: Service,
@@ -54,13 +55,13 @@ def list_trainings(service: Service, limit: Limit = 50, offset: Offset = 0) -> P
     return Page(items=[training_out(service, r) for r in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{training_id}", response_model=TrainingOut)
+@router.get("/{training_id}", response_model=TrainingOut, responses=problems(404))
 def get_training(training_id: str, service: Service) -> TrainingOut:
     """A training with its last epoch record."""
     return training_out(service, service.trainings.get(training_id))
 
 
-@router.post("/{training_id}/cancel", response_model=TrainingOut)
+@router.post("/{training_id}/cancel", response_model=TrainingOut, responses=problems(404, 409))
 def cancel_training(training_id: str, service: Service) -> TrainingOut:
     """Cancel a queued or running training; a finished one gives 409."""
     return training_out(service, service.trainings.request_cancel(training_id))

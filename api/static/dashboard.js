@@ -7,13 +7,15 @@ const POLL_MS = 2000;
 const TOKEN_KEY = "paampc-token";
 const ACTIVE = new Set(["queued", "running"]);
 
-// The error body of every API error: {error, detail}, detail a string or, for invalid input
-// (422), a list of {field, reason}; field is empty where the body as a whole was refused.
+// The error body of every API error: an RFC 9457 problem {type, title, status, detail, errors},
+// errors a list of {field, reason} for invalid input (422), field empty where the body as a whole
+// was refused. A proxy's page in front of the service is not one: its status alone is shown.
 class ApiError extends Error {
   constructor(status, body) {
-    const detail = body && body.detail;
-    const text = Array.isArray(detail) ? detail.map((d) => (d.field ? `${d.field}: ${d.reason}` : d.reason)).join("; ") : detail || "";
-    super(`${status} ${(body && body.error) || ""} ${text}`.trim());
+    const problem = body && typeof body === "object" ? body : {};
+    const fields = (problem.errors || []).map((e) => (e.field ? `${e.field}: ${e.reason}` : e.reason)).join("; ");
+    const text = fields || problem.detail || (typeof body === "string" && body.length < 200 ? body : "");
+    super(`${status} ${problem.title || ""} ${text}`.replace(/\s+/g, " ").trim());
     this.status = status;
   }
 }
