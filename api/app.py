@@ -6,12 +6,13 @@ from __future__ import annotations
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import APIRouter, Depends, FastAPI
+from fastapi import APIRouter, FastAPI, Security
 from fastapi.responses import FileResponse
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 import workers
-from api.auth import authorize, install_body_limit
+from api.auth import install_body_limit, require_admin, require_study_token
 from api.errors import install_error_handlers, problems
 from api.routes import datasets, jobs, meta, models, studies, trainings
 from services.service import ServiceSettings, SynthesisService
@@ -22,11 +23,19 @@ MAX_BODY_BYTES = 1 << 20
 """Largest request body accepted (1 MiB): every legitimate body is a few kB."""
 
 
+def operation_id(route: APIRoute) -> str:
+    """The operationId of a route: its function's name in camelCase (create_job → createJob),
+    the name a generated client gives the method."""
+    first, *rest = route.name.split("_")
+    return first + "".join(word.capitalize() for word in rest)
+
+
 def create_app(
     settings: ServiceSettings | None = None, service: SynthesisService | None = None, auth_required: bool = False
 ) -> FastAPI:
     """The app; it owns a service built from ``settings`` unless one is handed in. With
-    ``auth_required`` every API call but /health needs a bearer token (see api.auth)."""
+    ``auth_required`` every API call but /health needs a bearer token (see api.auth), and the
+    OpenAPI document says which; without, it declares no security, as none is checked."""
     owned = service is None
 
     @asynccontextmanager
@@ -42,15 +51,24 @@ def create_app(
         title="paampc",
         version=workers.__version__,
         lifespan=lifespan,
-        description="Parameter-adaptive approximate MPC: synthesis, training and tuning.",
+        description="Parameter-adaptive approximate MPC: synthesis, training and tuning. Every error is an "
+        "RFC 9457 problem (application/problem+json).",
+        generate_unique_id_function=operation_id,
     )
-    app.state.auth_required = auth_required
     install_error_handlers(app)
     install_body_limit(app, MAX_BODY_BYTES)
-    # every operation may meet the body limit, a fault, and (with auth on) a refused token
-    api = APIRouter(prefix="/api/v1", dependencies=[Depends(authorize)], responses=problems(401, 403, 413, 500))
-    for resource in (jobs, datasets, trainings, models, studies, meta):
-        api.include_router(resource.router)
+    # every operation may meet the body limit and a fault; with auth on, a refused token
+    api = APIRouter(prefix="/api/v1", responses=problems(413, 500))
+    api.include_router(meta.open_router)
+    guarded = [(resource.router, require_admin) for resource in (jobs, datasets, trainings, models, studies, meta)]
+    for router, requirement in [*guarded, (studies.robot_router, require_study_token)]:
+        if auth_required:
+            scope = "admin" if requirement is require_admin else "robot"
+            api.include_router(
+                router, dependencies=[Security(requirement, scopes=[scope])], responses=problems(401, 403)
+            )
+        else:
+            api.include_router(router)
     app.include_router(api)
 
     # the dashboard: static files, no build step; it reads the same /api/v1 as every client

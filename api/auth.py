@@ -1,41 +1,55 @@
 """Bearer-token access control for the API, and the request-size limit.
 
 With auth on, every /api/v1 call but /health needs ``Authorization: Bearer <token>``. An admin
-token may do everything; a robot token may only ask and tell on its own study.
+token may do everything; a robot token may only ask and tell on its own study. Which token an
+operation needs is declared where the app includes its router (api.app), as a FastAPI security
+dependency, so the OpenAPI document says it; the study a robot token is bound to is compared
+with the route's ``study_id`` parameter, never with the URL, so a proxy's prefix (root_path)
+changes nothing.
 """
 
 from __future__ import annotations
 
-import re
+from typing import Annotated
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from api.errors import problem_response
+from services.models import TokenRow
 from workers.errors import AuthenticationError, PermissionDeniedError
 
-ROBOT_CALL = re.compile(r"^/api/v1/studies/(?P<study>[^/]+)/(ask|trials/[^/]+/tell)$")
-OPEN_PATHS = frozenset({"/api/v1/health"})
+bearer = HTTPBearer(
+    auto_error=False,
+    scheme_name="bearer",
+    description="A token from `paampc token create`: scope admin for every operation, scope robot for ask and "
+    "tell on the one study it is bound to (the operations list the scope they need).",
+)
+Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 
 
-def authorize(request: Request) -> None:
-    """Router dependency: raises 401/403 errors unless the request may proceed."""
-    app = request.app
-    if not getattr(app.state, "auth_required", False) or request.url.path in OPEN_PATHS:
-        return
-    header = request.headers.get("authorization", "")
-    scheme, _, token = header.partition(" ")
-    if scheme.lower() != "bearer" or not token:
+def _token(request: Request, credentials: HTTPAuthorizationCredentials | None) -> TokenRow:
+    """The stored token of the request; 401 without a valid one."""
+    if credentials is None or not credentials.credentials.strip():
         raise AuthenticationError("missing bearer token")
-    row = app.state.service.tokens.verify(token.strip())
+    row = request.app.state.service.tokens.verify(credentials.credentials.strip())
     if row is None:
         raise AuthenticationError("unknown or revoked token")
-    if row.scope == "admin":
-        return
-    match = ROBOT_CALL.match(request.url.path)
-    if match is None or request.method != "POST":
+    return row
+
+
+def require_admin(request: Request, credentials: Credentials) -> None:
+    """Security dependency of every operation but ask and tell: an admin token."""
+    if _token(request, credentials).scope != "admin":
         raise PermissionDeniedError("robot", "may only ask and tell")
-    if match["study"] != row.study_id:
-        raise PermissionDeniedError("robot", f"is bound to study {row.study_id}, not {match['study']}")
+
+
+def require_study_token(request: Request, credentials: Credentials) -> None:
+    """Security dependency of ask and tell: an admin token, or a robot token of the route's study."""
+    row = _token(request, credentials)
+    study = request.path_params["study_id"]
+    if row.scope != "admin" and row.study_id != study:
+        raise PermissionDeniedError("robot", f"is bound to study {row.study_id}, not {study}")
 
 
 def install_body_limit(app: FastAPI, max_bytes: int) -> None:

@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
-from typing import Any, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from services.models import RunState
 from services.training import TrainingSettings
 from workers.job import JobSpec
 from workers.systems import get_system, system_names
 
-JobStateName = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+INT32_MAX = 2**31 - 1
+"""Largest value of an SQL INTEGER column (PostgreSQL's is 32 bits): seeds, sizes, trial numbers."""
+INT64_MAX = 2**63 - 1
+"""Largest OFFSET SQLite and PostgreSQL take."""
+MAX_SHARDS = 10_000
+"""Shards one job may have: each is a row written when the job is queued."""
+ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
+"""What every id of this API looks like (hex for created records, a directory name for a shipped model)."""
 
 
 class Strict(BaseModel):
@@ -23,6 +32,19 @@ def registered_system(name: str) -> str:
     if name not in system_names():
         raise ValueError(f"unknown system {name!r}; known systems: {', '.join(system_names())}")
     return name
+
+
+def _system_enum(schema: dict[str, Any]) -> None:
+    # the registered systems, read when the schema is built: a plugin installed later appears
+    # in the document of the next start, and a client can offer the names as a choice
+    schema["enum"] = system_names()
+
+
+SystemName = Annotated[
+    str, Field(description="a registered system (GET /systems)", examples=["cartpole"], json_schema_extra=_system_enum)
+]
+SamplingMode = Literal["uniform", "closed_loop", "policy"]
+Strategy = Literal["turbo", "sobol"]
 
 
 class Region(Strict):
@@ -55,15 +77,19 @@ class SolverOptions(Strict):
 class JobCreate(Strict):
     """A synthesis job."""
 
-    system: str = Field(description="registered system name", examples=["cartpole"])
+    system: SystemName
     samples: int = Field(gt=0, le=50_000_000, description="number of sampled states (rows)")
-    shard_size: int = Field(JobSpec.shard_size, gt=0, le=100_000, description="samples per shard")
-    seed: int = Field(JobSpec.seed, ge=0, lt=2**31, description="seed of the whole job")
-    region: Region | None = Field(None, description="sampling box; default: the system's")
+    shard_size: int = Field(
+        JobSpec.shard_size, gt=0, le=100_000, description=f"samples per shard; at most {MAX_SHARDS} shards a job"
+    )
+    seed: int = Field(JobSpec.seed, ge=0, le=INT32_MAX, description="seed of the whole job")
+    region: Region | None = Field(
+        None, description="sampling box, one value per state of the system per corner (else 422); default: the system's"
+    )
     check_fraction: float = Field(
         JobSpec.check_fraction, ge=0.0, le=1.0, description="share of samples checked by finite differences"
     )
-    sampling: Literal["uniform", "closed_loop", "policy"] = Field(
+    sampling: SamplingMode = Field(
         JobSpec.sampling,
         description="uniform in the region, along noisy closed-loop runs of the MPC, or of a trained model (DAgger)",
     )
@@ -71,7 +97,9 @@ class JobCreate(Strict):
         JobSpec.rollout_steps, ge=1, le=100_000, description="closed_loop, policy: control steps per run"
     )
     policy_model_id: str | None = Field(
-        None, max_length=64, description="policy: the model whose π(s, θ_nom) drives the runs"
+        None,
+        pattern=ID_PATTERN,
+        description="given exactly when sampling is policy (else 422): the model whose π(s, θ_nom) drives the runs",
     )
     priority: int = Field(
         0, ge=-100, le=100, description="higher runs first; equal priorities are first come first served"
@@ -85,6 +113,8 @@ class JobCreate(Strict):
 
     @model_validator(mode="after")
     def _region_fits(self) -> JobCreate:
+        if math.ceil(self.samples / self.shard_size) > MAX_SHARDS:
+            raise ValueError(f"samples / shard_size gives more than {MAX_SHARDS} shards")
         if self.region is not None:
             names = get_system(self.system).state_names
             if len(self.region.lower) != len(names):
@@ -105,10 +135,12 @@ class JobCreate(Strict):
 
 
 class JobProgressOut(BaseModel):
-    samples_total: int
-    samples_done: int
-    accepted: int
-    failed: int
+    """How far a job is, in samples and shards."""
+
+    samples_total: int = Field(description="samples the job was asked for")
+    samples_done: int = Field(description="samples of committed shards")
+    accepted: int = Field(description="committed samples whose solve is ok")
+    failed: int = Field(description="committed samples whose solve failed (rows with null tensors)")
     shards_total: int
     shards_done: int
     shards_running: int
@@ -117,40 +149,47 @@ class JobProgressOut(BaseModel):
     eta_s: float | None = Field(description="seconds to completion at that rate")
 
 
+SampleStatus = Literal["ok", "infeasible", "degenerate", "failed"]
+
+
 class ShardOut(BaseModel):
+    """One shard of a job: its attempts and what it wrote."""
+
     index: int
-    state: str
+    state: RunState
     attempts: int
-    n_samples: int
-    n_rows: int
-    accepted: int
+    n_samples: int = Field(description="samples the shard computes")
+    n_rows: int = Field(description="rows written (failed samples included)")
+    accepted: int = Field(description="rows whose solve is ok")
     last_error: str | None
-    node_id: str | None
-    status_counts: dict[str, int]
+    node_id: str | None = Field(description="the Ray node that ran the last attempt")
+    status_counts: dict[str, int] = Field(description="rows per solve status (ok, infeasible, degenerate, failed)")
 
 
 class JobOut(BaseModel):
+    """A synthesis job: what it computes (the request with every default filled) and how far it is."""
+
     id: str
-    state: JobStateName
+    state: RunState
     system: str
     samples: int
     shard_size: int
     seed: int
     check_fraction: float
-    sampling: str
+    sampling: SamplingMode
     rollout_steps: int
     policy_model: str | None = Field(description="policy sampling: directory of the driving model")
     priority: int
-    region: dict[str, list[float]] | None
-    options: dict[str, float]
-    error: str | None
+    region: Region | None = Field(description="the sampling box; None: the system's")
+    options: dict[str, float] = Field(description="the solver overrides the job runs with (SolverOptions' names)")
+    error: str | None = Field(description="why the job failed")
     cancel_requested: bool
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
-    dataset_id: str
+    dataset_id: str = Field(description="the dataset the job writes (GET /datasets/{id})")
     progress: JobProgressOut
-    shards: list[ShardOut] | None = None
+    shards: list[ShardOut] | None = Field(None, description="every shard (GET /jobs/{id} only)")
 
 
 Item = TypeVar("Item", bound=BaseModel)
@@ -166,22 +205,87 @@ class Page(BaseModel, Generic[Item]):
 
 
 class DatasetShardOut(BaseModel):
+    """A committed shard file of a dataset."""
+
     index: int
-    file: str
-    uri: str
-    download: str
+    file: str = Field(description="file name in the dataset directory")
+    uri: str = Field(description="where the workers wrote it")
+    download: str = Field(description="API path of the Parquet file")
     rows: int
     size_bytes: int
 
 
+class ArrowField(BaseModel):
+    """A column of the dataset's Parquet files."""
+
+    name: str
+    type: str = Field(description="the Arrow type as Arrow prints it")
+
+
 class DatasetOut(BaseModel):
+    """What a synthesis job wrote: rows, their solve status, the committed shards and their schema."""
+
     id: str
-    job_state: str
+    job_state: RunState
     rows: int
-    status_counts: dict[str, int]
+    status_counts: dict[str, int] = Field(description="rows per solve status (ok, infeasible, degenerate, failed)")
     shards: list[DatasetShardOut]
-    arrow_schema: list[dict[str, str]]
-    metadata: dict[str, Any]
+    arrow_schema: list[ArrowField]
+    metadata: dict[str, Any] = Field(
+        description="the dataset's schema metadata: system, state/input/parameter names, θ_nom, dt, N, solver "
+        "options, code version (keys as the writing code version had them)"
+    )
+
+
+class HistogramOut(BaseModel):
+    """Counts of one quantity in equal-width bins."""
+
+    name: str = Field(description="a state name, iterations or solve_time_s")
+    unit: str
+    edges: list[float] = Field(description="bins + 1 increasing edges (one value repeated when all samples agree)")
+    counts: list[int] = Field(description="samples per bin")
+
+
+class HistogramsOut(BaseModel):
+    """Where a dataset's states were sampled (every row) and what the solves cost (ok rows)."""
+
+    id: str
+    rows: int
+    accepted: int
+    states: list[HistogramOut]
+    solve: list[HistogramOut]
+
+
+class SystemOut(BaseModel):
+    """A registered system: its states, inputs and MPC parameters θ."""
+
+    system: str
+    state_names: list[str]
+    state_units: list[str]
+    input_names: list[str]
+    input_units: list[str]
+    parameter_names: list[str]
+    parameter_units: list[str]
+    theta_nominal: list[float] = Field(description="θ_nom, one value per parameter")
+    theta_bound: list[float] = Field(description="the tuning range θ_nom ± bound, one value per parameter")
+    u_min: list[float]
+    u_max: list[float]
+
+
+class HealthOut(BaseModel):
+    """The service answers."""
+
+    status: Literal["ok"]
+    version: str = Field(description="the code version")
+
+
+class EpochRecord(BaseModel):
+    """One epoch of one network's training."""
+
+    network: Literal["action", "sensitivity"] = Field(description="Ũ (action) or G̃ (sensitivity)")
+    epoch: int
+    train_loss: float
+    val_loss: float
 
 
 class FieldError(BaseModel):
@@ -211,11 +315,14 @@ class Problem(BaseModel):
     )
 
 
+LayerWidth = Annotated[int, Field(ge=1, le=4096)]
+
+
 class TrainingCreate(Strict):
     """A training run on a dataset (the dataset of a synthesis job, by its id)."""
 
-    dataset_id: str = Field(description="id of the dataset (= its synthesis job)")
-    seed: int = Field(TrainingSettings.seed, ge=0, lt=2**31)
+    dataset_id: str = Field(pattern=ID_PATTERN, description="id of the dataset (= its synthesis job)")
+    seed: int = Field(TrainingSettings.seed, ge=0, le=INT32_MAX)
     epochs: int = Field(
         TrainingSettings.epochs, ge=1, le=100_000, description="upper bound per network (early stopping)"
     )
@@ -225,10 +332,10 @@ class TrainingCreate(Strict):
     activation: Literal["tanh", "relu", "gelu", "relu-tanh"] | None = Field(
         None, description="None: the system's (GET /systems)"
     )
-    action_hidden: list[int] | None = Field(
+    action_hidden: list[LayerWidth] | None = Field(
         None, min_length=1, max_length=32, description="widths of Ũ's hidden layers; None: the system's"
     )
-    sensitivity_hidden: list[int] | None = Field(
+    sensitivity_hidden: list[LayerWidth] | None = Field(
         None, min_length=1, max_length=32, description="widths of G̃'s hidden layers; None: the system's"
     )
     action_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
@@ -247,44 +354,65 @@ class TrainingCreate(Strict):
         False, description="on a running job: retrain as new shards commit, one model version per round"
     )
 
-    @field_validator("action_hidden", "sensitivity_hidden")
-    @classmethod
-    def _positive(cls, widths: list[int] | None) -> list[int] | None:
-        if widths is not None and any(w <= 0 or w > 4096 for w in widths):
-            raise ValueError("layer widths must lie in 1..4096")
-        return widths
+
+class TrainingProgress(EpochRecord):
+    """The last epoch a running training reported."""
+
+    n_samples: int = Field(description="ok rows it trains and validates on")
 
 
 class TrainingOut(BaseModel):
+    """A training: its state, the model version it made, the options it runs with."""
+
     id: str
     dataset_id: str
-    state: str
+    state: RunState
     attempts: int
-    error: str | None
-    model_id: str | None
-    rounds: int
-    shards_used: int
-    options: dict[str, Any]
+    error: str | None = Field(description="why the training failed")
+    model_id: str | None = Field(description="the newest model version it made")
+    rounds: int = Field(description="finished training rounds (more than one when following a running job)")
+    shards_used: int = Field(description="committed shards the newest model was trained on")
+    options: dict[str, Any] = Field(
+        description="the request's fields with every network default filled (TrainingCreate's names): what is trained"
+    )
     cancel_requested: bool
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
-    progress: dict[str, Any] | None = Field(description="last epoch record: network, epoch, train/val loss")
+    progress: TrainingProgress | None = Field(description="the last epoch record; None before the first")
+
+
+class ProvenanceOut(BaseModel):
+    """Where a model came from (the model card's provenance)."""
+
+    datasets: list[str] = Field(description="the dataset directories trained on")
+    dataset_rows: int = Field(description="rows of their committed shards, failed samples included")
+    ok_rows: int = Field(description="rows trained and held out on (status ok)")
+    seed: int
+    code_version: str | None = Field(description="paampc version that synthesised the data")
+    git_commit: str | None = Field(description="commit of the code that trained; None outside a git checkout")
 
 
 class ModelOut(BaseModel):
+    """A model version: what it was trained on, how good it is, what a robot needs to run it."""
+
     id: str
-    training_id: str
-    dataset_id: str
+    shipped: bool = Field(description="shipped with paampc (read-only, under models/), not trained by this service")
+    training_id: str | None = Field(description="the training that made it; None for a shipped model")
+    dataset_id: str | None = Field(description="the dataset it was trained on; None for a shipped model")
     system: str
     created_at: datetime
-    metrics: dict[str, Any]
-    validation: dict[str, Any] | None
+    metrics: dict[str, Any] = Field(
+        description="held-out errors of Ũ and G̃ (rmse_u, rmse_g per parameter, relative ones), sizes, times"
+    )
+    validation: dict[str, Any] | None = Field(
+        description="closed-loop validation: episodes, success rate and rewards per scenario (the system's task)"
+    )
     parameter_names: list[str]
     theta_nominal: list[float]
-    normalisation: dict[str, list[float]]
-    provenance: dict[str, Any]
-    artifacts: dict[str, str]
+    normalisation: dict[str, list[float]] = Field(description="means and scales of the networks' inputs and outputs")
+    provenance: ProvenanceOut
+    artifacts: dict[str, str] = Field(description="format → API path of the file (GET /models/{id}/artifacts/{fmt})")
 
 
 # -- studies ------------------------------------------------------------------------------
@@ -297,8 +425,8 @@ class StudyParameter(Strict):
     """One tuned parameter of a study: its search range and where the search starts."""
 
     model_config = ConfigDict(allow_inf_nan=False)
-    name: str = Field(description="an MPC parameter of the system")
-    lower: float
+    name: str = Field(description="an MPC parameter of the system", examples=["M"])
+    lower: float = Field(description="lower bound, below upper")
     upper: float
     initial: float | None = Field(None, description="first trial's value; default θ_nom (always set in a response)")
 
@@ -307,11 +435,20 @@ class StudyCreate(Strict):
     """A tuning study; parameters default to every MPC parameter within the paper's bounds."""
 
     model_config = ConfigDict(allow_inf_nan=False)
-    system: str = Field(description="registered system name", examples=["cartpole"])
-    model_id: str | None = Field(None, description="the model whose θ is tuned (informational)")
-    parameters: list[StudyParameter] | None = Field(None, min_length=1, max_length=64)
-    strategy: Literal["turbo", "sobol"] = "turbo"
-    seed: int = Field(0, ge=0, lt=2**31)
+    system: SystemName
+    model_id: str | None = Field(
+        None,
+        pattern=ID_PATTERN,
+        description="the model whose θ is tuned (GET /models), of the study's system; robots fetch its policy",
+    )
+    parameters: list[StudyParameter] | None = Field(
+        None,
+        min_length=1,
+        max_length=64,
+        description="MPC parameters of the system, each named once, lower < initial < upper (else 422)",
+    )
+    strategy: Strategy = "turbo"
+    seed: int = Field(0, ge=0, le=INT32_MAX)
     length_init: float | None = Field(
         None,
         gt=0,
@@ -352,37 +489,51 @@ class StudyCreate(Strict):
 
 
 class AskIn(Strict):
+    """Who asks for the next θ."""
+
     client_id: str = Field(min_length=1, max_length=200, description="the robot asking; one pending trial each")
 
 
-class TellIn(Strict):
-    """An episode's outcome: a finite ``reward``, or ``failed: true`` with a reason."""
+RequestId = Annotated[
+    str | None, Field(None, max_length=200, description="fixed before the first try: a repeat with it is a no-op")
+]
 
-    model_config = ConfigDict(allow_inf_nan=False)
-    reward: float | None = Field(None, description="the episode's reward (finite)")
-    failed: bool = Field(False, description="the episode crashed; recorded with the study's failure reward")
-    reason: str | None = Field(None, max_length=2000)
-    request_id: str | None = Field(None, max_length=200, description="a repeat with the same id is a no-op")
 
-    @model_validator(mode="after")
-    def _one_of(self) -> TellIn:
-        if self.failed == (self.reward is not None):
-            raise ValueError("give either a finite reward or failed: true")
-        return self
+class TellReward(Strict):
+    """An episode that ran: its reward."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    reward: float = Field(description="the episode's reward (finite)", examples=[0.82])
+    failed: Literal[False] = False
+    request_id: RequestId = None
+
+
+class TellFailed(Strict):
+    """An episode that crashed: recorded with the study's failure reward."""
+
+    failed: Literal[True]
+    reason: str | None = Field(None, max_length=2000, description="what happened, for people")
+    request_id: RequestId = None
+
+
+TellIn = Annotated[TellReward | TellFailed, Field(description="exactly one of a reward or failed: true")]
+"""An episode's outcome."""
 
 
 class AskOut(BaseModel):
     """The θ for the robot's next episode."""
 
-    trial_id: int
-    theta: dict[str, float] = Field(description="parameter name → value")
+    trial_id: int = Field(description="the trial to tell the reward of")
+    theta: dict[str, float] = Field(description="parameter name → value", examples=[{"M": 0.55, "m_add": 0.1}])
 
 
 class TrialOut(AskOut):
+    """A trial: the θ one episode ran with and its outcome."""
+
     status: TrialStatusName
     reward: float | None = Field(description="the measured reward, or the study's failure reward for a crash")
     failure_reason: str | None
-    client_id: str
+    client_id: str = Field(description="the robot that asked for it")
     created_at: datetime
     finished_at: datetime | None
 
@@ -421,12 +572,12 @@ class StudySummaryOut(BaseModel):
     id: str
     system: str
     model_id: str | None
-    strategy: str
+    strategy: Strategy
     state: StudyStateName
     created_at: datetime
-    trials: int
-    told: int
-    failed: int
+    trials: int = Field(description="trials asked")
+    told: int = Field(description="trials with a reward (a crash counts)")
+    failed: int = Field(description="trials told as crashed")
     best_reward: float | None
 
 
@@ -436,7 +587,7 @@ class StudyOut(BaseModel):
     id: str
     system: str
     model_id: str | None
-    strategy: str
+    strategy: Strategy
     seed: int
     state: StudyStateName
     created_at: datetime

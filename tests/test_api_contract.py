@@ -120,3 +120,85 @@ def test_one_error_shape_for_every_status(guarded):
     _problem(client.get("/api/v1/jobs", headers={"Authorization": f"Bearer {robot}"}), 403)
     client.post(f"/api/v1/studies/{study}/close")
     _problem(client.post(f"/api/v1/studies/{study}/ask", json={"client_id": "r"}), 409)
+
+
+def test_operation_ids_are_the_clients_method_names(openapi):
+    ids = {op["operationId"] for ops in openapi["paths"].values() for op in ops.values()}
+    assert {"createJob", "listJobs", "getJob", "cancelJob", "createStudy", "ask", "tell", "closeStudy"} <= ids
+    assert all(i.isalnum() and i[0].islower() for i in ids), ids
+
+
+def test_every_json_answer_is_typed(openapi):
+    for path, ops in openapi["paths"].items():
+        for method, operation in ops.items():
+            for status, response in operation["responses"].items():
+                schema = response.get("content", {}).get("application/json", {}).get("schema")
+                if schema is None or schema.get("format") == "binary":
+                    continue  # CSV, problems, files (a model's model.json among them)
+                typed = schema.get("$ref") or schema.get("items", {}).get("$ref")
+                assert typed, f"{method.upper()} {path} {status} answers an untyped body"
+                assert _component(openapi, {"$ref": typed})["properties"], (path, typed)
+
+
+def test_integer_inputs_are_bounded_within_64_bits(openapi):
+    def integers(schema: dict, where: str):
+        if "$ref" in schema:
+            yield from integers(_component(openapi, schema), where)
+        for sub in schema.get("anyOf", []) + schema.get("oneOf", []):
+            yield from integers(sub, where)
+        if schema.get("type") == "integer":
+            yield where, schema
+        for name, prop in schema.get("properties", {}).items():
+            yield from integers(prop, f"{where}.{name}")
+        if "items" in schema:
+            yield from integers(schema["items"], f"{where}[]")
+
+    found = []
+    for path, ops in openapi["paths"].items():
+        for operation in ops.values():
+            for p in operation.get("parameters", []):
+                found += integers(p["schema"], f"{path} {p['name']}")
+            body = operation.get("requestBody", {}).get("content", {}).get("application/json", {}).get("schema")
+            if body:
+                found += integers(body, f"{path} body")
+    assert found
+    for where, schema in found:
+        assert "minimum" in schema or "exclusiveMinimum" in schema, where
+        assert schema.get("maximum", schema.get("exclusiveMaximum", 2**64)) <= 2**63 - 1, where
+
+
+def test_a_tell_is_exactly_one_of_a_reward_or_a_crash(openapi):
+    body = openapi["paths"]["/api/v1/studies/{study_id}/trials/{trial_id}/tell"]["post"]["requestBody"]
+    variants = [_component(openapi, v) for v in body["content"]["application/json"]["schema"]["anyOf"]]
+    assert [v["required"] for v in variants] == [["reward"], ["failed"]]
+    assert all(v["additionalProperties"] is False for v in variants)
+    assert "reward" not in variants[1]["properties"]
+
+
+def test_with_auth_on_every_operation_but_health_declares_its_token_scope(guarded):
+    client, _ = guarded
+    doc = client.app.openapi()
+    scheme = doc["components"]["securitySchemes"]["bearer"]
+    assert (scheme["type"], scheme["scheme"]) == ("http", "bearer")
+    for path, ops in doc["paths"].items():
+        for operation in ops.values():
+            robot = operation["operationId"] in ("ask", "tell")
+            expected = None if path.endswith("/health") else [{"bearer": ["robot" if robot else "admin"]}]
+            assert operation.get("security") == expected, path
+
+
+def test_a_robot_token_works_behind_a_proxy_prefix(guarded):
+    """The robot's study is the route's parameter, not a match on the URL: a root_path changes nothing."""
+    client, service = guarded
+    study = client.post("/api/v1/studies", json={"system": "cartpole", "strategy": "sobol"}).json()["id"]
+    other = client.post("/api/v1/studies", json={"system": "cartpole", "strategy": "sobol"}).json()["id"]
+    _, robot = service.tokens.create("robot", "proxied-robot", study)
+    with TestClient(client.app, root_path="/behind/proxy", headers={"Authorization": f"Bearer {robot}"}) as proxied:
+        trial = proxied.post(f"/behind/proxy/api/v1/studies/{study}/ask", json={"client_id": "r1"})
+        assert trial.status_code == 200, trial.text
+        told = proxied.post(
+            f"/behind/proxy/api/v1/studies/{study}/trials/{trial.json()['trial_id']}/tell", json={"reward": 0.5}
+        )
+        assert told.status_code == 200 and told.json()["status"] == "completed"
+        _problem(proxied.post(f"/behind/proxy/api/v1/studies/{other}/ask", json={"client_id": "r1"}), 403)
+        _problem(proxied.get(f"/behind/proxy/api/v1/studies/{study}"), 403)

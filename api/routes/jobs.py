@@ -5,10 +5,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from api.errors import problems
-from api.routes import IdempotencyKey, Limit, Offset, Service
-from api.schemas import JobCreate, JobOut, JobStateName, Page
+from api.routes import Id, IdempotencyKey, Limit, Offset, Service, link
+from api.schemas import JobCreate, JobOut, Page
 from services.job_store import as_utc
-from services.models import JobRow
+from services.models import JobRow, RunState
 from services.service import SynthesisService
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -19,7 +19,7 @@ def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -
     progress = service.jobs.progress(job, shards)
     return JobOut(
         id=job.id,
-        state=job.state,  # type: ignore[arg-type]
+        state=RunState(job.state),
         system=job.system,
         samples=job.samples,
         shard_size=job.shard_size,
@@ -57,14 +57,25 @@ def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -
     )
 
 
-@router.post("", status_code=201, response_model=JobOut, responses=problems(404, 409))
-def submit_job(
+@router.post(
+    "",
+    status_code=201,
+    response_model=JobOut,
+    responses={
+        201: {
+            "links": {**link("getJob", job_id="$response.body#/id"), **link("cancelJob", job_id="$response.body#/id")}
+        },
+        **problems(404, 409),
+    },
+)
+def create_job(
     body: JobCreate,
     service: Service,
     response: Response,
     idempotency_key: IdempotencyKey = None,
 ) -> JobOut:
-    """Queue a synthesis job. With an ``Idempotency-Key`` a repeat returns the first job (200)."""
+    """Queue a synthesis job. With an ``Idempotency-Key`` a repeat returns the first job (200), the
+    key with another body 409; an unknown policy_model_id 404."""
     spec = body.to_spec(service.policy_model_path(body.policy_model_id, body.system))
     job, created = service.jobs.create_job(spec, str(service.store_root), idempotency_key, body.priority)
     if not created:
@@ -74,22 +85,20 @@ def submit_job(
 
 
 @router.get("", response_model=Page[JobOut])
-def list_jobs(
-    service: Service, state: JobStateName | None = None, limit: Limit = 50, offset: Offset = 0
-) -> Page[JobOut]:
+def list_jobs(service: Service, state: RunState | None = None, limit: Limit = 50, offset: Offset = 0) -> Page[JobOut]:
     """Jobs, newest first, optionally only those in one state."""
     rows, total = service.jobs.list_jobs(state, limit, offset)
     return Page(items=[job_out(service, j) for j in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{job_id}", response_model=JobOut, responses=problems(404))
-def get_job(job_id: str, service: Service) -> JobOut:
+def get_job(job_id: Id, service: Service) -> JobOut:
     """A job with its shards and progress."""
     return job_out(service, service.jobs.get_job(job_id), with_shards=True)
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut, responses=problems(404, 409))
-def cancel_job(job_id: str, service: Service) -> JobOut:
+def cancel_job(job_id: Id, service: Service) -> JobOut:
     """Cancel a queued or running job; running shards stop between samples, committed
     shards stay readable. A finished job gives 409."""
     return job_out(service, service.cancel_job(job_id), with_shards=True)

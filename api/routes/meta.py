@@ -2,23 +2,24 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter
 
 import workers
+from api.schemas import HealthOut, SystemOut
 from workers.systems import get_system, system_names
 
 router = APIRouter(tags=["meta"])
+open_router = APIRouter(tags=["meta"])
+"""Operations that need no token, even with auth on."""
 
 
-@router.get("/health")
-def health() -> dict[str, str]:
+@open_router.get("/health", response_model=HealthOut)
+def health() -> HealthOut:
     """Liveness and the code version."""
-    return {"status": "ok", "version": workers.__version__}
+    return HealthOut(status="ok", version=workers.__version__)
 
 
-@router.get("/systems")
-def systems() -> list[dict[str, Any]]:
+@router.get("/systems", response_model=list[SystemOut])
+def list_systems() -> list[SystemOut]:
     """The registered systems with their states, inputs and MPC parameters."""
-    return [get_system(name).metadata() for name in system_names()]
+    return [SystemOut.model_validate(get_system(name).metadata()) for name in system_names()]

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Literal
 
 from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
 from api.errors import problems
-from api.routes import Limit, Offset, Service
-from api.schemas import ModelOut, Page
+from api.routes import Id, Limit, Offset, Service
+from api.schemas import EpochRecord, ModelOut, Page, ProvenanceOut
 from services.job_store import as_utc
 from services.model_store import load_model_description
 from services.models import ModelRow
@@ -18,11 +18,15 @@ from services.service import SynthesisService
 
 router = APIRouter(prefix="/models", tags=["models"])
 
+ArtifactFormat = Literal[tuple(SynthesisService.ARTIFACTS)]  # type: ignore[valid-type]
+"""The formats a model is downloadable in (the keys of SynthesisService.ARTIFACTS)."""
+
 
 def model_out(service: SynthesisService, row: ModelRow) -> ModelOut:
     desc = load_model_description(Path(row.path))
     return ModelOut(
         id=row.id,
+        shipped=False,
         training_id=row.training_id,
         dataset_id=row.dataset_id,
         system=row.system,
@@ -32,7 +36,7 @@ def model_out(service: SynthesisService, row: ModelRow) -> ModelOut:
         parameter_names=desc["parameter_names"],
         theta_nominal=desc["theta_nominal"],
         normalisation=desc["normalisation"],
-        provenance=desc.get("provenance", {}),
+        provenance=ProvenanceOut.model_validate(desc["provenance"]),
         artifacts={fmt: f"/api/v1/models/{row.id}/artifacts/{fmt}" for fmt in service.ARTIFACTS},
     )
 
@@ -45,19 +49,31 @@ def list_models(service: Service, limit: Limit = 50, offset: Offset = 0) -> Page
 
 
 @router.get("/{model_id}", response_model=ModelOut, responses=problems(404))
-def get_model(model_id: str, service: Service) -> ModelOut:
+def get_model(model_id: Id, service: Service) -> ModelOut:
     """A model's metrics, closed-loop validation, θ names and nominal values, normalisation."""
     return model_out(service, service.trainings.get_model(model_id))
 
 
-@router.get("/{model_id}/history", responses=problems(404))
-def get_model_history(model_id: str, service: Service) -> list[dict[str, Any]]:
-    """Training curves: one record per epoch and network (network, epoch, train_loss, val_loss)."""
-    return service.model_history(model_id)
+@router.get("/{model_id}/history", response_model=list[EpochRecord], responses=problems(404))
+def get_model_history(model_id: Id, service: Service) -> list[EpochRecord]:
+    """Training curves: one record per epoch and network."""
+    return [EpochRecord.model_validate(record) for record in service.model_history(model_id)]
 
 
-@router.get("/{model_id}/artifacts/{fmt}", response_class=FileResponse, responses=problems(404))
-def get_artifact(model_id: str, fmt: str, service: Service) -> FileResponse:
+@router.get(
+    "/{model_id}/artifacts/{fmt}",
+    response_class=FileResponse,
+    responses={
+        200: {
+            "content": {
+                media: {"schema": {"type": "string", "format": "binary"}}
+                for _, media in SynthesisService.ARTIFACTS.values()
+            }
+        },
+        **problems(404),
+    },
+)
+def get_model_artifact(model_id: Id, fmt: ArtifactFormat, service: Service) -> FileResponse:
     """json (description with weights: what the robot client loads), pytorch, c-source, c-header."""
     path, media = service.model_artifact(model_id, fmt)
     return FileResponse(path, media_type=media, filename=path.name)

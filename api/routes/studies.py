@@ -11,7 +11,7 @@ from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import PlainTextResponse
 
 from api.errors import problems
-from api.routes import IdempotencyKey, Limit, Offset
+from api.routes import Id, IdempotencyKey, Limit, Number, Offset, link
 from api.schemas import (
     AskIn,
     AskOut,
@@ -21,6 +21,7 @@ from api.schemas import (
     StudyOut,
     StudySettings,
     StudySummaryOut,
+    TellFailed,
     TellIn,
     TrialOut,
     TrustRegionOut,
@@ -31,6 +32,8 @@ from services.tuning import COMPLETED, FAILED, TuningEngine, turbo_settings
 from workers.systems import get_system
 
 router = APIRouter(prefix="/studies", tags=["studies"])
+robot_router = APIRouter(prefix="/studies", tags=["studies"])
+"""ask and tell: the operations a robot token of the study may call (api.auth)."""
 
 
 def engine(request: Request) -> TuningEngine:
@@ -100,14 +103,25 @@ def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
     )
 
 
-@router.post("", status_code=201, response_model=StudyOut, responses=problems(409))
+@router.post(
+    "",
+    status_code=201,
+    response_model=StudyOut,
+    responses={
+        201: {
+            "links": {**link("getStudy", study_id="$response.body#/id"), **link("ask", study_id="$response.body#/id")}
+        },
+        **problems(404, 409),
+    },
+)
 def create_study(
     body: StudyCreate,
     eng: Engine,
     response: Response,
     idempotency_key: IdempotencyKey = None,
 ) -> StudyOut:
-    """Open a study. With an ``Idempotency-Key`` a repeat returns the first study (200)."""
+    """Open a study. With an ``Idempotency-Key`` a repeat returns the first study (200), the key
+    with another body 409; a model_id that names no model 404."""
     study, created = eng.create_study(body.store_spec(), idempotency_key)
     if not created:
         response.status_code = 200
@@ -122,34 +136,48 @@ def list_studies(eng: Engine, limit: Limit = 50, offset: Offset = 0) -> Page[Stu
 
 
 @router.get("/{study_id}", response_model=StudyOut, responses=problems(404))
-def get_study(study_id: str, eng: Engine) -> StudyOut:
+def get_study(study_id: Id, eng: Engine) -> StudyOut:
     """A study with every trial, the best one and the trust region."""
     return study_out(eng, eng.get_study(study_id))
 
 
-@router.post("/{study_id}/ask", response_model=AskOut, responses=problems(404, 409))
-def ask(study_id: str, body: AskIn, eng: Engine) -> AskOut:
-    """θ for the robot's next episode: the same pending trial again if this client has one."""
+@robot_router.post(
+    "/{study_id}/ask",
+    response_model=AskOut,
+    responses={
+        200: {"links": link("tell", study_id="$request.path.study_id", trial_id="$response.body#/trial_id")},
+        **problems(404, 409),
+    },
+)
+def ask(study_id: Id, body: AskIn, eng: Engine) -> AskOut:
+    """θ for the robot's next episode: the same pending trial again if this client has one; a
+    closed study gives 409."""
     t = eng.ask(study_id, body.client_id)
     return AskOut(trial_id=t.number, theta=t.theta)
 
 
-@router.post("/{study_id}/trials/{trial_id}/tell", response_model=TrialOut, responses=problems(404, 409))
-def tell(study_id: str, trial_id: int, body: TellIn, eng: Engine) -> TrialOut:
+@robot_router.post("/{study_id}/trials/{trial_id}/tell", response_model=TrialOut, responses=problems(404, 409))
+def tell(study_id: Id, trial_id: Number, body: TellIn, eng: Engine) -> TrialOut:
     """Record the episode's reward or crash; a repeat (same request id or value) is a no-op,
-    a different value for a told trial gives 409."""
-    t = eng.tell(study_id, trial_id, body.reward, body.failed, body.reason, body.request_id)
+    a different value for a told trial, or a tell long after its lease ran out, gives 409."""
+    failed = isinstance(body, TellFailed)
+    reward = None if failed else body.reward
+    t = eng.tell(study_id, trial_id, reward, failed, body.reason if failed else None, body.request_id)
     return trial_out(t)
 
 
 @router.post("/{study_id}/close", response_model=StudyOut, responses=problems(404))
-def close(study_id: str, eng: Engine) -> StudyOut:
+def close_study(study_id: Id, eng: Engine) -> StudyOut:
     """Close the study: pending trials are abandoned, no more are asked."""
     return study_out(eng, eng.close_study(study_id))
 
 
-@router.get("/{study_id}/trials.csv", response_class=PlainTextResponse, responses=problems(404))
-def trials_csv(study_id: str, eng: Engine) -> str:
+@router.get(
+    "/{study_id}/trials.csv",
+    response_class=PlainTextResponse,
+    responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}, **problems(404)},
+)
+def get_trials_csv(study_id: Id, eng: Engine) -> str:
     """Every trial as CSV: id, status, reward, client, one column per parameter, failure reason."""
     study = eng.get_study(study_id)
     names = [p["name"] for p in study.parameters]

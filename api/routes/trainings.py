@@ -5,20 +5,21 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from api.errors import problems
-from api.routes import IdempotencyKey, Limit, Offset, Service
-from api.schemas import Page, TrainingCreate, TrainingOut
+from api.routes import Id, IdempotencyKey, Limit, Offset, Service, link
+from api.schemas import Page, TrainingCreate, TrainingOut, TrainingProgress
 from services.job_store import as_utc
-from services.models import TrainingRow
+from services.models import RunState, TrainingRow
 from services.service import SynthesisService
 
 router = APIRouter(prefix="/trainings", tags=["trainings"])
 
 
 def training_out(service: SynthesisService, row: TrainingRow) -> TrainingOut:
+    progress = service.trainings.progress(row)
     return TrainingOut(
         id=row.id,
         dataset_id=row.dataset_id,
-        state=row.state,
+        state=RunState(row.state),
         attempts=row.attempts,
         error=row.error,
         model_id=row.model_id,
@@ -29,12 +30,25 @@ def training_out(service: SynthesisService, row: TrainingRow) -> TrainingOut:
         created_at=as_utc(row.created_at),
         started_at=row.started_at and as_utc(row.started_at),
         finished_at=row.finished_at and as_utc(row.finished_at),
-        progress=service.trainings.progress(row),
+        progress=None if progress is None else TrainingProgress.model_validate(progress),
     )
 
 
-@router.post("", status_code=201, response_model=TrainingOut, responses=problems(404, 409))
-def submit_training(
+@router.post(
+    "",
+    status_code=201,
+    response_model=TrainingOut,
+    responses={
+        201: {
+            "links": {
+                **link("getTraining", training_id="$response.body#/id"),
+                **link("cancelTraining", training_id="$response.body#/id"),
+            }
+        },
+        **problems(404, 409),
+    },
+)
+def create_training(
     body: TrainingCreate,
     service: Service,
     response: Response,
@@ -56,12 +70,12 @@ def list_trainings(service: Service, limit: Limit = 50, offset: Offset = 0) -> P
 
 
 @router.get("/{training_id}", response_model=TrainingOut, responses=problems(404))
-def get_training(training_id: str, service: Service) -> TrainingOut:
+def get_training(training_id: Id, service: Service) -> TrainingOut:
     """A training with its last epoch record."""
     return training_out(service, service.trainings.get(training_id))
 
 
 @router.post("/{training_id}/cancel", response_model=TrainingOut, responses=problems(404, 409))
-def cancel_training(training_id: str, service: Service) -> TrainingOut:
+def cancel_training(training_id: Id, service: Service) -> TrainingOut:
     """Cancel a queued or running training; a finished one gives 409."""
     return training_out(service, service.trainings.request_cancel(training_id))
