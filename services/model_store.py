@@ -50,7 +50,8 @@ def save_model(card: ModelCard, torch_state: dict, out_dir: Path) -> Path:
 
 
 def export_onnx(card: ModelCard, path: Path) -> None:
-    """The whole policy (features, normalisation, both networks, adaptation, clipping) in ONNX."""
+    """The whole policy (features, normalisation, both networks, adaptation and the card's structure
+    around them: clips, feedback, cut-off) in ONNX, evaluated as :func:`services.training.torch_policy`."""
     import torch
 
     nx, nt = len(card.state_names), card.n_theta
