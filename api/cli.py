@@ -516,6 +516,7 @@ def _cmd_training_service(args: argparse.Namespace) -> int:
     import threading
 
     from services.job_store import JobStore
+    from services.leader import LeaderElection
     from services.service import ServiceSettings
     from services.synthesis import init_ray
     from services.training_service import TrainingRunner, TrainingStore
@@ -530,13 +531,15 @@ def _cmd_training_service(args: argparse.Namespace) -> int:
         jobs = JobStore(settings.resolved_database_url)
     init_ray(settings.ray_address, num_cpus=args.num_cpus)
     runner = TrainingRunner(TrainingStore(jobs), max_attempts=args.max_attempts)
+    # one runner per database at a time; another training service waits as a standby
+    lease = LeaderElection(jobs.engine, "training", runner.start, runner.stop)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    runner.start()
+    lease.start()
     log.info("training service on %s; ray: %s", settings.resolved_database_url, settings.ray_address or "local")
     stop.wait()
-    runner.stop()
+    lease.stop()
     jobs.engine.dispose()
     log.info("stopped; a running training was queued again")
     return 0

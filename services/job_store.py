@@ -211,34 +211,41 @@ class JobStore:
             s.commit()
             return res.rowcount or 0
 
-    def next_shards(self, limit: int) -> list[tuple[JobRow, ShardRow]]:
-        """Up to ``limit`` queued shards, highest priority first, then first come first served."""
+    def claim_shards(self, limit: int, owner: str) -> list[tuple[JobRow, ShardRow]]:
+        """Up to ``limit`` queued shards (highest priority first, then first come first served),
+        marked running by ``owner``. On PostgreSQL the candidates are taken with ``FOR UPDATE
+        SKIP LOCKED``; each is then claimed by a compare-and-set on its state, so two claimers
+        never get the same shard on any backend (SQLite ignores the row lock)."""
         if limit <= 0:
             return []
         with self.session() as s:
             q = (
-                select(JobRow, ShardRow)
-                .join(ShardRow, ShardRow.job_id == JobRow.id)
+                select(ShardRow.id, ShardRow.job_id)
+                .join(JobRow, ShardRow.job_id == JobRow.id)
                 .where(ShardRow.state == ShardState.QUEUED.value, JobRow.cancel_requested.is_(False))
                 .where(JobRow.state.in_([JobState.QUEUED.value, JobState.RUNNING.value]))
                 .order_by(JobRow.priority.desc(), JobRow.seq, ShardRow.index)
                 .limit(limit)
+                .with_for_update(of=ShardRow, skip_locked=True)
             )
-            return [(j, sh) for j, sh in s.execute(q).all()]
-
-    def mark_running(self, job_id: str, index: int) -> ShardRow:
-        with self.session() as s:
-            sh = self._shard(s, job_id, index)
-            sh.state = ShardState.RUNNING.value
-            sh.attempts += 1
-            sh.started_at = utcnow()
-            job = s.get(JobRow, job_id)
-            assert job is not None
-            if job.state == JobState.QUEUED.value:
-                job.state = JobState.RUNNING.value
-                job.started_at = job.started_at or utcnow()
+            now = utcnow()
+            won = []
+            for shard_id, job_id in s.execute(q).all():
+                res = s.execute(
+                    update(ShardRow)
+                    .where(ShardRow.id == shard_id, ShardRow.state == ShardState.QUEUED.value)
+                    .values(state=ShardState.RUNNING.value, attempts=ShardRow.attempts + 1, started_at=now, owner=owner)
+                )
+                if res.rowcount == 1:
+                    won.append((job_id, shard_id))
+            for job_id in {j for j, _ in won}:
+                s.execute(
+                    update(JobRow)
+                    .where(JobRow.id == job_id, JobRow.state == JobState.QUEUED.value)
+                    .values(state=JobState.RUNNING.value, started_at=func.coalesce(JobRow.started_at, now))
+                )
             s.commit()
-            return sh
+            return [(s.get_one(JobRow, j), s.get_one(ShardRow, i, populate_existing=True)) for j, i in won]
 
     def mark_succeeded(self, job_id: str, index: int, entry: dict) -> None:
         summary = entry["summary"]

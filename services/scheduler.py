@@ -26,18 +26,30 @@ log = logging.getLogger("paampc.scheduler")
 class Scheduler:
     """Runs in a thread of the service process.
 
+    owner: this service instance (the leader), recorded with every attempt it dispatches.
     max_in_flight: shards running at once; None follows the cluster's CPU count.
     max_attempts: attempts per shard before the shard and its job fail.
+    shard_timeout_s: an attempt still running after this is cancelled and retried; None: never.
     """
 
     def __init__(
-        self, store: JobStore, max_in_flight: int | None = None, max_attempts: int = 3, poll_s: float = 0.25
+        self,
+        store: JobStore,
+        owner: str,
+        max_in_flight: int | None = None,
+        max_attempts: int = 3,
+        poll_s: float = 0.25,
+        shard_timeout_s: float | None = None,
     ) -> None:
         self.store = store
+        self.owner = owner
+        self.shard_timeout_s = shard_timeout_s
         self.max_in_flight = max_in_flight
         self.max_attempts = max_attempts
         self.poll_s = poll_s
         self._in_flight: dict[ray.ObjectRef, tuple[str, int]] = {}
+        self._started: dict[ray.ObjectRef, float] = {}
+        """When each attempt in flight was dispatched (monotonic s), for the deadline."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._prepared: set[str] = set()
@@ -45,6 +57,8 @@ class Scheduler:
     # -- life cycle -------------------------------------------------------------------------
 
     def start(self) -> None:
+        """Start dispatching (again, after a :meth:`stop`): what was running has no task any more."""
+        self._stop.clear()
         requeued = self.store.requeue_running()
         if requeued:
             log.info("resuming: %d shards that were running are queued again", requeued)
@@ -59,6 +73,7 @@ class Scheduler:
         for ref in list(self._in_flight):
             ray.cancel(ref, force=True)
         self._in_flight.clear()
+        self._started.clear()
         self.store.requeue_running()
 
     def _run(self) -> None:
@@ -79,8 +94,9 @@ class Scheduler:
     def step(self) -> None:
         self._sync_cancellations()
         free = self.capacity() - len(self._in_flight)
-        for job, shard in self.store.next_shards(free):
+        for job, shard in self.store.claim_shards(free, self.owner):
             self._dispatch(job, shard)
+        self._enforce_deadline()
         if not self._in_flight:
             self._stop.wait(self.poll_s)
             return
@@ -91,6 +107,7 @@ class Scheduler:
         done, _ = ray.wait(refs, num_returns=len(refs), timeout=0)
         for ref in done:
             job_id, index = self._in_flight.pop(ref)
+            self._started.pop(ref, None)
             self._collect(ref, job_id, index)
 
     def _sync_cancellations(self) -> None:
@@ -109,12 +126,24 @@ class Scheduler:
         committed = dataset.manifest().get(shard.index)
         if committed is not None:
             # committed before a crash, but not recorded: record it, never recompute it
-            self.store.mark_running(job.id, shard.index)
             self.store.mark_succeeded(job.id, shard.index, committed.__dict__)
             return
-        self.store.mark_running(job.id, shard.index)
-        ref = scheduled_shard_task.remote(job.spec().shard(job.id, shard.index), str(dataset.root))
+        task = scheduled_shard_task.options(name=f"synthesize_shard {job.id}/{shard.index}")
+        ref = task.remote(job.spec().shard(job.id, shard.index), str(dataset.root))
         self._in_flight[ref] = (job.id, shard.index)
+        self._started[ref] = time.monotonic()
+
+    def _enforce_deadline(self) -> None:
+        """Cancel attempts older than ``shard_timeout_s``; they are retried like a lost worker."""
+        if self.shard_timeout_s is None:
+            return
+        now = time.monotonic()
+        for ref, started in list(self._started.items()):
+            if now - started > self.shard_timeout_s:
+                job_id, index = self._in_flight.pop(ref)
+                del self._started[ref]
+                ray.cancel(ref, force=True)
+                self._attempt_failed(job_id, index, f"deadline: still running after {self.shard_timeout_s:g} s")
 
     def _collect(self, ref: ray.ObjectRef, job_id: str, index: int) -> None:
         try:

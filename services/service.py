@@ -12,6 +12,7 @@ import pyarrow.parquet as pq
 from services.dataset_stats import dataset_histograms
 from services.dataset_store import Dataset
 from services.job_store import JobStore
+from services.leader import LeaderElection, instance_id
 from services.models import JobRow
 from services.scheduler import Scheduler
 from services.synthesis import init_ray
@@ -43,6 +44,12 @@ class ServiceSettings:
     """Shards running at once; default one per CPU of the cluster."""
     max_attempts: int = 3
     """Attempts per shard before it and its job fail."""
+    shard_timeout_s: float | None = 3600.0
+    """An attempt still running after this long is cancelled and retried like a lost worker
+    (a hung solve ends sooner, at the system's IPOPT ``max_wall_time``); None: no deadline."""
+    lease_poll_s: float = 1.0
+    """How often a standby service tries for the leader lease (its takeover time after the
+    leader dies), and how often the leader checks that it still holds it [s]."""
     run_training: bool = True
     """Run queued trainings in this process; False where a separate ``paampc training-service``
     (one per deployment) consumes them from the same database."""
@@ -77,20 +84,36 @@ class SynthesisService:
         self.tokens = TokenStore(self.jobs)
         self.scheduler: Scheduler | None = None
         self.training_runner: TrainingRunner | None = None
+        self.leases: list[LeaderElection] = []
+        """Dispatch runs only while this process holds the lease of its role (one leader per
+        database); every process serves the API."""
         if start_scheduler:
             init_ray(settings.ray_address, num_cpus=settings.num_cpus)
-            self.scheduler = Scheduler(self.jobs, settings.max_in_flight, settings.max_attempts)
-            self.scheduler.start()
+            owner = instance_id()
+            self.scheduler = scheduler = Scheduler(
+                self.jobs,
+                owner,
+                settings.max_in_flight,
+                settings.max_attempts,
+                shard_timeout_s=settings.shard_timeout_s,
+            )
+            engine, poll = self.jobs.engine, settings.lease_poll_s
+            self.leases.append(LeaderElection(engine, "synthesis", scheduler.start, scheduler.stop, poll, owner))
             if settings.run_training:
-                self.training_runner = TrainingRunner(self.trainings)
-                self.training_runner.start()
+                self.training_runner = runner = TrainingRunner(self.trainings)
+                self.leases.append(LeaderElection(engine, "training", runner.start, runner.stop, poll, owner))
+            for lease in self.leases:
+                lease.start()
+
+    @property
+    def is_leader(self) -> bool:
+        """Whether this process dispatches synthesis (holds the synthesis lease)."""
+        return any(lease.is_leader for lease in self.leases if lease.role == "synthesis")
 
     def close(self) -> None:
         self.tuning.close()
-        if self.training_runner is not None:
-            self.training_runner.stop()
-        if self.scheduler is not None:
-            self.scheduler.stop()
+        for lease in reversed(self.leases):
+            lease.stop()  # stops what it runs; the next leader queues its shards again
         self.jobs.engine.dispose()
 
     def policy_model_path(self, model_id: str | None, system: str) -> str | None:

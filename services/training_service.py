@@ -237,6 +237,8 @@ class TrainingRunner:
         self._current: tuple[ray.ObjectRef, str] | None = None
 
     def start(self) -> None:
+        """Start running trainings (again, after a :meth:`stop`)."""
+        self._stop.clear()
         n = self.store.requeue_running()
         if n:
             log.info("resuming: %d trainings that were running are queued again", n)
@@ -249,6 +251,7 @@ class TrainingRunner:
             self._thread.join(timeout=30)
         if self._current is not None:
             ray.cancel(self._current[0], force=True)
+            self._current = None
         self.store.requeue_running()
 
     def _run(self) -> None:

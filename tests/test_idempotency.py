@@ -63,7 +63,7 @@ def assert_one_record(store: JobStore, table: type, results: list[tuple[object, 
 def finished_job(store: JobStore) -> JobRow:
     """A dataset with one committed shard: what a training needs to be accepted."""
     job, _ = store.create_job(spec(), "/data")
-    store.mark_running(job.id, 0)
+    store.claim_shards(1, "leader")
     store.mark_succeeded(job.id, 0, entry(2, ok=2))
     return job
 

@@ -37,7 +37,8 @@ def test_job_has_shards_and_derived_progress(store):
     shards = store.shards(job.id)
     assert [(s.index, s.first_sample, s.n_samples) for s in shards] == [(0, 0, 2), (1, 2, 2), (2, 4, 1)]
     for sh in shards:
-        store.mark_running(job.id, sh.index)
+        ((_, claimed),) = store.claim_shards(1, "leader-a")
+        assert (claimed.index, claimed.owner, claimed.attempts) == (sh.index, "leader-a", 1)
         assert store.get_job(job.id).state == "running"
         store.mark_succeeded(job.id, sh.index, entry(sh.n_samples, ok=sh.n_samples - (sh.index == 0), failed=0))
     job = store.get_job(job.id)
@@ -76,17 +77,17 @@ def test_fcfs_within_priority(store):
     a = store.create_job(spec(samples=2), "/data")[0]
     b = store.create_job(spec(samples=2), "/data", priority=5)[0]
     c = store.create_job(spec(samples=2), "/data")[0]
-    order = [(j.id, s.index) for j, s in store.next_shards(10)]
+    order = [(j.id, s.index) for j, s in store.claim_shards(10, "leader-a")]
     assert [jid for jid, _ in order] == [b.id, a.id, c.id]
 
 
 def test_cancel_queued_and_finished(store):
     job = store.create_job(spec(), "/data")[0]
-    store.mark_running(job.id, 0)
+    store.claim_shards(1, "leader-a")
     cancelled = store.request_cancel(job.id)
     assert cancelled.cancel_requested and cancelled.state == "running"  # shard 0 still stops on its own
     assert [s.state for s in store.shards(job.id)] == ["running", "cancelled", "cancelled"]
-    assert store.next_shards(10) == []
+    assert store.claim_shards(10, "leader-a") == []
     store.mark_cancelled(job.id, 0)
     assert store.get_job(job.id).state == "cancelled"
     with pytest.raises(ConflictError) as err:
@@ -96,9 +97,9 @@ def test_cancel_queued_and_finished(store):
 
 def test_lost_attempts_retry_then_fail_the_job(store):
     job = store.create_job(spec(), "/data")[0]
-    store.mark_running(job.id, 0)
+    store.claim_shards(1, "leader-a")
     assert store.mark_attempt_failed(job.id, 0, "worker died", max_attempts=2) is ShardState.QUEUED
-    store.mark_running(job.id, 0)
+    store.claim_shards(1, "leader-a")  # the retried shard is first again
     assert store.mark_attempt_failed(job.id, 0, "worker died again", max_attempts=2) is ShardState.FAILED
     job = store.get_job(job.id)
     assert job.state == "failed" and "after 2 attempts: worker died again" in job.error
@@ -107,10 +108,35 @@ def test_lost_attempts_retry_then_fail_the_job(store):
 
 def test_requeue_running_after_restart(store):
     job = store.create_job(spec(), "/data")[0]
-    store.mark_running(job.id, 1)
-    assert store.requeue_running() == 1
+    store.claim_shards(2, "leader-a")
+    assert store.requeue_running() == 2
     sh = store.shards(job.id)[1]
     assert sh.state == "queued" and sh.attempts == 1
+
+
+def test_concurrent_claimers_never_take_the_same_shard(store):
+    """What SKIP LOCKED guarantees on PostgreSQL (and SQLite's one writer does on SQLite)."""
+    import threading
+
+    job = store.create_job(spec(samples=40, shard_size=1), "/data")[0]
+    barrier, taken, errors = threading.Barrier(4), [], []
+
+    def claim(owner: str) -> None:
+        barrier.wait()
+        try:
+            while batch := store.claim_shards(3, owner):
+                taken.extend((sh.index, owner) for _, sh in batch)
+        except Exception as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=claim, args=(f"leader-{i}",)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert sorted(i for i, _ in taken) == list(range(40))  # each shard once
+    assert {(sh.index, sh.owner) for sh in store.shards(job.id)} == set(taken)
 
 
 def test_unknown_ids(store):

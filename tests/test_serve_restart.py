@@ -27,7 +27,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _serve(data_dir: Path, port: int, database_url: str) -> subprocess.Popen:
+def _serve(data_dir: Path, port: int, database_url: str, *extra: str) -> subprocess.Popen:
+    """``paampc serve`` on ``port`` as its own process group, logging to a file in ``data_dir``."""
     args = [
         sys.executable,
         "-m",
@@ -41,6 +42,7 @@ def _serve(data_dir: Path, port: int, database_url: str) -> subprocess.Popen:
         "2",
         "--database-url",
         database_url,
+        *extra,
     ]
     log = open(data_dir / f"serve-{time.monotonic_ns()}.log", "w")  # noqa: SIM115 - lives with the process
     return subprocess.Popen(

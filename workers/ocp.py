@@ -237,6 +237,7 @@ class ParametricOcp:
         opts: dict[str, object] = {
             "ipopt.tol": self.settings.ipopt_tol,
             "ipopt.max_iter": self.settings.max_iter,
+            "ipopt.max_wall_time": self.settings.max_wall_time,
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
             "ipopt.linear_solver": "mumps",

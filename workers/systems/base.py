@@ -95,6 +95,9 @@ class OcpSettings:
     """IPOPT's ``tol``: tight, because sensitivities read the active set off the solution."""
     max_iter: int = 400
     """IPOPT's ``max_iter`` per start."""
+    max_wall_time: float = 60.0
+    """IPOPT's ``max_wall_time`` per start [s]: a solve that hangs ends as a failed start
+    (status ``Maximum_WallTime_Exceeded``, recorded with the sample) instead of holding its worker."""
     starts: int = 4
     """Maximum number of initial guesses tried per sample (deterministic multi-start)."""
     agree_tol: float = 1e-6
