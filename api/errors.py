@@ -32,7 +32,6 @@ log = logging.getLogger("paampc.api")
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 
 KINDS: dict[int, tuple[str, str, str]] = {
-    400: ("bad-request", "Bad request", "the request could not be read"),
     401: ("unauthorized", "Unauthorized", "no valid bearer token (header WWW-Authenticate: Bearer)"),
     403: ("forbidden", "Forbidden", "the token's scope does not allow this operation"),
     404: ("not-found", "Not found", "an id (in the path or the body) names nothing"),
@@ -118,6 +117,9 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         # Starlette's own answers: 404 for an unknown path, 405 for a method the path lacks
+        if exc.status_code == 400:
+            # FastAPI's "error parsing the body" (not JSON, not UTF-8): invalid input like any other
+            return problem_response(422, f"invalid input: {exc.detail}", [FieldError(field="", reason=str(exc.detail))])
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
             # Starlette's Allow names the first route of the path only; a path has one route per method

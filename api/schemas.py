@@ -6,7 +6,7 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, field_validator, model_validator
 
 from services.models import RunState
 from services.training import TrainingSettings
@@ -23,8 +23,26 @@ ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 """What every id of this API looks like (hex for created records, a directory name for a shipped model)."""
 
 
+def _integral(value: object) -> object:
+    # JSON Schema counts 3.0 as an integer; strict validation would refuse it
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+JsonInt = Annotated[int, BeforeValidator(_integral)]
+"""An integer of a request body: what JSON Schema calls one (7 or 7.0), never true or "7"."""
+
+
+def Bounded(lower: int, upper: int) -> Any:
+    """A :data:`JsonInt` in [lower, upper] that can also be a list item or an optional field
+    (bounds given to Field there would not reach the JSON Schema through the validator)."""
+    return Annotated[int, Field(ge=lower, le=upper), BeforeValidator(_integral)]
+
+
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """A request body: unknown fields and coerced types (false for 0, "1" for 1) are refused, so
+    that what the schema says is what is accepted."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 def registered_system(name: str) -> str:
@@ -66,8 +84,8 @@ class Region(Strict):
 class SolverOptions(Strict):
     """Overrides of the system's OCP solver settings; unknown names are rejected."""
 
-    starts: int | None = Field(None, ge=1, le=32, description="maximum starts of the multi-start")
-    max_iter: int | None = Field(None, ge=5, le=5000, description="IPOPT iterations per start")
+    starts: Bounded(1, 32) | None = Field(None, description="maximum starts of the multi-start")
+    max_iter: Bounded(5, 5000) | None = Field(None, description="IPOPT iterations per start")
     ipopt_tol: float | None = Field(None, ge=1e-14, le=1e-6, description="IPOPT tol")
 
     def overrides(self) -> dict[str, float]:
@@ -77,12 +95,22 @@ class SolverOptions(Strict):
 class JobCreate(Strict):
     """A synthesis job."""
 
+    # what _policy_model_with_policy_sampling checks, said in JSON Schema for clients and fuzzers
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "if": {"properties": {"sampling": {"const": "policy"}}, "required": ["sampling"]},
+            "then": {"required": ["policy_model_id"], "properties": {"policy_model_id": {"type": "string"}}},
+            "else": {"properties": {"policy_model_id": {"type": "null"}}},
+        },
+    )
+
     system: SystemName
-    samples: int = Field(gt=0, le=50_000_000, description="number of sampled states (rows)")
-    shard_size: int = Field(
+    samples: JsonInt = Field(gt=0, le=50_000_000, description="number of sampled states (rows)")
+    shard_size: JsonInt = Field(
         JobSpec.shard_size, gt=0, le=100_000, description=f"samples per shard; at most {MAX_SHARDS} shards a job"
     )
-    seed: int = Field(JobSpec.seed, ge=0, le=INT32_MAX, description="seed of the whole job")
+    seed: JsonInt = Field(JobSpec.seed, ge=0, le=INT32_MAX, description="seed of the whole job")
     region: Region | None = Field(
         None, description="sampling box, one value per state of the system per corner (else 422); default: the system's"
     )
@@ -93,7 +121,7 @@ class JobCreate(Strict):
         JobSpec.sampling,
         description="uniform in the region, along noisy closed-loop runs of the MPC, or of a trained model (DAgger)",
     )
-    rollout_steps: int = Field(
+    rollout_steps: JsonInt = Field(
         JobSpec.rollout_steps, ge=1, le=100_000, description="closed_loop, policy: control steps per run"
     )
     policy_model_id: str | None = Field(
@@ -101,7 +129,7 @@ class JobCreate(Strict):
         pattern=ID_PATTERN,
         description="given exactly when sampling is policy (else 422): the model whose π(s, θ_nom) drives the runs",
     )
-    priority: int = Field(
+    priority: JsonInt = Field(
         0, ge=-100, le=100, description="higher runs first; equal priorities are first come first served"
     )
     options: SolverOptions = Field(default_factory=SolverOptions)
@@ -315,19 +343,19 @@ class Problem(BaseModel):
     )
 
 
-LayerWidth = Annotated[int, Field(ge=1, le=4096)]
+LayerWidth = Bounded(1, 4096)
 
 
 class TrainingCreate(Strict):
     """A training run on a dataset (the dataset of a synthesis job, by its id)."""
 
     dataset_id: str = Field(pattern=ID_PATTERN, description="id of the dataset (= its synthesis job)")
-    seed: int = Field(TrainingSettings.seed, ge=0, le=INT32_MAX)
-    epochs: int = Field(
+    seed: JsonInt = Field(TrainingSettings.seed, ge=0, le=INT32_MAX)
+    epochs: JsonInt = Field(
         TrainingSettings.epochs, ge=1, le=100_000, description="upper bound per network (early stopping)"
     )
-    batch_size: int = Field(TrainingSettings.batch_size, ge=1, le=1_000_000)
-    patience: int = Field(TrainingSettings.patience, ge=1, le=10_000)
+    batch_size: JsonInt = Field(TrainingSettings.batch_size, ge=1, le=1_000_000)
+    patience: JsonInt = Field(TrainingSettings.patience, ge=1, le=10_000)
     loss: Literal["l1.5", "mse"] = TrainingSettings.loss
     activation: Literal["tanh", "relu", "gelu", "relu-tanh"] | None = Field(
         None, description="None: the system's (GET /systems)"
@@ -348,8 +376,8 @@ class TrainingCreate(Strict):
         description="around the networks: the system's own controller (wheelbot: its deployed LQR plus the networks' "
         "residual clipped to 0.1 N m, every 6 ms) or the plain AMPC at the OCP's dt",
     )
-    validation_instances: int = Field(20, ge=0, le=1000, description="random plant instances, (b) and (c)")
-    validation_states: int = Field(10, ge=0, le=1000, description="random initial states on the nominal plant")
+    validation_instances: JsonInt = Field(20, ge=0, le=1000, description="random plant instances, (b) and (c)")
+    validation_states: JsonInt = Field(10, ge=0, le=1000, description="random initial states on the nominal plant")
     follow: bool = Field(
         False, description="on a running job: retrain as new shards commit, one model version per round"
     )
@@ -448,16 +476,16 @@ class StudyCreate(Strict):
         description="MPC parameters of the system, each named once, lower < initial < upper (else 422)",
     )
     strategy: Strategy = "turbo"
-    seed: int = Field(0, ge=0, le=INT32_MAX)
+    seed: JsonInt = Field(0, ge=0, le=INT32_MAX)
     length_init: float | None = Field(
         None,
         gt=0,
         le=1.6,
         description="TuRBO's initial base length; default: the system's",
     )
-    success_tolerance: int = Field(3, ge=1, le=100)
-    failure_tolerance: int | None = Field(
-        None, ge=1, le=100, description="non-improvements that halve L; default: the system's, else ceil(max(4, d))"
+    success_tolerance: JsonInt = Field(3, ge=1, le=100)
+    failure_tolerance: Bounded(1, 100) | None = Field(
+        None, description="non-improvements that halve L; default: the system's, else ceil(max(4, d))"
     )
     noise_max: float = Field(0.1, gt=0, le=10)
     failure_reward: float | None = Field(
@@ -504,14 +532,20 @@ class TellReward(Strict):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     reward: float = Field(description="the episode's reward (finite)", examples=[0.82])
-    failed: Literal[False] = False
     request_id: RequestId = None
 
 
 class TellFailed(Strict):
     """An episode that crashed: recorded with the study's failure reward."""
 
-    failed: Literal[True]
+    @field_validator("failed")
+    @classmethod
+    def _crashed(cls, failed: bool) -> bool:
+        if not failed:
+            raise ValueError("a tell without a crash gives the reward instead")
+        return failed
+
+    failed: StrictBool = Field(json_schema_extra={"const": True}, description="true: the episode crashed")
     reason: str | None = Field(None, max_length=2000, description="what happened, for people")
     request_id: RequestId = None
 

@@ -19,7 +19,8 @@ def openapi() -> dict:
 
 
 def _success_schema(operation: dict) -> dict:
-    (code,) = [c for c in operation["responses"] if c.startswith("2")]
+    # a create answers 201, or 200 for a repeat of its Idempotency-Key: the same type
+    code = min(c for c in operation["responses"] if c.startswith("2"))
     return operation["responses"][code]["content"]["application/json"]["schema"]
 
 

@@ -23,6 +23,11 @@ Id = Annotated[str, Path(pattern=ID_PATTERN, description="an id as the API gave 
 Number = Annotated[int, Path(ge=0, le=INT32_MAX, description="a number within its parent, from 0")]
 
 
+def repeated(model: type) -> dict[int, dict]:
+    """The 200 of a create operation: a repeat with its Idempotency-Key answers the first record."""
+    return {200: {"model": model, "description": "a repeat of an Idempotency-Key: the first record"}}
+
+
 def link(operation_id: str, **parameters: str) -> dict[str, dict]:
     """An OpenAPI link from a response to ``operation_id`` with ``parameters`` (runtime
     expressions, e.g. ``$response.body#/id``): how a generated client or a fuzzer goes on."""

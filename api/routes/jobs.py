@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from api.errors import problems
-from api.routes import Id, IdempotencyKey, Limit, Offset, Service, link
+from api.routes import Id, IdempotencyKey, Limit, Offset, Service, link, repeated
 from api.schemas import JobCreate, JobOut, Page
 from services.job_store import as_utc
 from services.models import JobRow, RunState
@@ -65,6 +65,7 @@ def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -
         201: {
             "links": {**link("getJob", job_id="$response.body#/id"), **link("cancelJob", job_id="$response.body#/id")}
         },
+        **repeated(JobOut),
         **problems(404, 409),
     },
 )

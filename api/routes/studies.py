@@ -11,7 +11,7 @@ from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import PlainTextResponse
 
 from api.errors import problems
-from api.routes import Id, IdempotencyKey, Limit, Number, Offset, link
+from api.routes import Id, IdempotencyKey, Limit, Number, Offset, link, repeated
 from api.schemas import (
     AskIn,
     AskOut,
@@ -111,6 +111,7 @@ def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
         201: {
             "links": {**link("getStudy", study_id="$response.body#/id"), **link("ask", study_id="$response.body#/id")}
         },
+        **repeated(StudyOut),
         **problems(404, 409),
     },
 )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 
 from api.errors import problems
-from api.routes import Id, IdempotencyKey, Limit, Offset, Service, link
+from api.routes import Id, IdempotencyKey, Limit, Offset, Service, link, repeated
 from api.schemas import Page, TrainingCreate, TrainingOut, TrainingProgress
 from services.job_store import as_utc
 from services.models import RunState, TrainingRow
@@ -45,6 +45,7 @@ def training_out(service: SynthesisService, row: TrainingRow) -> TrainingOut:
                 **link("cancelTraining", training_id="$response.body#/id"),
             }
         },
+        **repeated(TrainingOut),
         **problems(404, 409),
     },
 )
