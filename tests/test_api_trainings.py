@@ -65,7 +65,8 @@ def test_training_produces_a_model_with_artifacts(client, dataset_id):
     desc = client.get(model["artifacts"]["json"]).json()
     assert AmpcPolicy(card_from_json(desc))([0.0, 3.1, 0.0, 0.0]).shape == (1,)
     assert b"paampc_policy" in client.get(model["artifacts"]["c-source"]).content
-    assert client.get(f"/api/v1/models/{row['model_id']}/artifacts/tflite").status_code == 404
+    unknown = client.get(f"/api/v1/models/{row['model_id']}/artifacts/tflite")  # formats are an enum
+    assert unknown.status_code == 422 and unknown.json()["errors"][0]["field"] == "path.fmt"
     assert row["model_id"] in [m["id"] for m in client.get("/api/v1/models").json()["items"]]
 
 
