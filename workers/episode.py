@@ -12,6 +12,7 @@ import numpy as np
 from workers.ocp import ParametricOcp, rk4_step
 from workers.solve import SUCCESS_STATUSES, OcpSolution, call_solver, solve_along, solve_ocp
 from workers.systems.base import System
+from workers.systems.defaults import EpisodeNoise
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """state (nx,) → input (nu,)."""
@@ -84,15 +85,24 @@ def run_episode(
     duration: float,
     reference: Callable[[float], np.ndarray] | None = None,
     stop: Callable[[np.ndarray], bool] | None = None,
+    noise: EpisodeNoise | None = None,
+    rng: np.random.Generator | None = None,
 ) -> Episode:
     """Run ``policy`` on ``plant`` from x0 for ``duration`` seconds, inputs clipped to bounds.
 
     reference(t) → (nx,) setpoint at time t [s]: the policy is given x − reference(t), the
     error state (a system's cyclic coordinates, shifted). stop(x) → True ends the run there.
+    noise: measurement noise on the state the policy is given and input noise on what the plant
+    gets, drawn from ``rng`` (required with it); stop and the recorded states stay the true ones.
+    The recorded inputs are the applied (noisy, clipped) ones.
     """
     sys = plant.system
     n_steps = round(duration / plant.control_dt)
     lo, hi = np.asarray(sys.u_min), np.asarray(sys.u_max)
+    meas_std = np.asarray(noise.measurement_std if noise else (), dtype=float)
+    input_std = np.asarray(noise.input_std if noise else (), dtype=float)
+    if (meas_std.size or input_std.size) and rng is None:
+        raise ValueError("a noisy episode needs its rng")
     xs = [np.asarray(x0, dtype=float)]
     refs = [] if reference is None else [np.asarray(reference(0.0), dtype=float)]
     us = []
@@ -104,8 +114,12 @@ def run_episode(
     for k in range(n_steps):
         if stop is not None and stop(xs[-1]):
             return finish(False, True)
-        seen = xs[-1] if reference is None else xs[-1] - refs[-1]
-        u = np.clip(np.asarray(policy(seen), dtype=float).ravel(), lo, hi)
+        measured = xs[-1] + rng.normal(0.0, meas_std) if meas_std.size else xs[-1]  # type: ignore[union-attr]
+        seen = measured if reference is None else measured - refs[-1]
+        u = np.asarray(policy(seen), dtype=float).ravel()
+        if input_std.size:
+            u = u + rng.normal(0.0, input_std)  # type: ignore[union-attr]
+        u = np.clip(u, lo, hi)
         x_next = plant.step(xs[-1], u)
         us.append(u)
         xs.append(x_next)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from workers.episode import Episode, Plant, Policy, run_episode
+from workers.systems.defaults import EpisodeNoise
 
 
 @dataclass(frozen=True)
@@ -57,8 +58,24 @@ class EpisodeTask(ABC):
         return {}
 
     def run(
-        self, plant: Plant, policy: Policy, x0: np.ndarray | None = None, duration_s: float | None = None
+        self,
+        plant: Plant,
+        policy: Policy,
+        x0: np.ndarray | None = None,
+        duration_s: float | None = None,
+        noise: EpisodeNoise | None = None,
+        rng: np.random.Generator | None = None,
     ) -> Episode:
-        """One episode of ``policy`` on ``plant`` (default start and length: the task's)."""
+        """One episode of ``policy`` on ``plant`` (default start and length: the task's).
+
+        noise (drawn from ``rng``): the start spread uniformly around x0, measurement and input
+        noise along the run (see :func:`workers.episode.run_episode`); None: deterministic."""
         start = self.initial_state() if x0 is None else np.asarray(x0, dtype=float)
-        return run_episode(plant, policy, start, duration_s or self.duration_s, self.reference(), self.stop())
+        if noise is not None and noise.initial_spread:
+            if rng is None:
+                raise ValueError("a noisy episode needs its rng")
+            spread = np.asarray(noise.initial_spread, dtype=float)
+            start = start + rng.uniform(-spread, spread)
+        return run_episode(
+            plant, policy, start, duration_s or self.duration_s, self.reference(), self.stop(), noise, rng
+        )

@@ -19,7 +19,7 @@ import numpy as np
 
 from workers.errors import SystemRegistrationError, UnknownSystemError
 from workers.systems.base import OcpSettings, Parameter, SamplingRegion, System
-from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
+from workers.systems.defaults import BenchmarkSizes, EpisodeNoise, NetworkDefaults, StudyDefaults
 
 ENTRY_POINT_GROUP = "paampc.systems"
 
@@ -43,6 +43,7 @@ def check_system(cls: type, name: str) -> None:
         "networks": NetworkDefaults,
         "study": StudyDefaults,
         "benchmark": BenchmarkSizes,
+        "episode_noise": EpisodeNoise,
     }
     for attr, kind in typed.items():
         if not isinstance(getattr(system, attr, None), kind):
@@ -64,6 +65,7 @@ def check_system(cls: type, name: str) -> None:
         raise SystemRegistrationError(name, problems)
     if any(not lo < hi for lo, hi in zip(system.u_min, system.u_max, strict=True)):
         problems.append("u_min must lie below u_max")
+    problems += system.episode_noise.check(system.nx, system.nu)
     try:
         system.default_region.validate(system.state_names)
     except Exception as exc:

@@ -14,7 +14,7 @@ import numpy as np
 
 from workers.errors import InvalidInputError
 from workers.model_card import AmpcStructure, PolicyStructure
-from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
+from workers.systems.defaults import BenchmarkSizes, EpisodeNoise, NetworkDefaults, StudyDefaults
 
 if TYPE_CHECKING:
     from workers.tasks import EpisodeTask
@@ -160,6 +160,9 @@ class System(ABC):
     """The networks a training gets where its request leaves them unset."""
     study: StudyDefaults
     """A study's settings where its request leaves them unset."""
+    episode_noise: EpisodeNoise = EpisodeNoise()
+    """The randomness of one of its robots' episodes, which a simulated robot applies unless
+    told to run deterministically; the default: none."""
     benchmark: BenchmarkSizes
     """Sizes of ``bench/synthesis.py`` for the system."""
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from workers.episode import Episode
 from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
-from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
+from workers.systems.defaults import BenchmarkSizes, EpisodeNoise, NetworkDefaults, NetworkSettings, StudyDefaults
 from workers.tasks import EpisodeOutcome, EpisodeTask
 
 G = 9.81
@@ -68,6 +68,16 @@ class Cartpole(System):
     )
     # paper: L_init = 0.4; a crash scores like a failed swing-up (reward 0)
     study = StudyDefaults(length_init=0.4, failure_tolerance=None, failure_reward=0.0)
+    # A lab cartpole's randomness (values are our estimates, not the paper's): the cart is put
+    # back at the track centre by hand (±2 cm) with the pole hanging nearly still (±3°, small
+    # rates); 4096-count encoders give 1.5 mrad and 0.1 mm, velocities are filtered differences
+    # (std 0.01 m/s, 0.03 rad/s at 10 Hz); the PWM amplifier and the motor's cogging put about
+    # 0.2 V of noise on the commanded voltage.
+    episode_noise = EpisodeNoise(
+        initial_spread=(0.02, 0.05, 0.02, 0.05),
+        measurement_std=(1e-4, 1.5e-3, 0.01, 0.03),
+        input_std=(0.2,),
+    )
     benchmark = BenchmarkSizes(
         samples=80,
         fd_samples=60,

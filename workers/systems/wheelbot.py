@@ -28,7 +28,7 @@ from workers.episode import Episode
 from workers.model_card import LqrResidualStructure, StateFeedback
 from workers.policy import feedback_input
 from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
-from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
+from workers.systems.defaults import BenchmarkSizes, EpisodeNoise, NetworkDefaults, NetworkSettings, StudyDefaults
 from workers.tasks import EpisodeOutcome, EpisodeTask
 
 G0 = 9.81
@@ -286,6 +286,16 @@ class Wheelbot(System):
     # R / (1 − R) > −1 of every run that stays up (see episode_reward); L_init is not given for
     # it, so BoTorch's 0.8
     study = StudyDefaults(length_init=0.8, failure_tolerance=3, failure_reward=-1.0)
+    # The Mini Wheelbot's randomness (our estimates from its sensors, not the paper's figures): it
+    # is released by hand near upright (±0.02 rad of roll and pitch, ±0.05 rad of yaw, small
+    # rates); the IMU's attitude estimate is good to about 2 mrad and the gyro's rates to
+    # 0.02 rad/s, yaw (integrated gyro) to 5 mrad; the wheel encoders give 1 mrad and, by
+    # differences at 6 ms, 0.05 rad/s; the motors' torque ripple is about 0.005 N m (1.5 % of 0.35).
+    episode_noise = EpisodeNoise(
+        initial_spread=(0.05, 0.02, 0.02, 0.05, 0.05, 0.05, 0.0, 0.0, 0.0, 0.0),
+        measurement_std=(5e-3, 2e-3, 2e-3, 0.02, 0.02, 0.02, 1e-3, 1e-3, 0.05, 0.05),
+        input_std=(5e-3, 5e-3),
+    )
     # a sample takes seconds: small phases
     benchmark = BenchmarkSizes(
         samples=8,
