@@ -1,4 +1,4 @@
-"""The OCP in closed loop, and ∂u*/∂θ against finite differences of re-solves."""
+"""The OCP in closed loop, and ∂u*/∂θ and ∂u*/∂x0 against finite differences of re-solves."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from workers.episode import MpcPolicy, Plant, run_episode
 from workers.sample import FD_TOLERANCE, SampleStatus, solve_sample
-from workers.sensitivity import compute_sensitivities, finite_difference_check
+from workers.sensitivity import compute_sensitivities, finite_difference_check, finite_difference_check_x0
 from workers.solve import resolve_warm, solve_ocp
 from workers.systems.cartpole import EPISODE_TRACK_LIMIT, UPRIGHT_BAND, episode_reward, wrap_angle
 
@@ -42,10 +42,11 @@ def test_sensitivities_match_finite_differences_on_95_percent(cartpole, cartpole
         if res.status is SampleStatus.OK:
             assert res.du_dtheta is not None and np.all(np.isfinite(res.du_dtheta))
             assert res.du_dtheta.shape == (cartpole.ocp_settings.horizon, 1, 5)
+            assert res.du0_dx0.shape == (1, 4) and np.all(np.isfinite(res.du0_dx0))
             assert res.kkt_residual is not None and res.kkt_residual < 1e-4  # IPOPT's compl_inf_tol
-            errors.append(res.fd_max_rel_error)
+            errors.append(max(res.fd_max_rel_error, res.fd_x0_max_rel_error))
         else:
-            assert res.du_dtheta is None
+            assert res.du_dtheta is None and res.du0_dx0 is None
     assert len(errors) >= 15
     assert np.mean(np.array(errors) <= FD_TOLERANCE) >= 0.95
 
@@ -66,6 +67,21 @@ def test_sensitivity_is_nonzero_off_the_bounds_and_checked(cartpole, cartpole_oc
     k = int(np.argmax(np.where(interior, np.abs(sens.du_dtheta[:, 0, 1]), 0.0)))
     wrong[k, 0, 1] *= 1.5
     assert finite_difference_check(cartpole_ocp, sol, wrong).max_rel_error > 0.1
+
+
+def test_initial_state_sensitivity_from_the_same_factorisation_matches_finite_differences(cartpole, cartpole_ocp):
+    sol = solve_ocp(cartpole_ocp, np.array([-0.17, -0.35, 0.01, 1.07]), cartpole.theta_nominal)
+    sens = compute_sensitivities(cartpole_ocp, sol)
+    assert sens.regular and sens.du_dx0.shape == (cartpole.ocp_settings.horizon, 1, 4)
+    u = cartpole_ocp.layout.split(sol.w)[1][:, 0]
+    interior = np.abs(u) < 8.9
+    assert np.max(np.abs(sens.du_dx0[interior, 0, :])) > 1.0  # the MPC's feedback: N per m, rad, m/s, rad/s
+    np.testing.assert_array_equal(sens.du_dx0[~interior & (np.abs(u) > 9 - 1e-6), 0, :], 0.0)
+    assert finite_difference_check_x0(cartpole_ocp, sol, sens.du_dx0).max_rel_error < FD_TOLERANCE
+    wrong = sens.du_dx0.copy()
+    k = int(np.argmax(np.where(interior, np.abs(sens.du_dx0[:, 0, 1]), 0.0)))
+    wrong[k, 0, 1] *= 1.5  # ∂u_k/∂φ0 off by half
+    assert finite_difference_check_x0(cartpole_ocp, sol, wrong).max_rel_error > 0.1
 
 
 def test_bound_touching_the_unconstrained_optimum_is_flagged_degenerate(cartpole):

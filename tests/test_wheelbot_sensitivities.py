@@ -1,4 +1,4 @@
-"""∂u*/∂θ of the wheelbot's OCP for all 11 parameters against finite differences of re-solves."""
+"""∂u*/∂θ (all 11 parameters) and ∂u*/∂x0 of the wheelbot's OCP against finite differences of re-solves."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from workers.ocp import ParametricOcp
 from workers.sample import FD_TOLERANCE, SampleStatus, solve_sample
-from workers.sensitivity import compute_sensitivities, finite_difference_check
+from workers.sensitivity import compute_sensitivities, finite_difference_check, finite_difference_check_x0
 from workers.solve import resolve_warm, solve_ocp
 from workers.systems import get_system
 
@@ -36,6 +36,10 @@ def test_sensitivities_of_all_parameters_match_finite_differences(wheelbot, ocp,
     assert res.du_dtheta.shape == (60, 2, 11) and np.all(np.isfinite(res.du_dtheta))
     assert res.kkt_residual < 1e-4
     assert res.fd_checked and res.fd_max_rel_error <= FD_TOLERANCE  # measured: 7e-5 and 3e-6
+    assert res.du0_dx0.shape == (2, 10) and np.all(np.isfinite(res.du0_dx0))
+    assert res.fd_x0_max_rel_error <= FD_TOLERANCE  # measured: 2e-6 and 9e-5
+    # the first input feeds back on the tilt: N·m per rad (the Sobolev label is not trivial)
+    assert np.max(np.abs(res.du0_dx0[:, 1:3])) > 0.1
     # the first input depends on the parameters (the sensitivity network has something to learn)
     assert np.max(np.abs(res.du_dtheta[0] * wheelbot.theta_bound)) > 1e-3  # N·m across a bound
 
@@ -48,6 +52,9 @@ def test_a_wrong_sensitivity_is_caught_and_a_touched_bound_is_degenerate(wheelbo
     wrong = sens.du_dtheta.copy()
     wrong[0, 0, 1] *= 1.5  # ∂τ_W,0/∂m_B off by half
     assert finite_difference_check(ocp, sol, wrong).max_rel_error > 0.1
+    wrong_x0 = sens.du_dx0.copy()
+    wrong_x0[0, 1, 1] *= 1.5  # ∂τ_R,0/∂φ0 (roll) off by half
+    assert finite_difference_check_x0(ocp, sol, wrong_x0).max_rel_error > 0.1
     # an input bound put exactly at an interior optimum: active with a zero multiplier
     u = ocp.layout.split(sol.w)[1]
     k = int(np.argmax(np.abs(u[:, 0]) < 0.3))

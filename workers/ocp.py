@@ -272,9 +272,11 @@ class ParametricOcp:
 
     @cached_property
     def derivatives(self) -> ca.Function:
-        """(w, p, lam_g) → (∇_w f, J_g, ∇²_ww L, ∇²_wθ L, ∂g/∂θ, g).
+        """(w, p, lam_g) → (∇_w f, J_g, ∇²_ww L, ∇²_wp L, ∂g/∂p, g), p = [x0 | θ].
 
         L = f + lam_gᵀ g (the bound multipliers enter L linearly, so not its second derivatives).
+        The p-columns cover x0 as well as θ, so one factorisation of the KKT matrix gives ∂w*/∂x0
+        beside ∂w*/∂θ (see :attr:`OcpLayout.theta_slice` for the split).
         """
         lam_g = ca.SX.sym("lam_g", self.n_g)
         w, p = self.w_sym, self.p_sym
@@ -282,15 +284,14 @@ class ParametricOcp:
         grad_f = ca.gradient(self.f_expr, w)
         jac_g = ca.jacobian(self.g_expr, w)
         hess, grad_l = ca.hessian(lag, w)
-        # ∂/∂θ of ∇_w L: θ enters p, so differentiate w.r.t. p and keep θ's columns
-        d2_wp = ca.jacobian(grad_l, p)[:, self.layout.theta_slice.start : self.layout.theta_slice.stop]
-        dg_dp = ca.jacobian(self.g_expr, p)[:, self.layout.theta_slice.start : self.layout.theta_slice.stop]
+        d2_wp = ca.jacobian(grad_l, p)
+        dg_dp = ca.jacobian(self.g_expr, p)
         return ca.Function(
             "kkt_derivatives",
             [w, p, lam_g],
             [grad_f, jac_g, hess, d2_wp, dg_dp, self.g_expr],
             ["w", "p", "lam_g"],
-            ["grad_f", "jac_g", "hess", "d2_wtheta", "dg_dtheta", "g"],
+            ["grad_f", "jac_g", "hess", "d2_wp", "dg_dp", "g"],
         )
 
     def rollout(self, x0: np.ndarray, u: np.ndarray, theta: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""One sample of the synthesis: solve the OCP from a state, compute and grade ∂u*/∂θ."""
+"""One sample of the synthesis: solve the OCP from a state, compute and grade ∂u*/∂θ and ∂u*_0/∂x0."""
 
 from __future__ import annotations
 
@@ -9,11 +9,12 @@ from enum import StrEnum
 import numpy as np
 
 from workers.ocp import ParametricOcp
-from workers.sensitivity import compute_sensitivities, finite_difference_check
+from workers.sensitivity import compute_sensitivities, finite_difference_check, finite_difference_check_x0
 from workers.solve import solve_ocp
 
 FD_TOLERANCE = 1e-3
-"""A checked sample agrees with finite differences when its max relative error is at most this."""
+"""A checked sample agrees with finite differences when its max relative errors (in θ and in x0)
+are at most this."""
 
 
 class SampleStatus(StrEnum):
@@ -34,7 +35,9 @@ class SampleStatus(StrEnum):
 class SampleResult:
     """Everything stored for one sample; tensors are None unless the status allows them.
 
-    u_opt: (N, nu) V; x_opt: (N+1, nx); du_dtheta: (N, nu, n_theta), input units per unit of θ.
+    u_opt: (N, nu) V; x_opt: (N+1, nx); du_dtheta: (N, nu, n_theta), input units per unit of θ;
+    du0_dx0: (nu, nx), the first input's sensitivity to the initial state, input units per unit
+    of state (the Sobolev label of the action network).
     """
 
     x0: np.ndarray
@@ -54,8 +57,12 @@ class SampleResult:
     u_opt: np.ndarray | None = None
     x_opt: np.ndarray | None = None
     du_dtheta: np.ndarray | None = None
+    du0_dx0: np.ndarray | None = None
     fd_checked: bool = False
     fd_max_rel_error: float | None = None
+    """Of ∂u*/∂θ over the horizon against central differences in θ."""
+    fd_x0_max_rel_error: float | None = None
+    """Of ∂u*/∂x0 over the horizon against central differences in x0."""
     error: str | None = None
     """Exception text for status ``failed`` caused by an exception."""
 
@@ -63,8 +70,8 @@ class SampleResult:
 def solve_sample(
     ocp: ParametricOcp, x0: np.ndarray, seed: int, check_fd: bool = False, theta: np.ndarray | None = None
 ) -> SampleResult:
-    """Solve from x0 at θ (default θ_nom), compute ∂u*/∂θ, optionally check it by finite
-    differences. Never raises for numerical trouble: it is recorded in the status."""
+    """Solve from x0 at θ (default θ_nom), compute ∂u*/∂θ and ∂u*/∂x0, optionally check both by
+    finite differences. Never raises for numerical trouble: it is recorded in the status."""
     theta = ocp.system.theta_nominal if theta is None else np.asarray(theta, dtype=float)
     x0 = np.asarray(x0, dtype=float)
     try:
@@ -98,9 +105,10 @@ def solve_sample(
         u_opt=us.copy(),
         x_opt=xs.copy(),
         du_dtheta=sens.du_dtheta if sens.regular else None,
+        du0_dx0=sens.du_dx0[0].copy() if sens.regular else None,
     )
     if check_fd and result.du_dtheta is not None:
-        fd = finite_difference_check(ocp, sol, result.du_dtheta)
         result.fd_checked = True
-        result.fd_max_rel_error = fd.max_rel_error
+        result.fd_max_rel_error = finite_difference_check(ocp, sol, result.du_dtheta).max_rel_error
+        result.fd_x0_max_rel_error = finite_difference_check_x0(ocp, sol, sens.du_dx0).max_rel_error
     return result

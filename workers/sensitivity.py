@@ -1,14 +1,17 @@
-"""Parametric sensitivities ∂u*/∂θ of an OCP solution from its KKT system, their degeneracy
-checks, and an independent check against finite differences of warm-started re-solves.
+"""Parametric sensitivities ∂u*/∂θ and ∂u*/∂x0 of an OCP solution from its KKT system, their
+degeneracy checks, and an independent check against finite differences of warm-started re-solves.
 
 At a strict local minimum that satisfies LICQ, strict complementarity and the second-order
 sufficient condition, the solution w*(θ) is differentiable (implicit function theorem on the
 KKT conditions restricted to the active set A):
 
-    [ ∇²_ww L   J_Aᵀ ] [ dw/dθ ]     [ ∇²_wθ L ]
-    [ J_A        0   ] [ dλ/dθ ] = − [ ∂g_A/∂θ ]
+    [ ∇²_ww L   J_Aᵀ ] [ dw/dp ]     [ ∇²_wp L ]
+    [ J_A        0   ] [ dλ/dp ] = − [ ∂g_A/∂p ]
 
-with the variables on active bounds held fixed. The active set is read from the constraint
+with the variables on active bounds held fixed, for every entry of the OCP's parameter vector
+p = [x0 | θ] at once: x0 enters only the initial-state constraint X_0 − x0 = 0, so its columns
+of the right-hand side are those of −I there, and ∂u*/∂x0 costs one more set of right-hand
+sides of the same factorisation, no re-solve. The active set is read from the constraint
 residuals and the multipliers together; a constraint whose residual and multiplier are both
 near zero, so that neither clearly dominates the other, breaks strict complementarity and the
 sample is ``degenerate``.
@@ -16,6 +19,7 @@ sample is ``degenerate``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +42,7 @@ this times the largest (a rank-revealing estimate of σ_min/σ_max)."""
 
 @dataclass
 class SensitivityResult:
-    """∂u*/∂θ of one solution and how trustworthy it is.
+    """∂u*/∂θ and ∂u*/∂x0 of one solution and how trustworthy they are.
 
     du_dtheta: (N, nu, n_theta) array, input units per unit of θ_j (V per kg, …), or None
     when the solution is degenerate or the KKT system could not be solved.
@@ -47,6 +51,9 @@ class SensitivityResult:
     du_dtheta: np.ndarray | None
     dx_dtheta: np.ndarray | None
     """(N+1, nx, n_theta) sensitivities of the optimal state trajectory, or None."""
+    du_dx0: np.ndarray | None
+    """(N, nu, nx) sensitivities of the optimal inputs to the initial state, input units per unit
+    of state x0_i (the feedback gain of the MPC linearised at x0 is −du_dx0[0]), or None."""
     kkt_residual: float
     """Max-norm of the KKT conditions at the solution: stationarity, primal feasibility and
     complementarity."""
@@ -78,11 +85,11 @@ def _classify(residual: np.ndarray, multiplier: np.ndarray) -> tuple[np.ndarray,
 
 
 def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityResult:
-    """∂u*/∂θ (and ∂x*/∂θ) at a converged solution, by one linear solve of the reduced KKT
-    system; no re-solve."""
+    """∂u*/∂θ, ∂x*/∂θ and ∂u*/∂x0 at a converged solution, by one factorisation of the reduced
+    KKT system; no re-solve."""
     lay = ocp.layout
     p = ocp.parameter_vector(sol.x0, sol.theta)
-    grad_f, jac_g, hess, d2_wt, dg_dt, g = (np.asarray(a) for a in ocp.derivatives(sol.w, p, sol.lam_g))
+    grad_f, jac_g, hess, d2_wp, dg_dp, g = (np.asarray(a) for a in ocp.derivatives(sol.w, p, sol.lam_g))
     grad_f, g = grad_f.ravel(), g.ravel()
     lam_g, lam_x, w = sol.lam_g, sol.lam_x, sol.w
 
@@ -144,69 +151,115 @@ def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityRe
                 eig = np.linalg.eigvalsh(0.5 * (rh + rh.T))
                 second_order = bool(eig[0] > 1e-10 * max(1.0, abs(eig[-1])))
 
-    du = dx = None
+    du = dx = du_dx0 = None
     if licq and second_order:
         # the KKT matrix of an OCP is sparse (banded by node): a sparse LU is ~10× faster than
         # a dense solve at n_f + m ≈ 2500
         j_sp = sp.csc_matrix(j_a)
         kkt = sp.bmat([[sp.csc_matrix(h_ff), j_sp.T], [j_sp, None]], format="csc")
-        rhs = -np.vstack([d2_wt[free], dg_dt[rows]])
+        rhs = -np.vstack([d2_wp[free], dg_dp[rows]])  # columns: x0 (nx) | θ (n_theta)
         try:
             sol_dw = spla.splu(kkt).solve(rhs)
         except (RuntimeError, ValueError):  # SuperLU: "Factor is exactly singular"
             sol_dw = None
         if sol_dw is not None and np.all(np.isfinite(sol_dw)):
-            dw = np.zeros((lay.n_w, sol.theta.size))
+            dw = np.zeros((lay.n_w, p.size))
             dw[free] = sol_dw[:n_f]
-            n = lay.horizon
-            du = dw[lay.u_slice].reshape(n, lay.nu, -1)
-            dx = dw[lay.x_slice].reshape(n + 1, lay.nx, -1)
-    return SensitivityResult(du, dx, kkt_residual, licq, strict, second_order, n_active, n_weak)
+            n, th = lay.horizon, lay.theta_slice
+            du_all = dw[lay.u_slice].reshape(n, lay.nu, -1)
+            du, du_dx0 = du_all[:, :, th], du_all[:, :, : th.start]
+            dx = dw[lay.x_slice].reshape(n + 1, lay.nx, -1)[:, :, th]
+    return SensitivityResult(du, dx, du_dx0, kkt_residual, licq, strict, second_order, n_active, n_weak)
 
 
 @dataclass
 class FiniteDifferenceCheck:
-    """Agreement of ∂u*/∂θ with central differences of warm-started re-solves at θ ± h_j e_j."""
+    """Agreement of an analytic sensitivity of u* with central differences of warm-started
+    re-solves at p ± h_j e_j, for one block of the parameter vector (θ or x0)."""
 
-    fd_du_dtheta: np.ndarray | None
-    """(N, nu, n_theta) central-difference sensitivities, or None if a re-solve failed."""
+    fd: np.ndarray | None
+    """(N, nu, n) central-difference sensitivities (n = n_theta or nx), or None if a re-solve failed."""
     max_rel_error: float
     """max over entries of |S − FD| / max(|FD|, scale_j); inf if a re-solve failed."""
     steps: np.ndarray
-    """h_j per parameter."""
+    """h_j per perturbed entry, in its unit."""
 
 
-def sensitivity_scale(ocp: ParametricOcp) -> np.ndarray:
-    """scale_j: the sensitivity that moves an input by 1% of its range across θ_j's bound,
-    0.01 · (u_max − u_min) / (2 · bound_j), per parameter: (n_theta,) array.
+def sensitivity_scale(ocp: ParametricOcp, half_range: np.ndarray | None = None) -> np.ndarray:
+    """scale_j: the sensitivity that moves an input by 1% of its range across p_j's range,
+    0.01 · (u_max − u_min) / (2 · half_range_j), per entry: (n,) array. ``half_range``: θ's
+    bounds (the default) or the state half-widths of :func:`state_half_range`.
 
     It is the floor of the denominator of the relative error, so entries that are zero in
-    truth (inputs on their bounds, parameters that do not matter at a state) are judged
-    against a physically meaningful size instead of against zero.
+    truth (inputs on their bounds, parameters or states that do not matter at a state) are
+    judged against a physically meaningful size instead of against zero.
     """
     sys = ocp.system
+    half_range = sys.theta_bound if half_range is None else np.asarray(half_range, dtype=float)
     u_range = float(np.max(np.asarray(sys.u_max) - np.asarray(sys.u_min)))
-    return 0.01 * u_range / (2 * sys.theta_bound)
+    return 0.01 * u_range / (2 * half_range)
+
+
+def state_half_range(ocp: ParametricOcp) -> np.ndarray:
+    """(nx,) half-widths of the system's default sampling region, in state units: the size of an
+    initial-state perturbation that the finite-difference steps and scales of x0 refer to."""
+    region = ocp.system.default_region
+    return 0.5 * (np.asarray(region.upper, dtype=float) - np.asarray(region.lower, dtype=float))
+
+
+def _check(
+    ocp: ParametricOcp,
+    sol: OcpSolution,
+    analytic: np.ndarray,
+    half_range: np.ndarray,
+    rel_step: float,
+    perturb: Callable[[int, float], tuple[np.ndarray, np.ndarray]],
+) -> FiniteDifferenceCheck:
+    """Central differences of u* under ``perturb(j, h) → (x0, θ)`` against ``analytic`` (N, nu, n),
+    with steps h_j = rel_step · half_range_j."""
+    steps = rel_step * half_range
+    lay = ocp.layout
+    fd = np.zeros_like(analytic)
+    for j in range(steps.size):
+        us = []
+        for sign in (1.0, -1.0):
+            x0, theta = perturb(j, sign * steps[j])
+            re = resolve_warm(ocp, sol, theta, x0)
+            if not re.converged:
+                return FiniteDifferenceCheck(None, float("inf"), steps)
+            us.append(lay.split(re.w)[1])
+        fd[:, :, j] = (us[0] - us[1]) / (2 * steps[j])
+    denom = np.maximum(np.abs(fd), sensitivity_scale(ocp, half_range)[None, None, :])
+    return FiniteDifferenceCheck(fd, float(np.max(np.abs(analytic - fd) / denom)), steps)
 
 
 def finite_difference_check(
     ocp: ParametricOcp, sol: OcpSolution, du_dtheta: np.ndarray, rel_step: float = 1e-4
 ) -> FiniteDifferenceCheck:
-    """Compare ``du_dtheta`` with central differences: h_j = rel_step · bound_j."""
-    sys = ocp.system
-    steps = rel_step * sys.theta_bound
-    lay = ocp.layout
-    fd = np.zeros_like(du_dtheta)
-    for j in range(sys.n_theta):
-        us = []
-        for sign in (1.0, -1.0):
-            theta = sol.theta.copy()
-            theta[j] += sign * steps[j]
-            re = resolve_warm(ocp, sol, theta)
-            if not re.converged:
-                return FiniteDifferenceCheck(None, float("inf"), steps)
-            us.append(lay.split(re.w)[1])
-        fd[:, :, j] = (us[0] - us[1]) / (2 * steps[j])
-    scale = sensitivity_scale(ocp)
-    denom = np.maximum(np.abs(fd), scale[None, None, :])
-    return FiniteDifferenceCheck(fd, float(np.max(np.abs(du_dtheta - fd) / denom)), steps)
+    """Compare ``du_dtheta`` (N, nu, n_theta) with central differences in θ: h_j = rel_step · bound_j."""
+
+    def perturb(j: int, h: float) -> tuple[np.ndarray, np.ndarray]:
+        theta = sol.theta.copy()
+        theta[j] += h
+        return sol.x0, theta
+
+    return _check(ocp, sol, du_dtheta, ocp.system.theta_bound, rel_step, perturb)
+
+
+def finite_difference_check_x0(
+    ocp: ParametricOcp, sol: OcpSolution, du_dx0: np.ndarray, rel_step: float = 1e-5
+) -> FiniteDifferenceCheck:
+    """Compare ``du_dx0`` (N, nu, nx) with central differences in the initial state:
+    h_i = rel_step · (half-width of the default region in state i).
+
+    The default step is a tenth of θ's: u* curves more across its region in x0 than across θ's
+    bounds (on the wheelbot a yaw step of 2e-4 rad left a truncation error of 9e-3 in ∂u*_5/∂ψ,
+    2e-5 rad left 9e-5, the h² of a central difference), and the re-solves' tolerance keeps the
+    rounding error of the smaller step far below FD_TOLERANCE."""
+
+    def perturb(i: int, h: float) -> tuple[np.ndarray, np.ndarray]:
+        x0 = sol.x0.copy()
+        x0[i] += h
+        return x0, sol.theta
+
+    return _check(ocp, sol, du_dx0, state_half_range(ocp), rel_step, perturb)
