@@ -8,7 +8,8 @@ Layout of one dataset under the store root::
 
 A shard is written to a temporary name, fsynced and renamed into place; only then is its
 manifest entry created with O_EXCL. The first commit of a shard index wins; files of losing or
-crashed attempts are orphans that readers never see (Delta Lake's commit protocol in small).
+crashed attempts are orphans that readers never see (Delta Lake's commit protocol in small), and
+the commit that wins removes the orphans of its index that earlier attempts left behind.
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
+import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from workers.errors import DatasetError
@@ -136,20 +139,48 @@ class Dataset:
         name = f"shard-{shard_index:06d}.{uuid.uuid4().hex[:12]}.parquet"
         final = self.shard_dir / name
         tmp = self.shard_dir / f".{name}.tmp"
-        pq.write_table(table, tmp, compression="zstd")
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-        _fsync_dir(self.shard_dir)
-        entry = ManifestEntry(shard_index, name, table.num_rows, final.stat().st_size, summary)
         manifest_path = self.manifest_dir / f"shard-{shard_index:06d}.json"
+        pq.write_table(table, tmp, compression="zstd")
+        try:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            size = tmp.stat().st_size
+            os.replace(tmp, final)
+        except FileNotFoundError:
+            # an attempt that committed meanwhile removed our unfinished file as an orphan
+            if not manifest_path.exists():
+                raise
+            return ManifestEntry(**json.loads(manifest_path.read_text()))
+        _fsync_dir(self.shard_dir)
+        entry = ManifestEntry(shard_index, name, table.num_rows, size, summary)
         if _write_exclusive(manifest_path, json.dumps(entry.__dict__).encode()):
+            self._remove_orphans(shard_index, name)
             return entry
         final.unlink(missing_ok=True)  # another attempt committed first; ours is an orphan
         return ManifestEntry(**json.loads(manifest_path.read_text()))
 
+    def _remove_orphans(self, shard_index: int, committed: str) -> None:
+        """Delete the files of shard ``shard_index`` other than the committed one: finished or
+        unfinished files of crashed, timed-out or losing attempts. Readers never listed them (the
+        manifest decides), so this only frees the disk; an attempt still writing notices in
+        :meth:`commit_shard` that the shard is committed."""
+        prefix = f"shard-{shard_index:06d}."
+        for path in self.shard_dir.iterdir():
+            name = path.name.removeprefix(".")
+            if name.startswith(prefix) and path.name != committed:
+                path.unlink(missing_ok=True)
+
     def shard_path(self, entry: ManifestEntry) -> Path:
         return self.shard_dir / entry.file
+
+    def arrow_dataset(self, entries: dict[int, ManifestEntry] | None = None) -> pads.Dataset:
+        """The committed shard files (or those of ``entries``, a manifest snapshot) in shard order
+        as one ``pyarrow.dataset``: scans read only the columns and row groups they ask for, and
+        only files the manifest names (orphans beside them are never listed)."""
+        entries = self.manifest() if entries is None else entries
+        if not entries:
+            raise DatasetError(str(self.root), "has no committed shards")
+        return pads.dataset([str(self.shard_path(entries[i])) for i in sorted(entries)], format="parquet")
 
     def read_table(self, entries: dict[int, ManifestEntry] | None = None) -> pa.Table:
         """All committed rows (or those of ``entries``, a manifest snapshot), in shard order."""
@@ -158,3 +189,13 @@ class Dataset:
             raise DatasetError(str(self.root), "has no committed shards")
         tables = [pq.read_table(self.shard_path(entries[i])) for i in sorted(entries)]
         return pa.concat_tables(tables)
+
+
+def column_matrix(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
+    """(rows, size) float64 array of a column of fixed-size rows without nulls: a plain
+    ``fixed_size_list`` or a ``fixed_shape_tensor`` (each row raveled row-major, as written)."""
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    if isinstance(column, pa.ExtensionArray):
+        column = column.storage
+    return np.asarray(column.flatten(), dtype=float).reshape(len(column), column.type.list_size)

@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.compute as pc
+import pyarrow.dataset as pads
 
-from services.dataset_store import Dataset
+from services.dataset_store import Dataset, column_matrix
 from workers.errors import DatasetError, InvalidInputError
 from workers.model_card import (
     ACTIVATIONS,
@@ -139,18 +139,43 @@ class TrainingData:
     """Committed shards read (of all datasets together)."""
 
 
+SCAN_BATCH_ROWS = 8192
+"""Rows per record batch of the training scan: the transient memory of loading is a batch of the
+projected columns (~0.3 MB per 1000 rows of a wheelbot dataset, ~16 MB of a version-1 dataset,
+whose full trajectories must be read to take their first step)."""
+
+
 def _load_one(dataset_dir: Path) -> TrainingData:
+    """The ok rows' x0, u*_0 and ∂u*_0/∂θ of one dataset, streamed batch by batch into arrays of
+    their final size: only those columns (and status) of the committed shard files are read."""
     ds = Dataset(Path(dataset_dir))
     entries = ds.manifest()  # one snapshot: shards committed while we read are left for the next round
     if not entries:
         raise DatasetError(str(dataset_dir), "has no finished shard to train on")
-    table = ds.read_table(entries)
-    ok = table.filter(pc.equal(table.column("status"), "ok"))
-    meta = json.loads(table.schema.metadata[b"paampc"])
-    states = ok.column("x0").combine_chunks().to_numpy_ndarray()
-    u = ok.column("u_opt").combine_chunks().to_numpy_ndarray()[:, 0, :]
-    g = ok.column("du_dtheta").combine_chunks().to_numpy_ndarray()[:, 0, :, :]
-    return TrainingData(states, u, g, meta, table.num_rows, len(entries))
+    arrow = ds.arrow_dataset(entries)
+    meta = json.loads(arrow.schema.metadata[b"paampc"])
+    nx, nu, nt = len(meta["state_names"]), len(meta["input_names"]), len(meta["parameter_names"])
+    # version-1 datasets have no flat first-step columns: the first step leads each row of the
+    # trajectories (row-major (N, nu) and (N, nu, n_theta)), so its first nu and nu·n_theta values
+    flat = "u0" in arrow.schema.names
+    columns = ["x0", "u0", "du0_dtheta"] if flat else ["x0", "u_opt", "du_dtheta"]
+    ok = pads.field("status") == "ok"
+    n_ok = arrow.count_rows(filter=ok)
+    states, u, g = np.empty((n_ok, nx)), np.empty((n_ok, nu)), np.empty((n_ok, nu * nt))
+    start = 0
+    # little readahead: pyarrow's default (16 batches of 4 files) would hold ~1 GB of a version-1
+    # dataset's trajectories at once
+    batches = arrow.to_batches(
+        columns=columns, filter=ok, batch_size=SCAN_BATCH_ROWS, batch_readahead=2, fragment_readahead=2
+    )
+    for batch in batches:
+        stop = start + batch.num_rows
+        states[start:stop] = column_matrix(batch.column(0))
+        u[start:stop] = column_matrix(batch.column(1))[:, :nu]
+        g[start:stop] = column_matrix(batch.column(2))[:, : nu * nt]
+        start = stop
+    n_rows = sum(e.n_rows for e in entries.values())
+    return TrainingData(states, u, g.reshape(n_ok, nu, nt), meta, n_rows, len(entries))
 
 
 def load_training_data(dataset_dirs: Path | list[Path]) -> TrainingData:

@@ -57,14 +57,56 @@ def test_commit_is_exclusive_and_orphans_are_invisible(shard, tmp_path):
     table, summary = shard
     ds = Dataset(tmp_path / "d")
     ds.create_or_verify("t", SPEC)
+    # earlier attempts of shard 1 that crashed before committing: one mid-write, one after its rename
+    (ds.shard_dir / ".shard-000001.crashed.parquet.tmp").write_bytes(b"partial")
+    (ds.shard_dir / "shard-000001.renamed.parquet").write_bytes(b"never committed")
     first = ds.commit_shard(1, table, summary.to_json())
+    assert [p.name for p in ds.shard_dir.iterdir()] == [first.file]  # the commit removed them
     second = ds.commit_shard(1, table.slice(0, 1), summary.to_json())  # a late duplicate attempt
     assert second == first
     assert len(list(ds.shard_dir.glob("*.parquet"))) == 1
     (ds.shard_dir / ".shard-000002.crashed.parquet.tmp").write_bytes(b"partial")  # a crash mid-write
-    (ds.shard_dir / "shard-000002.orphan.parquet").write_bytes(b"never committed")
+    pq.write_table(table, ds.shard_dir / "shard-000002.orphan.parquet")  # readable, never committed
     assert list(ds.manifest()) == [1]
     assert ds.read_table().num_rows == 3
+    assert ds.arrow_dataset().count_rows() == 3 and ds.arrow_dataset().files == [str(ds.shard_path(first))]
+
+
+def test_flat_first_step_columns_read_without_extension_types(shard, tmp_path):
+    """pandas, DuckDB and polars read u0, du0_dtheta and du0_dx0 as plain lists of doubles equal to
+    the first step of the tensors (and the sensitivity rows of non-ok samples are null)."""
+    import duckdb
+    import polars as pl
+
+    table, _ = shard
+    path = tmp_path / "s.parquet"
+    pq.write_table(table, path)
+    back = pq.read_table(path)
+    assert json.loads(back.schema.metadata[b"paampc"])["schema_version"] == 2
+    for name, shape in (("u0", [1]), ("du0_dtheta", [1, 5]), ("du0_dx0", [1, 4])):
+        field = back.schema.field(name)
+        assert field.type == pa.list_(pa.float64(), int(np.prod(shape)))
+        assert json.loads(field.metadata[b"shape"]) == shape
+    ok = [s == "ok" for s in back.column("status").to_pylist()]
+    assert any(ok)
+    u = back.column("u_opt").combine_chunks().to_numpy_ndarray()[:, 0, :]
+    du = back.column("du_dtheta").combine_chunks()
+
+    frame = back.to_pandas()
+    np.testing.assert_array_equal(np.stack(frame["u0"]), u)
+    polars = pl.read_parquet(path, columns=["status", "u0", "du0_dtheta", "du0_dx0"])
+    assert polars.schema["du0_dtheta"] == pl.Array(pl.Float64, 5)
+    duck = duckdb.sql(f"SELECT status, u0, du0_dtheta, du0_dx0 FROM '{path}' ORDER BY sample_index").fetchall()
+    for i, is_ok in enumerate(ok):
+        np.testing.assert_array_equal(polars["u0"][i].to_numpy(), u[i])
+        assert duck[i][1] == u[i].tolist()
+        if is_ok:
+            first = du[i].to_numpy()[0].ravel()
+            np.testing.assert_array_equal(np.asarray(frame["du0_dtheta"][i]), first)
+            np.testing.assert_array_equal(polars["du0_dtheta"][i].to_numpy(), first)
+            assert duck[i][2] == first.tolist() and len(duck[i][3]) == 4
+        else:
+            assert frame["du0_dx0"][i] is None and polars["du0_dx0"][i] is None and duck[i][3] is None
 
 
 def test_dataset_spec_mismatch_is_refused(tmp_path):

@@ -7,6 +7,7 @@ import subprocess
 from dataclasses import replace
 
 import numpy as np
+import pyarrow.compute as pc
 import pytest
 
 from services.dataset_store import Dataset
@@ -47,6 +48,35 @@ SMALL_NETS = TrainingSettings(
 @pytest.fixture(scope="module")
 def model(dataset_dir):
     return train(load_training_data(dataset_dir), SMALL_NETS)
+
+
+def test_loader_streams_the_first_steps_of_committed_ok_rows_of_either_layout(dataset_dir, tmp_path):
+    """The flat columns (layout 2) and the first step of the trajectories (layout 1, written before
+    them) give the same arrays, those of the ok rows in shard order; orphans are not read."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    data = load_training_data(dataset_dir)
+    table = Dataset(dataset_dir).read_table()
+    ok = table.filter(pc.equal(table.column("status"), "ok"))
+    np.testing.assert_array_equal(data.states, ok.column("x0").combine_chunks().to_numpy_ndarray())
+    np.testing.assert_array_equal(data.u0, ok.column("u_opt").combine_chunks().to_numpy_ndarray()[:, 0])
+    np.testing.assert_array_equal(data.g0, ok.column("du_dtheta").combine_chunks().to_numpy_ndarray()[:, 0])
+    assert data.n_rows_total == table.num_rows and data.n_shards == 2
+
+    old = Dataset(tmp_path / "v1")
+    old.create_or_verify("train", JobSpec.from_json(Dataset(dataset_dir).spec()))
+    for i, entry in Dataset(dataset_dir).manifest().items():
+        shard = pq.read_table(Dataset(dataset_dir).shard_path(entry))
+        meta = {**json.loads(shard.schema.metadata[b"paampc"]), "schema_version": 1}
+        v1 = shard.drop_columns(["u0", "du0_dtheta", "du0_dx0", "fd_x0_max_rel_error"])
+        old.commit_shard(i, v1.replace_schema_metadata({"paampc": json.dumps(meta)}), entry.summary)
+    pq.write_table(table, old.shard_dir / "shard-000002.crashed.parquet")  # an orphan: never read
+    legacy = load_training_data(old.root)
+    for name in ("states", "u0", "g0"):
+        np.testing.assert_array_equal(getattr(legacy, name), getattr(data, name))
+    assert legacy.n_rows_total == table.num_rows
 
 
 def test_training_reads_only_ok_rows_and_converges(dataset_dir, model):

@@ -66,6 +66,12 @@ class SampleResult:
     error: str | None = None
     """Exception text for status ``failed`` caused by an exception."""
 
+    @property
+    def fd_agrees(self) -> bool:
+        """Checked, and both sensitivities (in θ and in x0) agree with finite differences."""
+        errors = (self.fd_max_rel_error, self.fd_x0_max_rel_error)
+        return self.fd_checked and all(e is not None and e <= FD_TOLERANCE for e in errors)
+
 
 def solve_sample(
     ocp: ParametricOcp, x0: np.ndarray, seed: int, check_fd: bool = False, theta: np.ndarray | None = None

@@ -23,11 +23,13 @@ from workers.job import ShardSpec, closed_loop_noise
 from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
 from workers.policy import AmpcPolicy
-from workers.sample import FD_TOLERANCE, SampleResult, SampleStatus, solve_sample
+from workers.sample import SampleResult, SampleStatus, solve_sample
 from workers.systems import get_system
 
-SCHEMA_VERSION = 1
-"""Version of the sample-row layout below; stored in the schema metadata."""
+SCHEMA_VERSION = 2
+"""Version of the sample-row layout below; stored in the schema metadata. 2 added the flat
+first-step columns (u0, du0_dtheta, du0_dx0) and ``fd_x0_max_rel_error``; readers derive u0 and
+du0_dtheta of version-1 datasets from the first step of u_opt and du_dtheta."""
 
 
 @dataclass
@@ -72,6 +74,12 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
     sys = ocp.system
     n, nu, nx, nt = ocp.settings.horizon, sys.nu, sys.nx, sys.n_theta
     f64 = pa.float64()
+
+    def flat(name: str, shape: list[int]) -> pa.Field:
+        # the first step per row as a plain fixed_size_list<double> (no extension type), so pandas,
+        # DuckDB and polars read it as it is; the field's metadata holds its row-major shape
+        return pa.field(name, pa.list_(f64, int(np.prod(shape))), metadata={"shape": json.dumps(shape)})
+
     fields = [
         pa.field("job_id", pa.string(), nullable=False),
         pa.field("shard_index", pa.int32(), nullable=False),
@@ -81,6 +89,9 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         pa.field("u_opt", pa.fixed_shape_tensor(f64, [n, nu])),
         pa.field("x_opt", pa.fixed_shape_tensor(f64, [n + 1, nx])),
         pa.field("du_dtheta", pa.fixed_shape_tensor(f64, [n, nu, nt])),
+        flat("u0", [nu]),
+        flat("du0_dtheta", [nu, nt]),
+        flat("du0_dx0", [nu, nx]),
         pa.field("cost", f64),
         pa.field("status", pa.string(), nullable=False),
         pa.field("ipopt_status", pa.string(), nullable=False),
@@ -96,6 +107,7 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         pa.field("n_weakly_active", pa.int32()),
         pa.field("fd_checked", pa.bool_(), nullable=False),
         pa.field("fd_max_rel_error", f64),
+        pa.field("fd_x0_max_rel_error", f64),
         pa.field("error", pa.string()),
     ]
     job = spec.job
@@ -120,8 +132,8 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
     return pa.schema(fields, metadata={"paampc": json.dumps(meta)})
 
 
-def _tensor_column(values: list[np.ndarray | None], typ: pa.FixedShapeTensorType) -> pa.ExtensionArray:
-    size = int(np.prod(typ.shape))
+def _flat_column(values: list[np.ndarray | None], size: int) -> pa.FixedSizeListArray:
+    """Rows of ``size`` doubles (each value raveled row-major); None is a null row."""
     flat = np.zeros((len(values), size))
     mask = np.zeros(len(values), dtype=bool)
     for i, v in enumerate(values):
@@ -129,8 +141,11 @@ def _tensor_column(values: list[np.ndarray | None], typ: pa.FixedShapeTensorType
             mask[i] = True
         else:
             flat[i] = np.asarray(v, dtype=float).ravel()
-    storage = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel(), pa.float64()), size, mask=pa.array(mask))
-    return pa.ExtensionArray.from_storage(typ, storage)
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel(), pa.float64()), size, mask=pa.array(mask))
+
+
+def _tensor_column(values: list[np.ndarray | None], typ: pa.FixedShapeTensorType) -> pa.ExtensionArray:
+    return pa.ExtensionArray.from_storage(typ, _flat_column(values, int(np.prod(typ.shape))))
 
 
 def rows_to_table(schema: pa.Schema, spec: ShardSpec, results: list[SampleResult]) -> pa.Table:
@@ -144,6 +159,13 @@ def rows_to_table(schema: pa.Schema, spec: ShardSpec, results: list[SampleResult
     }
     for name in ("x0", "u_opt", "x_opt", "du_dtheta"):
         cols[name] = _tensor_column([getattr(r, name) for r in results], schema.field(name).type)
+    first_steps = {
+        "u0": [None if r.u_opt is None else r.u_opt[0] for r in results],
+        "du0_dtheta": [None if r.du_dtheta is None else r.du_dtheta[0] for r in results],
+        "du0_dx0": [r.du0_dx0 for r in results],
+    }
+    for name, values in first_steps.items():
+        cols[name] = _flat_column(values, schema.field(name).type.list_size)
     scalar = [f.name for f in schema if f.name not in cols]
     for name in scalar:
         values = [getattr(r, name) for r in results]
@@ -209,10 +231,7 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
         n_rows=len(results),
         status_counts=counts,
         fd_checked=sum(r.fd_checked for r in results),
-        fd_passed=sum(
-            bool(r.fd_checked and r.fd_max_rel_error is not None and r.fd_max_rel_error <= FD_TOLERANCE)
-            for r in results
-        ),
+        fd_passed=sum(r.fd_agrees for r in results),
         compute_time_s=time.perf_counter() - t0,
         solve_time_s=sum(r.solve_time_s for r in results),
         starts_used=sum(r.starts_used for r in results),
