@@ -201,29 +201,77 @@ def load_training_data(dataset_dirs: Path | list[Path]) -> TrainingData:
     )
 
 
-def mirror_images(
-    states: np.ndarray,
-    u0: np.ndarray,
-    g0: np.ndarray,
-    system,
-    rng: np.random.Generator,
-    region: tuple[tuple[float, ...], tuple[float, ...]],
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The samples followed by their images under each of the system's symmetries S:
-    states S s, inputs S_u u*, sensitivities S_u ∂u*/∂θ (θ itself does not change), with the
-    free states redrawn uniformly in ``region`` (lower, upper) in the images.
-    states (M, nx), u0 (M, nu), g0 (M, nu, n_theta) → ((1 + n_sym)·M, ...) arrays."""
-    xs, us, gs = [states], [u0], [g0]
-    lo, hi = np.asarray(region[0], dtype=float), np.asarray(region[1], dtype=float)
-    for state_signs, input_signs in system.symmetries:
-        sx, su = np.asarray(state_signs, dtype=float), np.asarray(input_signs, dtype=float)
-        x = states * sx
-        for i in system.free_states:
-            x[:, i] = rng.uniform(lo[i], hi[i], len(x))
-        xs.append(x)
-        us.append(u0 * su)
-        gs.append(g0 * su[None, :, None])
-    return np.concatenate(xs), np.concatenate(us), np.concatenate(gs)
+class MirroredSamples:
+    """Training samples followed by their images under each of the system's symmetries S, as
+    virtual rows built on demand: row k·M + b is sample b under symmetry k (k = 0: itself), with
+    states S s, inputs S_u u*, sensitivities S_u ∂u*/∂θ (θ itself does not change) and the free
+    states redrawn uniformly in the region. Nothing of size (1 + n_sym)·M is ever materialised:
+    at the paper's 3.5 M wheelbot rows the images alone would be 3.4 GB.
+
+    states, u0, g0: (R, nx), (R, nu), (R, nu, n_theta) arrays of which ``index`` (M,) picks the
+    samples (default all R), so a split needs no copy; ``rows`` (idx) → arrays of len(idx) rows.
+    """
+
+    def __init__(
+        self,
+        states: np.ndarray,
+        u0: np.ndarray,
+        g0: np.ndarray,
+        system: System,
+        rng: np.random.Generator,
+        region: tuple[tuple[float, ...], tuple[float, ...]],
+        symmetric: bool = True,
+        index: np.ndarray | None = None,
+    ) -> None:
+        self.states, self.u0, self.g0 = states, u0, g0
+        self.index = np.arange(len(states)) if index is None else np.asarray(index)
+        self.n = len(self.index)
+        syms = system.symmetries if symmetric else ()
+        self.state_signs = np.array([np.ones(system.nx)] + [s for s, _ in syms], dtype=float)
+        self.input_signs = np.array([np.ones(u0.shape[1])] + [u for _, u in syms], dtype=float)
+        self.free_states = list(system.free_states) if syms else []
+        lo, hi = np.asarray(region[0], dtype=float), np.asarray(region[1], dtype=float)
+        # per image the free states' redraws, (n_sym, n_free, M): 8 bytes per image and free state
+        self.free_values = np.array(
+            [[rng.uniform(lo[i], hi[i], self.n) for i in self.free_states] for _ in syms]
+        ).reshape(len(syms), len(self.free_states), self.n)
+
+    def __len__(self) -> int:
+        return len(self.state_signs) * self.n
+
+    def rows(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(states (m, nx), u0 (m, nu), g0 (m, nu, n_theta)) of virtual rows ``idx`` (m,)."""
+        k, b = np.divmod(np.asarray(idx), self.n)
+        rows = self.index[b]
+        x = self.states[rows] * self.state_signs[k]
+        image = k > 0
+        for j, i in enumerate(self.free_states):
+            x[image, i] = self.free_values[k[image] - 1, j, b[image]]
+        su = self.input_signs[k]
+        return x, self.u0[rows] * su, self.g0[rows] * su[:, :, None]
+
+
+class _Moments:
+    """Column means and population standard deviations of rows fed chunk by chunk (Chan et al.'s
+    pairwise update), equal to ``mean(0)``/``std(0)`` of the concatenation up to rounding."""
+
+    def __init__(self) -> None:
+        self.count, self.mean, self.m2 = 0, 0.0, 0.0
+
+    def add(self, rows: np.ndarray) -> None:
+        n, mean = len(rows), rows.mean(0)
+        delta, total = mean - self.mean, self.count + n
+        self.m2 = self.m2 + ((rows - mean) ** 2).sum(0) + delta**2 * self.count * n / total
+        self.mean = self.mean + delta * n / total
+        self.count = total
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.m2 / self.count)
+
+
+STATS_CHUNK_ROWS = 65536
+"""Virtual training rows per chunk of the normalisation pass over :class:`MirroredSamples`."""
 
 
 def _mlp(n_in: int, n_out: int, net: NetworkSettings):
@@ -266,33 +314,34 @@ def _loss(kind: str):
 
 def _fit(
     net_settings: NetworkSettings,
-    x_tr,
-    y_tr,
-    x_va,
-    y_va,
+    n_train: int,
+    batch: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    x_va: np.ndarray,
+    y_va: np.ndarray,
     st: TrainingSettings,
     name: str,
     on_epoch: Callable[[dict], None] | None,
 ):
-    """AdamW with a cosine schedule and early stopping; returns (best model, history)."""
+    """AdamW with a cosine schedule and early stopping over ``n_train`` rows whose (inputs,
+    targets) ``batch`` builds from row indices; returns (best model, history)."""
     import torch
 
-    model = _mlp(x_tr.shape[1], y_tr.shape[1], net_settings)
+    model = _mlp(x_va.shape[1], y_va.shape[1], net_settings)
     opt = torch.optim.AdamW(model.parameters(), lr=net_settings.lr, weight_decay=st.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=st.epochs, eta_min=0.05 * net_settings.lr)
     loss_fn = _loss(st.loss)
-    xt, yt = torch.from_numpy(x_tr), torch.from_numpy(y_tr)
     xv, yv = torch.from_numpy(x_va), torch.from_numpy(y_va)
     gen = torch.Generator().manual_seed(st.seed)
     best, best_state, stale, history = math.inf, None, 0, []
     for epoch in range(st.epochs):
         model.train()
-        perm = torch.randperm(xt.shape[0], generator=gen)
+        perm = torch.randperm(n_train, generator=gen).numpy()
         total = 0.0
-        for i in range(0, xt.shape[0], st.batch_size):
+        for i in range(0, n_train, st.batch_size):
             idx = perm[i : i + st.batch_size]
+            x, y = batch(idx)
             opt.zero_grad()
-            loss = loss_fn(model(xt[idx]), yt[idx])
+            loss = loss_fn(model(torch.from_numpy(x)), torch.from_numpy(y))
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
@@ -300,7 +349,7 @@ def _fit(
         model.eval()
         with torch.no_grad():
             val = float(loss_fn(model(xv), yv))
-        record = {"network": name, "epoch": epoch, "train_loss": total / xt.shape[0], "val_loss": val}
+        record = {"network": name, "epoch": epoch, "train_loss": total / n_train, "val_loss": val}
         history.append(record)
         if on_epoch:
             on_epoch(record)
@@ -411,33 +460,53 @@ def train(
     order = rng.permutation(len(data.states))
     n_val = max(1, round(st.val_fraction * len(data.states)))
     va, tr = order[:n_val], order[n_val:]
-    x_tr, u_tr, g_tr = data.states[tr], data.u0[tr], data.g0[tr]
-    if st.augment and system.symmetries:
-        # after the split: an image of a held-out sample in the training set would leak it
-        region = meta.get("region") or {"lower": system.default_region.lower, "upper": system.default_region.upper}
-        x_tr, u_tr, g_tr = mirror_images(x_tr, u_tr, g_tr, system, rng, (region["lower"], region["upper"]))
-    f_tr, f_va = state_features(x_tr, angles), state_features(data.states[va], angles)
+    # images after the split: an image of a held-out sample in the training set would leak it
+    region = meta.get("region") or {"lower": system.default_region.lower, "upper": system.default_region.upper}
+    bounds = (region["lower"], region["upper"])
+    samples = MirroredSamples(data.states, data.u0, data.g0, system, rng, bounds, st.augment, index=tr)
     structure, control_dt = policy_structure(system, st.structure, meta["dt"])
-    # the labels at the (mirrored) states themselves: u_fb depends on the redrawn free states
-    r_tr, r_va = action_labels(structure, x_tr, u_tr), action_labels(structure, data.states[va], data.u0[va])
-
-    in_mean, in_scale = f_tr.mean(0), f_tr.std(0) + 1e-9
     nu, nt = data.g0.shape[1], data.g0.shape[2]
+
+    def features_and_labels(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # the labels at the (mirrored) states themselves: u_fb depends on the redrawn free states
+        x, u, g = samples.rows(idx)
+        return state_features(x, angles), action_labels(structure, x, u), g.reshape(len(idx), nu * nt)
+
+    # normalisation and the training labels' spread, in one pass over the virtual rows
+    feats, labels_u, labels_g, per_theta = _Moments(), _Moments(), _Moments(), _Moments()
+    for i in range(0, len(samples), STATS_CHUNK_ROWS):
+        f, r, g = features_and_labels(np.arange(i, min(i + STATS_CHUNK_ROWS, len(samples))))
+        feats.add(f)
+        labels_u.add(r.reshape(-1, 1))
+        labels_g.add(g)
+        per_theta.add(g.reshape(-1, nt))
+    in_mean, in_scale = feats.mean, feats.std + 1e-9
     u_mean = np.zeros(nu)
     u_scale = _action_scale(system, structure)
-    g_flat_tr, g_flat_va = g_tr.reshape(len(x_tr), nu * nt), data.g0[va].reshape(len(va), nu * nt)
-    g_mean, g_scale = g_flat_tr.mean(0), 3 * g_flat_tr.std(0) + 1e-12
+    g_mean, g_scale = labels_g.mean, 3 * labels_g.std + 1e-12
 
-    def targets(feats, u, g_flat):
+    def inputs(feats: np.ndarray) -> np.ndarray:
+        return (feats - in_mean) / in_scale
+
+    def targets(r: np.ndarray, g_flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         yg = np.clip((g_flat - g_mean) / g_scale, -st.sensitivity_clip, st.sensitivity_clip)
-        return (feats - in_mean) / in_scale, (u - u_mean) / u_scale, yg
+        return (r - u_mean) / u_scale, yg
 
-    z_tr, yu_tr, yg_tr = targets(f_tr, r_tr, g_flat_tr)
-    z_va, yu_va, yg_va = targets(f_va, r_va, g_flat_va)
+    def action_batch(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        f, r, g = features_and_labels(idx)
+        return inputs(f), targets(r, g)[0]
+
+    def sensitivity_batch(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        f, r, g = features_and_labels(idx)
+        return inputs(f), targets(r, g)[1]
+
+    x_va = data.states[va]
+    z_va = inputs(state_features(x_va, angles))
+    yu_va, yg_va = targets(action_labels(structure, x_va, data.u0[va]), data.g0[va].reshape(len(va), nu * nt))
 
     t0 = time.perf_counter()
-    action, hist_u = _fit(st.action, z_tr, yu_tr, z_va, yu_va, st, "action", on_epoch)
-    sens, hist_g = _fit(st.sensitivity, z_tr, yg_tr, z_va, yg_va, st, "sensitivity", on_epoch)
+    action, hist_u = _fit(st.action, len(samples), action_batch, z_va, yu_va, st, "action", on_epoch)
+    sens, hist_g = _fit(st.sensitivity, len(samples), sensitivity_batch, z_va, yg_va, st, "sensitivity", on_epoch)
     train_time = time.perf_counter() - t0
 
     card = system_card(
@@ -451,11 +520,11 @@ def train(
         history=tuple(hist_u + hist_g),
         provenance=provenance,
     )
-    metrics = held_out_metrics(card, data.states[va], data.u0[va], data.g0[va], (r_tr, g_tr))
+    metrics = held_out_metrics(card, x_va, data.u0[va], data.g0[va], (float(labels_u.std[0]), per_theta.std))
     metrics.update(
         {
             "n_train": len(tr),
-            "n_train_augmented": len(x_tr),
+            "n_train_augmented": len(samples),
             "n_val": len(va),
             "train_time_s": train_time,
             "epochs_action": len(hist_u),
@@ -478,24 +547,24 @@ def held_out_metrics(
     states: np.ndarray,
     u0: np.ndarray,
     g0: np.ndarray,
-    reference: tuple[np.ndarray, np.ndarray] | None = None,
+    reference: tuple[float, np.ndarray] | None = None,
 ) -> dict:
     """RMSE of Ũ and G̃ on held-out samples (states (M, nx), optimal first inputs u0 (M, nu),
     g0 (M, nu, n_theta)) against their labels (see :func:`action_labels`: u0, or the residual
-    around the card's feedback), absolute and relative to the std of ``reference`` (the training
-    labels of Ũ and G̃; default the held-out ones). The training split's spread is the
-    yardstick: a hold-out of a few rows has next to none."""
+    around the card's feedback), absolute and relative to ``reference``: the std of Ũ's training
+    labels (all entries) and of G̃'s per parameter (n_theta,) (default: those of the held-out
+    ones). The training split's spread is the yardstick: a hold-out of a few rows has next to none."""
     labels = action_labels(card.structure, states, u0)
-    ref_u, ref_g = reference if reference is not None else (labels, g0)
+    std_u, std_g = reference if reference is not None else (float(labels.std()), g0.std(axis=(0, 1)))
     pol = AmpcPolicy(card)
     eu = pol.nominal_action(states) - labels
     eg = pol.sensitivity(states) - g0
     rmse_u = float(np.sqrt(np.mean(eu**2)))
     rmse_g = np.sqrt(np.mean(eg**2, axis=(0, 1)))
-    std_g = ref_g.std(axis=(0, 1)) + 1e-12
+    std_g = std_g + 1e-12
     return {
         "rmse_u": rmse_u,
-        "rmse_u_rel": rmse_u / float(ref_u.std() + 1e-12),
+        "rmse_u_rel": rmse_u / (std_u + 1e-12),
         "rmse_g": dict(zip(card.parameter_names, rmse_g.tolist(), strict=True)),
         "rmse_g_rel": dict(zip(card.parameter_names, (rmse_g / std_g).tolist(), strict=True)),
     }

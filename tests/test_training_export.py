@@ -229,7 +229,7 @@ def test_onnx_export_matches_torch(model, tmp_path):
 
 
 def test_mirror_images_carry_exact_labels_and_stay_out_of_the_hold_out():
-    from services.training import TrainingData, mirror_images
+    from services.training import MirroredSamples, TrainingData
     from workers.systems import get_system
 
     wheelbot = get_system("wheelbot")
@@ -239,7 +239,8 @@ def test_mirror_images_carry_exact_labels_and_stay_out_of_the_hold_out():
     # the balancing LQR respects the symmetries and ignores q_R: a label we can recompute
     u0 = np.array([wheelbot.lqr_input(x) for x in states])
     g0 = rng.normal(size=(60, 2, 11))
-    xs, us, gs = mirror_images(states, u0, g0, wheelbot, rng, (region.lower, region.upper))
+    images = MirroredSamples(states, u0, g0, wheelbot, rng, (region.lower, region.upper))
+    xs, us, gs = images.rows(np.arange(len(images)))
     assert xs.shape == (240, 10) and us.shape == (240, 2) and gs.shape == (240, 2, 11)
     np.testing.assert_allclose(us, [wheelbot.lqr_input(x) for x in xs], atol=1e-12)
     sx, su = (np.asarray(v, dtype=float) for v in wheelbot.symmetries[0])
@@ -266,7 +267,8 @@ def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, m
 
     data = load_training_data(dataset_dir)
     two = slice(0, 2)
-    tiny = held_out_metrics(model.card, data.states[two], data.u0[two], data.g0[two], (data.u0, data.g0))
+    spread = (float(data.u0.std()), data.g0.std(axis=(0, 1)))  # of the training labels
+    tiny = held_out_metrics(model.card, data.states[two], data.u0[two], data.g0[two], spread)
     assert tiny["rmse_u_rel"] == pytest.approx(tiny["rmse_u"] / data.u0.std())
     # against one held-out row's own spread (none) the same kind of error looks arbitrarily large
     alone = held_out_metrics(model.card, data.states[:1], data.u0[:1], data.g0[:1])
