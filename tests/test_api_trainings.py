@@ -73,7 +73,7 @@ def test_training_produces_a_model_with_artifacts(client, dataset_id):
 def test_bad_training_requests(client, dataset_id):
     assert client.post("/api/v1/trainings", json={"dataset_id": "nope"}).status_code == 404
     for bad, field in [
-        ({"action_hidden": [0]}, "action_hidden"),
+        ({"action_hidden": [0]}, "action_hidden.0"),
         ({"activation": "sigmoid"}, "activation"),
         ({"epochs": 0}, "epochs"),
         ({"colour": 1}, "colour"),
