@@ -182,8 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     robot.add_argument(
         "--model",
         type=Path,
-        default=Path(__file__).resolve().parents[1] / "models" / "cartpole",
-        help="model directory of the study's system (default: the shipped cartpole policy)",
+        default=None,
+        help="model directory of the study's system (default: the study's model from the service, else the "
+        "service's shipped model of the study's system)",
     )
     robot.add_argument("--client-id", default=None, help="default: robot-sim-<instance seed>")
     robot.add_argument("--token", default=None)
@@ -375,17 +376,21 @@ def _cmd_robot_sim(args: argparse.Namespace) -> int:
     from api.client import TuningClient, load_policy
     from workers.robot_sim import SimulatedRobot
 
-    policy = load_policy(args.model)
-    robot = SimulatedRobot(policy, instance_seed=None if args.nominal else args.instance_seed)
     client_id = args.client_id or f"robot-sim-{'nominal' if args.nominal else args.instance_seed}"
     with TuningClient(args.url, args.study, client_id, token=args.token) as client:
+        if args.model is not None:
+            source, policy = str(args.model), load_policy(args.model)
+        else:
+            model_id, policy = client.study_policy()
+            source = f"model {model_id}"
+        robot = SimulatedRobot(policy, instance_seed=None if args.nominal else args.instance_seed)
         for _ in range(args.episodes):
             trial = client.ask()
             if set(trial.theta) != set(policy.parameter_names):
                 # the trial's lease runs out on the server: nothing is told for a wrong model
                 raise InvalidInputError(
                     "--model",
-                    f"{args.model} is a {policy.card.system} policy with parameters "
+                    f"{source} is a {policy.card.system} policy with parameters "
                     f"{', '.join(policy.parameter_names)}; study {args.study} tunes {', '.join(trial.theta)}",
                 )
             result = robot.run(trial.theta)

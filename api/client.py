@@ -19,7 +19,7 @@ from pathlib import Path
 import httpx
 
 from workers.errors import PaampcError, ServiceUnavailableError
-from workers.model_card import load_model_card
+from workers.model_card import card_from_json, load_model_card
 from workers.policy import AmpcPolicy
 
 
@@ -108,11 +108,11 @@ class TuningClient:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _post(self, path: str, body: dict) -> dict:
+    def _request(self, method: str, path: str, body: dict | None = None, params: dict | None = None) -> dict:
         delay = self.backoff_s
         for attempt in range(self.retries + 1):
             try:
-                res = self._http.post(path, json=body)
+                res = self._http.request(method, path, json=body, params=params)
             except httpx.TransportError as exc:
                 if attempt == self.retries:
                     raise ServiceUnavailableError("tuning service", self.base_url, _transport_reason(exc)) from None
@@ -126,6 +126,28 @@ class TuningClient:
             time.sleep(delay)
             delay *= 2
         raise AssertionError("unreachable")
+
+    def _post(self, path: str, body: dict) -> dict:
+        return self._request("POST", path, body)
+
+    def study(self) -> dict:
+        """The study as the service describes it (GET /studies/{id})."""
+        return self._request("GET", f"/studies/{self.study_id}")
+
+    def study_policy(self) -> tuple[str, AmpcPolicy]:
+        """(model id, policy) the study tunes, fetched from the service: the study's ``model_id``,
+        else the service's shipped model of the study's system; :class:`TuningError` (404) if it
+        has neither."""
+        study = self.study()
+        model_id = study.get("model_id")
+        if model_id is None:
+            page = self._request("GET", "/models", params={"limit": 500})
+            shipped = [m["id"] for m in page["items"] if m["shipped"] and m["system"] == study["system"]]
+            if not shipped:
+                reason = f"study {self.study_id} names no model and no {study['system']} model is shipped"
+                raise TuningError(404, reason)
+            model_id = shipped[0]
+        return model_id, AmpcPolicy(card_from_json(self._request("GET", f"/models/{model_id}/artifacts/json")))
 
     def ask(self) -> Trial:
         """The θ to run next (the same trial again until it is told)."""

@@ -160,14 +160,18 @@ class ModelRow(Base):
     __tablename__ = "models"
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
-    training_id: Mapped[str] = mapped_column(ForeignKey("trainings.id"), index=True)
-    dataset_id: Mapped[str] = mapped_column(String(32))
+    training_id: Mapped[str | None] = mapped_column(ForeignKey("trainings.id"), index=True, nullable=True)
+    """None for a shipped model."""
+    dataset_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    """None for a shipped model (its datasets are in its card's provenance)."""
     system: Mapped[str] = mapped_column(String(64))
     path: Mapped[str] = mapped_column(Text)
     """Directory holding model.json, weights.pt and the C export."""
     metrics: Mapped[dict] = mapped_column(JSON, default=dict)
     validation: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    shipped: Mapped[bool] = mapped_column(default=False)
+    """Shipped with paampc (``models/``): registered at start-up, read-only, no training."""
 
 
 class StudyRow(Base):

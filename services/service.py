@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from services.dataset_stats import dataset_histograms
 from services.dataset_store import Dataset
 from services.job_store import JobStore
 from services.leader import LeaderElection, instance_id
-from services.models import JobRow
+from services.models import JobRow, ModelRow
 from services.scheduler import Scheduler
 from services.synthesis import init_ray
 from services.tokens import TokenStore
@@ -50,6 +51,10 @@ class ServiceSettings:
     lease_poll_s: float = 1.0
     """How often a standby service tries for the leader lease (its takeover time after the
     leader dies), and how often the leader checks that it still holds it [s]."""
+    shipped_models: Path | None = None
+    """Directory of the models shipped with paampc (one sub-directory with a model.json each),
+    registered at start-up as ``shipped-<name>``; default: ``models/`` of this checkout, else
+    ``<prefix>/share/paampc/models`` of an installed paampc."""
     run_training: bool = True
     """Run queued trainings in this process; False where a separate ``paampc training-service``
     (one per deployment) consumes them from the same database."""
@@ -57,6 +62,15 @@ class ServiceSettings:
     @property
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{(self.data_dir / 'paampc.db').resolve()}"
+
+    @property
+    def shipped_models_dir(self) -> Path | None:
+        if self.shipped_models is not None:
+            return self.shipped_models
+        for candidate in (Path(__file__).resolve().parents[1] / "models", Path(sys.prefix) / "share/paampc/models"):
+            if candidate.is_dir():
+                return candidate
+        return None
 
     @property
     def store_root(self) -> Path:
@@ -82,6 +96,11 @@ class SynthesisService:
         self.trainings = TrainingStore(self.jobs)
         self.tuning = TuningEngine(self.jobs)
         self.tokens = TokenStore(self.jobs)
+        shipped = settings.shipped_models_dir
+        for directory in sorted(shipped.iterdir()) if shipped is not None else ():
+            if (directory / "model.json").is_file():
+                model = self.trainings.register_shipped(directory)
+                log.info("shipped model %s (%s) from %s", model.id, model.system, directory)
         self.scheduler: Scheduler | None = None
         self.training_runner: TrainingRunner | None = None
         self.leases: list[LeaderElection] = []
@@ -116,15 +135,16 @@ class SynthesisService:
             lease.stop()  # stops what it runs; the next leader queues its shards again
         self.jobs.engine.dispose()
 
-    def policy_model_path(self, model_id: str | None, system: str) -> str | None:
-        """The directory of ``model_id``, a model of this service of ``system`` whose π(s, θ_nom)
-        drives a policy-sampling job; None for None."""
-        if model_id is None:
-            return None
+    def model_of(self, model_id: str, system: str, field: str) -> ModelRow:
+        """Model ``model_id`` of this service, which request field ``field`` names for ``system``."""
         model = self.trainings.get_model(model_id)  # NotFoundError → 404
         if model.system != system:
-            raise InvalidInputError("policy_model_id", f"{model_id} is a {model.system} model, not {system}")
-        return model.path
+            raise InvalidInputError(field, f"{model_id} is a {model.system} model, not {system}")
+        return model
+
+    def policy_model_path(self, model_id: str | None, system: str) -> str | None:
+        """The directory of ``model_id``, whose π(s, θ_nom) drives a policy-sampling job; None for None."""
+        return None if model_id is None else self.model_of(model_id, system, "policy_model_id").path
 
     def cancel_job(self, job_id: str) -> JobRow:
         """Record the cancellation, then signal the running shard tasks through the store."""

@@ -17,6 +17,7 @@ from pathlib import Path
 import ray
 from ray.exceptions import RayError, RayTaskError, TaskCancelledError
 from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from services.idempotency import create_once, request_hash
@@ -24,6 +25,7 @@ from services.job_store import JobStore
 from services.models import JobRow, JobState, ModelRow, ShardRow, ShardState, TrainingRow, TrainingState, utcnow
 from services.training import with_network_defaults
 from workers.errors import ConflictError, NotFoundError
+from workers.model_card import load_model_card
 
 log = logging.getLogger("paampc.training")
 
@@ -218,6 +220,32 @@ class TrainingStore:
             if row is None:
                 raise NotFoundError("model", model_id)
             return row
+
+    def register_shipped(self, directory: Path) -> ModelRow:
+        """Register (or refresh) the model shipped in ``directory`` as ``shipped-<name>``: read-only,
+        no training, its metrics and validation from its card. Repeats and racing service
+        processes leave one row."""
+        card = load_model_card(directory)
+        values = {
+            "system": card.system,
+            "path": str(directory.resolve()),
+            "metrics": dict(card.metrics),
+            "validation": None if card.validation is None else dict(card.validation),
+            "shipped": True,
+        }
+        model_id = f"shipped-{directory.name}"
+        with self.session() as s:
+            row = s.get(ModelRow, model_id)
+            if row is None:
+                s.add(ModelRow(id=model_id, training_id=None, dataset_id=None, created_at=utcnow(), **values))
+            else:
+                for key, value in values.items():
+                    setattr(row, key, value)
+            try:
+                s.commit()
+            except IntegrityError:  # another service process registered it first: the same row
+                s.rollback()
+        return self.get_model(model_id)
 
     def list_models(self, limit: int = 50, offset: int = 0) -> tuple[list[ModelRow], int]:
         with self.session() as s:

@@ -35,15 +35,25 @@ def test_robot_sim_concurrent_clients_and_restart(tmp_path):
     proc = _serve(tmp_path, port, url)
     try:
         _wait_up(base, proc)
-        study = httpx.post(f"{base}/api/v1/studies", json={"system": "cartpole", "seed": 5}).json()
+        # a fresh service lists the shipped policy, read-only, with its validation
+        (shipped,) = [m for m in httpx.get(f"{base}/api/v1/models").json()["items"] if m["shipped"]]
+        assert shipped["id"] == "shipped-cartpole" and shipped["training_id"] is None
+        assert shipped["validation"]["nominal_hanging"]["success_rate"] == 1.0
+        body = {"system": "cartpole", "seed": 5, "model_id": "shipped-cartpole"}
+        study = httpx.post(f"{base}/api/v1/studies", json=body).json()
         sid = study["id"]
-        # the first trial is θ_nom; on the nominal plant the shipped policy swings up
+        # the first trial is θ_nom; on the nominal plant the study's (shipped) policy swings up,
+        # fetched from the service: no model path needed
         res = _robot_sim(sid, base, "--nominal", "--episodes", "1")
         assert res.returncode == 0, res.stderr
         episode = json.loads(res.stdout.splitlines()[-1])
         assert episode["trial_id"] == 0 and not episode["crashed"] and episode["reward"] > 0.6
+        other = httpx.post(f"{base}/api/v1/studies", json={"system": "wheelbot", "model_id": "shipped-cartpole"})
+        assert other.status_code == 422 and other.json()["errors"][0]["field"] == "model_id"
         wheelbot = httpx.post(f"{base}/api/v1/studies", json={"system": "wheelbot"}).json()
-        wrong = _robot_sim(wheelbot["id"], base)  # the default model is the cartpole's
+        none = _robot_sim(wheelbot["id"], base)  # no model named and none shipped for the wheelbot
+        assert none.returncode == 2 and "no wheelbot model is shipped" in none.stderr
+        wrong = _robot_sim(wheelbot["id"], base, "--model", str(ROOT / "models" / "cartpole"))
         assert wrong.returncode == 2 and "--model" in wrong.stderr and "cartpole" in wrong.stderr
         with TuningClient(base, sid, "robot-a") as a, TuningClient(base, sid, "robot-b") as b:
             ta, tb = a.ask(), b.ask()

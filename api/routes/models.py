@@ -26,7 +26,7 @@ def model_out(service: SynthesisService, row: ModelRow) -> ModelOut:
     desc = load_model_description(Path(row.path))
     return ModelOut(
         id=row.id,
-        shipped=False,
+        shipped=row.shipped,
         training_id=row.training_id,
         dataset_id=row.dataset_id,
         system=row.system,

@@ -11,7 +11,7 @@ from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import PlainTextResponse
 
 from api.errors import problems
-from api.routes import Id, IdempotencyKey, Limit, Number, Offset, link, repeated
+from api.routes import Id, IdempotencyKey, Limit, Number, Offset, Service, link, repeated
 from api.schemas import (
     AskIn,
     AskOut,
@@ -118,11 +118,14 @@ def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
 def create_study(
     body: StudyCreate,
     eng: Engine,
+    service: Service,
     response: Response,
     idempotency_key: IdempotencyKey = None,
 ) -> StudyOut:
     """Open a study. With an ``Idempotency-Key`` a repeat returns the first study (200), the key
-    with another body 409; a model_id that names no model 404."""
+    with another body 409; a model_id that names no model 404, a model of another system 422."""
+    if body.model_id is not None:
+        service.model_of(body.model_id, body.system, "model_id")
     study, created = eng.create_study(body.store_spec(), idempotency_key)
     if not created:
         response.status_code = 200
