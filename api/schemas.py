@@ -173,8 +173,11 @@ class JobProgressOut(BaseModel):
     shards_done: int
     shards_running: int
     shards_failed: int
-    rate: float = Field(description="samples per second since the job started")
+    rate: float = Field(description="samples per second from the job's start to its last committed shard")
     eta_s: float | None = Field(description="seconds to completion at that rate")
+    status_counts: dict[str, int] | None = Field(
+        None, description="committed rows per solve status (GET /jobs/{id} only; the list leaves it out)"
+    )
 
 
 SampleStatus = Literal["ok", "infeasible", "degenerate", "failed"]
@@ -217,7 +220,6 @@ class JobOut(BaseModel):
     finished_at: datetime | None
     dataset_id: str = Field(description="the dataset the job writes (GET /datasets/{id})")
     progress: JobProgressOut
-    shards: list[ShardOut] | None = Field(None, description="every shard (GET /jobs/{id} only)")
 
 
 Item = TypeVar("Item", bound=BaseModel)

@@ -1,8 +1,9 @@
-"""The synthesis service measured in one run: submission latency, throughput through the
-service against the bare runner (`paampc synth`'s code path) on the same samples, and the
-time from a kill -9 of `paampc serve` to its job running again.
+"""The synthesis service measured in one run: submission latency, the cost of polling a job of
+10,000 shards (GET /jobs and GET /jobs/{id}, against a job of 10 shards), throughput through the
+service against the bare runner (`paampc synth`'s code path) on the same samples, and the time
+from a kill -9 of `paampc serve` to its job running again.
 
-    .venv/bin/python bench/jobs.py [--samples 60] [--submissions 200]
+    .venv/bin/python bench/jobs.py [--samples 60] [--submissions 200] [--polls 200] [--only polling]
 """
 
 from __future__ import annotations
@@ -66,6 +67,49 @@ def submission_latency(tmp: Path, n: int) -> np.ndarray:
     server.should_exit = True
     service.close()
     return np.array(times)
+
+
+def _commit(service: SynthesisService, job_id: str, n: int) -> None:
+    """Commit ``n`` shards of ``job_id`` through the store, as the scheduler does."""
+    for _ in range(n):
+        ((job, sh),) = service.jobs.claim_shards(1, "bench")
+        assert job.id == job_id
+        counts = {"ok": sh.n_samples, "failed": 0}
+        entry = {"n_rows": sh.n_samples, "file": "f.parquet", "size_bytes": 1, "summary": {"status_counts": counts}}
+        service.jobs.mark_succeeded(job.id, sh.index, entry)
+
+
+def polling_latency(tmp: Path, n_shards: int, n: int) -> dict[str, np.ndarray]:
+    """Latency over real HTTP of GET /jobs (a page of 50 jobs, one of them of ``n_shards``
+    shards, a tenth committed), GET /jobs/{id} of that job, the same with its ETag (304) and
+    GET /jobs/{id}/shards (a page of 100). SQLite; no scheduler."""
+    service = SynthesisService(ServiceSettings(data_dir=tmp / f"poll-{n_shards}"), start_scheduler=False)
+    for seed in range(49):
+        service.jobs.create_job(JobSpec("cartpole", 40, shard_size=4, seed=seed), str(service.store_root))
+    # priority 1: its shards are claimed before those of the 49 small jobs
+    spec = JobSpec("cartpole", n_shards, shard_size=1, seed=99)
+    big, _ = service.jobs.create_job(spec, str(service.store_root), priority=1)
+    _commit(service, big.id, n_shards // 10)
+    base, server = _serve_in_thread(service)
+    paths = {
+        "GET /jobs": "/api/v1/jobs",
+        "GET /jobs/{id}": f"/api/v1/jobs/{big.id}",
+        "GET /jobs/{id}/shards": f"/api/v1/jobs/{big.id}/shards?limit=100&offset={n_shards // 2}",
+    }
+    times: dict[str, list[float]] = {name: [] for name in [*paths, "GET /jobs/{id} (304)"]}
+    with httpx.Client(base_url=base) as client:
+        tag = client.get(paths["GET /jobs/{id}"]).headers["etag"]
+        for _ in range(n):
+            for name, path in paths.items():
+                t0 = time.perf_counter()
+                assert client.get(path).status_code == 200
+                times[name].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            assert client.get(paths["GET /jobs/{id}"], headers={"If-None-Match": tag}).status_code == 304
+            times["GET /jobs/{id} (304)"].append(time.perf_counter() - t0)
+    server.should_exit = True
+    service.close()
+    return {name: np.array(t) for name, t in times.items()}
 
 
 def throughput(tmp: Path, samples: int) -> tuple[float, float]:
@@ -145,13 +189,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=60)
     ap.add_argument("--submissions", type=int, default=200)
+    ap.add_argument("--polls", type=int, default=200, help="requests per polled endpoint")
+    ap.add_argument("--only", choices=["polling"], help="run only this part")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
+        polls = {n: polling_latency(tmp, n, args.polls) for n in (10, 10_000)}
+        print("== paampc synthesis service benchmark ==")
+        for name, big in polls[10_000].items():
+            small = polls[10][name]
+            print(
+                f"{name:<22} job of 10,000 shards: p50 {np.median(big) * 1e3:.2f} ms, p99 "
+                f"{np.percentile(big, 99) * 1e3:.2f} ms (target p50 <= 20 ms: {np.median(big) / 0.020:.2f} of it); "
+                f"job of 10 shards p50 {np.median(small) * 1e3:.2f} ms -> ratio {np.median(big) / np.median(small):.2f}"
+            )
+        if args.only == "polling":
+            return
         lat = submission_latency(tmp, args.submissions)
         svc, bare = throughput(tmp, args.samples)
         restart = restart_time(tmp)
-    print("== paampc synthesis service benchmark ==")
     print(
         f"POST /jobs latency over {lat.size} submissions: p50 {np.median(lat) * 1e3:.1f} ms, "
         f"p99 {np.percentile(lat, 99) * 1e3:.1f} ms"

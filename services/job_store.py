@@ -13,7 +13,7 @@ from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event, func, select, update
+from sqlalchemy import Engine, Integer, Text, cast, create_engine, event, func, select, true, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.idempotency import create_once, request_hash
@@ -64,7 +64,7 @@ class JobProgress:
     shards_running: int
     shards_failed: int
     rate: float
-    """Samples per second since the job started (0 before it starts)."""
+    """Samples per second from the job's start to its last committed shard (0 before one)."""
     eta_s: float | None
     """Seconds to completion at that rate, None when unknown."""
 
@@ -168,28 +168,56 @@ class JobStore:
         self.refresh_job_state(job_id)
         return self.get_job(job_id)
 
-    def progress(self, job: JobRow, shards: list[ShardRow] | None = None) -> JobProgress:
-        shards = self.shards(job.id) if shards is None else shards
-        done = [sh for sh in shards if sh.state == ShardState.SUCCEEDED.value]
-        samples_done = sum(sh.n_rows for sh in done)
-        rate = 0.0
-        if job.started_at is not None and samples_done:
-            end = job.finished_at or utcnow()
-            elapsed = (as_utc(end) - as_utc(job.started_at)).total_seconds()
-            rate = samples_done / elapsed if elapsed > 0 else 0.0
-        remaining = job.samples - samples_done
-        return JobProgress(
-            samples_total=job.samples,
-            samples_done=samples_done,
-            accepted=sum(sh.accepted for sh in done),
-            failed=sum(sh.failed_samples for sh in done),
-            shards_total=len(shards),
-            shards_done=len(done),
-            shards_running=sum(sh.state == ShardState.RUNNING.value for sh in shards),
-            shards_failed=sum(sh.state == ShardState.FAILED.value for sh in shards),
-            rate=rate,
-            eta_s=(remaining / rate) if rate > 0 and not JobState(job.state).finished else None,
+    def shard_page(self, job_id: str, limit: int, offset: int) -> tuple[list[ShardRow], int]:
+        """One page of a job's shards in index order, and how many the job has."""
+        with self.session() as s:
+            if s.get(JobRow, job_id) is None:
+                raise NotFoundError("job", job_id)
+            q = select(ShardRow).where(ShardRow.job_id == job_id).order_by(ShardRow.index).limit(limit).offset(offset)
+            total = s.scalar(select(func.count()).where(ShardRow.job_id == job_id))
+            return list(s.scalars(q)), int(total or 0)
+
+    def progress(self, job: JobRow) -> JobProgress:
+        """How far ``job`` is, from one aggregate over its shards."""
+        return self.progress_of([job])[job.id]
+
+    def progress_of(self, jobs: list[JobRow]) -> dict[str, JobProgress]:
+        """The progress of each of ``jobs`` by id, from one aggregate over their shards grouped by
+        job and state: no shard row is loaded."""
+        totals: dict[str, dict[str, tuple[int, int, int, int, datetime | None]]] = {job.id: {} for job in jobs}
+        if jobs:
+            with self.session() as s:
+                rows = s.execute(
+                    select(
+                        ShardRow.job_id,
+                        ShardRow.state,
+                        func.count(),
+                        func.sum(ShardRow.n_rows),
+                        func.sum(ShardRow.accepted),
+                        func.sum(ShardRow.failed_samples),
+                        func.max(ShardRow.finished_at),
+                    )
+                    .where(ShardRow.job_id.in_(list(totals)))
+                    .group_by(ShardRow.job_id, ShardRow.state)
+                )
+                for job_id, state, n, n_rows, accepted, failed, last in rows:
+                    totals[job_id][state] = (int(n), int(n_rows or 0), int(accepted or 0), int(failed or 0), last)
+        return {job.id: _progress(job, totals[job.id]) for job in jobs}
+
+    def status_counts(self, job_id: str) -> dict[str, int]:
+        """Committed rows per solve status, summed over the job's succeeded shards in SQL
+        (``json_each`` exists with the same shape in SQLite and PostgreSQL)."""
+        each = func.json_each(ShardRow.status_counts).table_valued("key", "value")
+        q = (
+            select(each.c.key, func.sum(cast(cast(each.c.value, Text), Integer)))
+            .select_from(ShardRow)
+            .join(each, true())
+            .where(ShardRow.job_id == job_id, ShardRow.state == ShardState.SUCCEEDED.value)
+            .group_by(each.c.key)
+            .order_by(each.c.key)
         )
+        with self.session() as s:
+            return {str(key): int(n or 0) for key, n in s.execute(q)}
 
     # -- scheduler side ---------------------------------------------------------------------
 
@@ -334,3 +362,28 @@ class JobStore:
 def as_utc(ts: datetime) -> datetime:
     """SQLite returns naive datetimes for timezone-aware columns; they were stored as UTC."""
     return ts if ts.tzinfo is not None else ts.replace(tzinfo=UTC)
+
+
+def _progress(job: JobRow, by_state: dict[str, tuple[int, int, int, int, datetime | None]]) -> JobProgress:
+    """A job's progress from (shards, rows, accepted, failed samples, last finish) per shard
+    state. The rate runs to the last committed shard (the job's end once it finished), so the
+    progress of a running job changes only when a shard commits."""
+    shards_done, samples_done, accepted, failed, last = by_state.get(ShardState.SUCCEEDED.value, (0, 0, 0, 0, None))
+    rate = 0.0
+    if job.started_at is not None and samples_done:
+        end = job.finished_at or last or utcnow()
+        elapsed = (as_utc(end) - as_utc(job.started_at)).total_seconds()
+        rate = samples_done / elapsed if elapsed > 0 else 0.0
+    remaining = job.samples - samples_done
+    return JobProgress(
+        samples_total=job.samples,
+        samples_done=samples_done,
+        accepted=accepted,
+        failed=failed,
+        shards_total=sum(n for n, *_ in by_state.values()),
+        shards_done=shards_done,
+        shards_running=by_state.get(ShardState.RUNNING.value, (0,))[0],
+        shards_failed=by_state.get(ShardState.FAILED.value, (0,))[0],
+        rate=rate,
+        eta_s=(remaining / rate) if rate > 0 and not JobState(job.state).finished else None,
+    )

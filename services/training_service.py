@@ -153,7 +153,7 @@ class TrainingStore:
             if row.rounds == 0:
                 return row
             job = self.jobs.get_job(row.dataset_id)
-            committed = sum(sh.state == ShardState.SUCCEEDED.value for sh in self.jobs.shards(job.id))
+            committed = self.jobs.progress(job).shards_done
             if committed > row.shards_used:
                 return row
             if JobState(job.state).finished:

@@ -47,7 +47,8 @@ def test_job_runs_to_succeeded_and_its_dataset_is_served(client):
     job = wait_for(client, res.json()["id"], {"succeeded", "failed"})
     assert job["state"] == "succeeded"
     assert job["progress"]["samples_done"] == 4 and job["progress"]["shards_done"] == 2
-    assert all(sh["attempts"] == 1 and sh["node_id"] for sh in job["shards"])
+    shards = client.get(f"/api/v1/jobs/{job['id']}/shards").json()["items"]
+    assert len(shards) == 2 and all(sh["attempts"] == 1 and sh["node_id"] for sh in shards)
     ds = client.get(f"/api/v1/datasets/{job['id']}").json()
     assert ds["rows"] == 4 and sum(ds["status_counts"].values()) == 4
     assert {f["name"] for f in ds["arrow_schema"]} >= {"x0", "u_opt", "du_dtheta", "status"}
@@ -162,7 +163,8 @@ def test_killed_worker_makes_the_shard_retry(client):
     _kill_a_shard_worker()
     final = wait_for(client, job["id"], {"succeeded", "failed"})
     assert final["state"] == "succeeded"
-    retried = [sh for sh in final["shards"] if sh["attempts"] >= 2]
+    shards = client.get(f"/api/v1/jobs/{job['id']}/shards").json()["items"]
+    retried = [sh for sh in shards if sh["attempts"] >= 2]
     assert retried and "worker lost" in retried[0]["last_error"]
     ds = client.get(f"/api/v1/datasets/{job['id']}").json()
     assert ds["rows"] == 12

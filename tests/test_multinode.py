@@ -102,7 +102,8 @@ def test_shards_run_on_both_nodes_and_losing_one_loses_nothing(tmp_path):
         deadline = time.monotonic() + 300
         while True:
             job = httpx.get(f"{base}/jobs/{job_id}").json()
-            on_worker = [s for s in job["shards"] if s["state"] == "succeeded" and s["node_id"] == worker_id]
+            shards = httpx.get(f"{base}/jobs/{job_id}/shards").json()["items"]
+            on_worker = [s for s in shards if s["state"] == "succeeded" and s["node_id"] == worker_id]
             if len(on_worker) >= 2:
                 break
             assert job["state"] in ("queued", "running"), job
@@ -115,12 +116,13 @@ def test_shards_run_on_both_nodes_and_losing_one_loses_nothing(tmp_path):
         while (job := httpx.get(f"{base}/jobs/{job_id}").json())["state"] in ("queued", "running"):
             assert time.monotonic() < deadline, job
             time.sleep(0.5)
-        assert job["state"] == "succeeded", (job["error"], [s["last_error"] for s in job["shards"]])
-        assert all(s["state"] == "succeeded" for s in job["shards"])
-        nodes = {s["node_id"] for s in job["shards"]}
+        shards = httpx.get(f"{base}/jobs/{job_id}/shards").json()["items"]
+        assert job["state"] == "succeeded", (job["error"], [s["last_error"] for s in shards])
+        assert all(s["state"] == "succeeded" for s in shards)
+        nodes = {s["node_id"] for s in shards}
         assert nodes == {head_id, worker_id}, nodes
         # shards after the loss ran on the head
-        assert sum(s["node_id"] == head_id for s in job["shards"]) > len(on_worker)
+        assert sum(s["node_id"] == head_id for s in shards) > len(on_worker)
 
         table = Dataset(tmp_path / "shared-store" / job_id).read_table()
         assert table.num_rows == 40

@@ -4,9 +4,11 @@ of their lists. The error statuses each operation documents come from api.errors
 
 from __future__ import annotations
 
+import hashlib
 from typing import Annotated
 
-from fastapi import Depends, Header, Path, Query, Request
+from fastapi import Depends, Header, Path, Query, Request, Response
+from pydantic import BaseModel
 
 from api.schemas import ID_PATTERN, INT32_MAX, INT64_MAX
 from services.service import SynthesisService
@@ -26,6 +28,24 @@ Number = Annotated[int, Path(ge=0, le=INT32_MAX, description="a number within it
 def repeated(model: type) -> dict[int, dict]:
     """The 200 of a create operation: a repeat with its Idempotency-Key answers the first record."""
     return {200: {"model": model, "description": "a repeat of an Idempotency-Key: the first record"}}
+
+
+def not_modified() -> dict[int, dict]:
+    """The 304 of a conditional read (see ``conditional``)."""
+    return {304: {"description": "not modified: If-None-Match names the current ETag; no body"}}
+
+
+def conditional(request: Request, body: BaseModel) -> Response:
+    """``body`` as JSON with a strong ``ETag`` (a digest of those bytes) and ``Cache-Control:
+    no-cache``, so that browsers revalidate; a bodiless 304 when the request's ``If-None-Match``
+    names that tag (or is ``*``). A poller that sends back the tag gets 304 until something changed."""
+    content = body.model_dump_json(by_alias=True).encode()
+    tag = f'"{hashlib.blake2b(content, digest_size=16).hexdigest()}"'
+    headers = {"ETag": tag, "Cache-Control": "no-cache"}
+    wanted = {t.strip().removeprefix("W/") for t in request.headers.get("if-none-match", "").split(",")}
+    if tag in wanted or "*" in wanted:
+        return Response(status_code=304, headers=headers)
+    return Response(content, media_type="application/json", headers=headers)
 
 
 def link(operation_id: str, **parameters: str) -> dict[str, dict]:

@@ -1,22 +1,20 @@
-"""Synthesis jobs: submit, list, inspect, cancel."""
+"""Synthesis jobs: submit, list, inspect (with an ETag), page through shards, cancel."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 
 from api.errors import problems
-from api.routes import Id, IdempotencyKey, Limit, Offset, Service, link, repeated
-from api.schemas import JobCreate, JobOut, Page
-from services.job_store import as_utc
-from services.models import JobRow, RunState
+from api.routes import Id, IdempotencyKey, Limit, Offset, Service, conditional, link, not_modified, repeated
+from api.schemas import JobCreate, JobOut, JobProgressOut, Page, ShardOut
+from services.job_store import JobProgress, as_utc
+from services.models import JobRow, RunState, ShardRow
 from services.service import SynthesisService
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
 
-def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -> JobOut:
-    shards = service.jobs.shards(job.id)
-    progress = service.jobs.progress(job, shards)
+def job_out(job: JobRow, progress: JobProgress, status_counts: dict[str, int] | None = None) -> JobOut:
     return JobOut(
         id=job.id,
         state=RunState(job.state),
@@ -37,23 +35,26 @@ def job_out(service: SynthesisService, job: JobRow, with_shards: bool = False) -
         started_at=job.started_at and as_utc(job.started_at),
         finished_at=job.finished_at and as_utc(job.finished_at),
         dataset_id=job.id,
-        progress=progress.__dict__,
-        shards=[
-            {
-                "index": sh.index,
-                "state": sh.state,
-                "attempts": sh.attempts,
-                "n_samples": sh.n_samples,
-                "n_rows": sh.n_rows,
-                "accepted": sh.accepted,
-                "last_error": sh.last_error,
-                "node_id": sh.node_id,
-                "status_counts": sh.status_counts or {},
-            }
-            for sh in shards
-        ]
-        if with_shards
-        else None,
+        progress=JobProgressOut(**progress.__dict__, status_counts=status_counts),
+    )
+
+
+def job_detail(service: SynthesisService, job: JobRow) -> JobOut:
+    """A job with its progress and sample status counts: two aggregates, no shard row loaded."""
+    return job_out(job, service.jobs.progress(job), service.jobs.status_counts(job.id))
+
+
+def shard_out(sh: ShardRow) -> ShardOut:
+    return ShardOut(
+        index=sh.index,
+        state=RunState(sh.state),
+        attempts=sh.attempts,
+        n_samples=sh.n_samples,
+        n_rows=sh.n_rows,
+        accepted=sh.accepted,
+        last_error=sh.last_error,
+        node_id=sh.node_id,
+        status_counts=sh.status_counts or {},
     )
 
 
@@ -82,24 +83,42 @@ def create_job(
     if not created:
         response.status_code = 200
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"
-    return job_out(service, job)
+    return job_detail(service, job)
 
 
 @router.get("", response_model=Page[JobOut])
 def list_jobs(service: Service, state: RunState | None = None, limit: Limit = 50, offset: Offset = 0) -> Page[JobOut]:
-    """Jobs, newest first, optionally only those in one state."""
+    """Jobs, newest first, optionally only those in one state; their progress comes from one
+    aggregate over the listed jobs' shards."""
     rows, total = service.jobs.list_jobs(state, limit, offset)
-    return Page(items=[job_out(service, j) for j in rows], total=total, limit=limit, offset=offset)
+    progress = service.jobs.progress_of(rows)
+    return Page(items=[job_out(j, progress[j.id]) for j in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{job_id}", response_model=JobOut, responses=problems(404))
-def get_job(job_id: Id, service: Service) -> JobOut:
-    """A job with its shards and progress."""
-    return job_out(service, service.jobs.get_job(job_id), with_shards=True)
+@router.get(
+    "/{job_id}",
+    response_model=JobOut,
+    responses={
+        200: {"links": link("listJobShards", job_id="$request.path.job_id")},
+        **not_modified(),
+        **problems(404),
+    },
+)
+def get_job(job_id: Id, service: Service, request: Request) -> Response:
+    """A job with its progress and sample status counts (its shards: GET /jobs/{id}/shards). The
+    answer carries an ``ETag``; with ``If-None-Match`` naming it, an unchanged job answers 304."""
+    return conditional(request, job_detail(service, service.jobs.get_job(job_id)))
+
+
+@router.get("/{job_id}/shards", response_model=Page[ShardOut], responses=problems(404))
+def list_job_shards(job_id: Id, service: Service, limit: Limit = 100, offset: Offset = 0) -> Page[ShardOut]:
+    """One page of a job's shards in index order: their attempts, rows and last errors."""
+    rows, total = service.jobs.shard_page(job_id, limit, offset)
+    return Page(items=[shard_out(sh) for sh in rows], total=total, limit=limit, offset=offset)
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut, responses=problems(404, 409))
 def cancel_job(job_id: Id, service: Service) -> JobOut:
     """Cancel a queued or running job; running shards stop between samples, committed
     shards stay readable. A finished job gives 409."""
-    return job_out(service, service.cancel_job(job_id), with_shards=True)
+    return job_detail(service, service.cancel_job(job_id))

@@ -11,7 +11,7 @@ from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import PlainTextResponse
 
 from api.errors import problems
-from api.routes import Id, IdempotencyKey, Limit, Number, Offset, Service, link, repeated
+from api.routes import Id, IdempotencyKey, Limit, Number, Offset, Service, conditional, link, not_modified, repeated
 from api.schemas import (
     AskIn,
     AskOut,
@@ -139,10 +139,11 @@ def list_studies(eng: Engine, limit: Limit = 50, offset: Offset = 0) -> Page[Stu
     return Page(items=[study_summary(eng, r) for r in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{study_id}", response_model=StudyOut, responses=problems(404))
-def get_study(study_id: Id, eng: Engine) -> StudyOut:
-    """A study with every trial, the best one and the trust region."""
-    return study_out(eng, eng.get_study(study_id))
+@router.get("/{study_id}", response_model=StudyOut, responses={**not_modified(), **problems(404)})
+def get_study(study_id: Id, eng: Engine, request: Request) -> Response:
+    """A study with every trial, the best one and the trust region. The answer carries an
+    ``ETag``; with ``If-None-Match`` naming it, an unchanged study answers 304."""
+    return conditional(request, study_out(eng, eng.get_study(study_id)))
 
 
 @robot_router.post(

@@ -1,5 +1,6 @@
 // The paampc dashboard: hash-routed pages over the REST API under /api/v1, polled every
-// POLL_MS. No build step; the same endpoints and error bodies every other client sees.
+// POLL_MS while the tab is visible (job and study reads revalidate by ETag, so an unchanged one
+// costs a 304). No build step; the same endpoints and error bodies every other client sees.
 "use strict";
 
 const API = "/api/v1";
@@ -126,33 +127,44 @@ pages.jobs = () => ({
   },
 });
 
-pages.job = (id) => ({
-  view: async () => {
-    const j = await api(`/jobs/${id}`);
-    const p = j.progress;
-    const counts = {};
-    for (const s of j.shards) for (const [k, v] of Object.entries(s.status_counts)) counts[k] = (counts[k] || 0) + v;
-    const cancel = h("button", { class: "danger", id: "cancel-job", disabled: !ACTIVE.has(j.state) || j.cancel_requested,
-      onclick: () => act(() => api(`/jobs/${id}/cancel`, { method: "POST" })) }, j.cancel_requested ? "Cancelling…" : "Cancel job");
-    return h("div", {},
-      h("h2", {}, `Job ${j.id} `, badge(j.state), " ", cancel),
-      h("div", { class: "cards" }, card("accepted", p.accepted), card("failed", p.failed), card("samples done", `${p.samples_done}/${p.samples_total}`),
-        card("shards done", `${p.shards_done}/${p.shards_total}`), card("rate", `${num(p.rate)} /s`), card("ETA", ACTIVE.has(j.state) ? duration(p.eta_s) : "–")),
-      progressBar(p),
-      j.error ? h("p", { class: "err" }, j.error) : null,
-      h("p", {}, `${j.system}, seed ${j.seed}, shard size ${j.shard_size}, sampling ${j.sampling}, priority ${j.priority} · `,
-        link(`#/datasets/${j.dataset_id}`, "dataset")),
-      h("h3", {}, "Sample status"),
-      table(["status", "samples", "share"], Object.entries(counts).map(([k, v]) =>
-        h("tr", {}, h("td", {}, k), h("td", { class: "num" }, v), h("td", { class: "num" }, `${num((100 * v) / Math.max(1, p.samples_done))} %`))),
-      { id: "status-table" }),
-      h("h3", {}, "Shards"),
-      table(["shard", "state", "attempts", "samples", "accepted", "node", "last error"], j.shards.map((s) =>
-        h("tr", {}, h("td", { class: "num" }, s.index), h("td", {}, badge(s.state)), h("td", { class: "num" }, s.attempts),
-          h("td", { class: "num" }, s.n_samples), h("td", { class: "num" }, s.accepted), h("td", { class: "mono" }, (s.node_id || "–").slice(0, 12)),
-          h("td", { class: "err" }, s.last_error || ""))), { id: "shards-table" }));
-  },
-});
+// A job's page reads its shards a page at a time (SHARD_PAGE of them); the status counts come
+// with the job, summed by the service.
+const SHARD_PAGE = 100;
+
+pages.job = (id) => {
+  let offset = 0;
+  const turn = (to) => () => { offset = to; refresh(); };
+  return {
+    view: async () => {
+      const [j, shards] = await Promise.all([api(`/jobs/${id}`), api(`/jobs/${id}/shards?limit=${SHARD_PAGE}&offset=${offset}`)]);
+      const p = j.progress;
+      const cancel = h("button", { class: "danger", id: "cancel-job", disabled: !ACTIVE.has(j.state) || j.cancel_requested,
+        onclick: () => act(() => api(`/jobs/${id}/cancel`, { method: "POST" })) }, j.cancel_requested ? "Cancelling…" : "Cancel job");
+      const last = shards.offset + shards.items.length;
+      return h("div", {},
+        h("h2", {}, `Job ${j.id} `, badge(j.state), " ", cancel),
+        h("div", { class: "cards" }, card("accepted", p.accepted), card("failed", p.failed), card("samples done", `${p.samples_done}/${p.samples_total}`),
+          card("shards done", `${p.shards_done}/${p.shards_total}`), card("rate", `${num(p.rate)} /s`), card("ETA", ACTIVE.has(j.state) ? duration(p.eta_s) : "–")),
+        progressBar(p),
+        j.error ? h("p", { class: "err" }, j.error) : null,
+        h("p", {}, `${j.system}, seed ${j.seed}, shard size ${j.shard_size}, sampling ${j.sampling}, priority ${j.priority} · `,
+          link(`#/datasets/${j.dataset_id}`, "dataset")),
+        h("h3", {}, "Sample status"),
+        table(["status", "samples", "share"], Object.entries(p.status_counts || {}).map(([k, v]) =>
+          h("tr", {}, h("td", {}, k), h("td", { class: "num" }, v), h("td", { class: "num" }, `${num((100 * v) / Math.max(1, p.samples_done))} %`))),
+        { id: "status-table" }),
+        h("h3", {}, "Shards"),
+        h("p", { class: "pager", id: "shards-pager" },
+          h("button", { id: "shards-prev", disabled: shards.offset === 0, onclick: turn(Math.max(0, offset - SHARD_PAGE)) }, "‹ previous"),
+          ` ${shards.total ? shards.offset + 1 : 0}–${last} of ${shards.total} `,
+          h("button", { id: "shards-next", disabled: last >= shards.total, onclick: turn(offset + SHARD_PAGE) }, "next ›")),
+        table(["shard", "state", "attempts", "samples", "accepted", "node", "last error"], shards.items.map((s) =>
+          h("tr", {}, h("td", { class: "num" }, s.index), h("td", {}, badge(s.state)), h("td", { class: "num" }, s.attempts),
+            h("td", { class: "num" }, s.n_samples), h("td", { class: "num" }, s.accepted), h("td", { class: "mono" }, (s.node_id || "–").slice(0, 12)),
+            h("td", { class: "err" }, s.last_error || ""))), { id: "shards-table" }));
+    },
+  };
+};
 
 pages.datasets = () => ({
   view: async () => {
@@ -334,7 +346,7 @@ function route() {
 
 async function refresh() {
   const page = current.page;
-  if (!page) return;
+  if (!page || document.hidden) return;
   const seq = ++current.seq;
   try {
     const node = await page.view();
@@ -361,8 +373,20 @@ async function navigate() {
     try { document.getElementById("controls").replaceChildren(await current.page.controls()); } catch (err) { handle(err); }
   }
   await refresh();
-  current.timer = setInterval(refresh, POLL_MS);
+  poll();
 }
+
+// Polls run only while the tab is visible: a hidden tab stops its timer, and showing it again
+// refreshes at once and polls on.
+function poll() {
+  clearInterval(current.timer);
+  current.timer = document.hidden ? null : setInterval(refresh, POLL_MS);
+}
+
+document.addEventListener("visibilitychange", () => {
+  poll();
+  if (!document.hidden) refresh();
+});
 
 document.getElementById("token-form").addEventListener("submit", (ev) => {
   ev.preventDefault();
