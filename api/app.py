@@ -1,5 +1,5 @@
 """The FastAPI application: the resources of api.routes under /api/v1, OpenAPI at /docs, the
-dashboard at /."""
+dashboard at /, Prometheus metrics at /metrics."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from fastapi.staticfiles import StaticFiles
 import workers
 from api.auth import install_body_limit, require_admin, require_study_token
 from api.errors import install_error_handlers, problems
+from api.metrics import install_metrics
 from api.routes import datasets, jobs, meta, models, studies, trainings
 from services.service import ServiceSettings, SynthesisService
 
@@ -57,6 +58,7 @@ def create_app(
     )
     install_error_handlers(app)
     install_body_limit(app, MAX_BODY_BYTES)
+    install_metrics(app)
     # every operation may meet the body limit and a fault; with auth on, a refused token
     api = APIRouter(prefix="/api/v1", responses=problems(413, 500))
     api.include_router(meta.open_router)

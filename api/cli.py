@@ -190,20 +190,31 @@ def build_parser() -> argparse.ArgumentParser:
     robot.add_argument("--token", default=None)
 
     serve = sub.add_parser("serve", help="run the REST API, the scheduler and (by default) a local Ray instance")
-    serve.add_argument("--host", default="127.0.0.1")
-    serve.add_argument("--port", type=int, default=8000)
+    # every flag of serve and training-service overrides its PAAMPC_* variable (api.settings)
+    serve.add_argument("--host", default=None, help="listen address ($PAAMPC_HOST, default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=None, help="listen port ($PAAMPC_PORT, default 8000)")
     serve.add_argument(
         "--data-dir",
         type=Path,
-        default=Path("./paampc-data"),
-        help="embedded defaults live here: paampc.db and datasets/",
+        default=None,
+        help="embedded defaults live here: paampc.db and datasets/ ($PAAMPC_DATA_DIR, default ./paampc-data)",
     )
-    serve.add_argument("--database-url", default=None, help="SQLAlchemy URL (default: SQLite under --data-dir)")
-    serve.add_argument("--store", default=None, help="dataset store root shared by all Ray nodes")
-    serve.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
+    serve.add_argument(
+        "--database-url",
+        default=None,
+        help="SQLAlchemy URL (default: $PAAMPC_DATABASE_URL, else SQLite under --data-dir); a password belongs "
+        "in $PAAMPC_DATABASE_URL, not on a command line",
+    )
+    serve.add_argument("--store", default=None, help="dataset store root shared by all Ray nodes ($PAAMPC_STORE)")
+    serve.add_argument(
+        "--ray-address", default=None, help="join this Ray cluster ($PAAMPC_RAY_ADDRESS, $RAY_ADDRESS or local)"
+    )
     serve.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of the local Ray instance")
     serve.add_argument("--max-in-flight", type=_positive_int, default=None, help="shards at once (default: CPUs)")
-    serve.add_argument("--max-attempts", type=_positive_int, default=3, help="attempts per shard")
+    serve.add_argument("--max-attempts", type=_positive_int, default=None, help="attempts per shard (default 3)")
+    serve.add_argument(
+        "--no-access-log", dest="access_log", action="store_false", default=None, help="no log line per request"
+    )
     serve.add_argument(
         "--no-training",
         action="store_true",
@@ -213,17 +224,22 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--auth",
         action="store_true",
-        help="require bearer tokens (needed on any address but loopback; see `paampc token create`)",
+        default=None,
+        help="($PAAMPC_AUTH) require bearer tokens (needed on any address but loopback; see `paampc token create`)",
     )
 
     trainer = sub.add_parser(
         "training-service", help="run queued trainings from the job store as Ray tasks (no HTTP; one per deployment)"
     )
-    trainer.add_argument("--data-dir", type=Path, default=Path("./paampc-data"))
-    trainer.add_argument("--database-url", default=None, help="the API's job store (default: SQLite under --data-dir)")
-    trainer.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
+    trainer.add_argument("--data-dir", type=Path, default=None, help="$PAAMPC_DATA_DIR, default ./paampc-data")
+    trainer.add_argument(
+        "--database-url", default=None, help="the API's job store ($PAAMPC_DATABASE_URL, else SQLite under --data-dir)"
+    )
+    trainer.add_argument(
+        "--ray-address", default=None, help="join this Ray cluster ($PAAMPC_RAY_ADDRESS, $RAY_ADDRESS or local)"
+    )
     trainer.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of a local Ray instance")
-    trainer.add_argument("--max-attempts", type=_positive_int, default=2, help="attempts per training")
+    trainer.add_argument("--max-attempts", type=_positive_int, default=None, help="attempts per training (default 2)")
 
     token = sub.add_parser("token", help="manage access tokens")
     token_sub = token.add_subparsers(dest="token_command", required=True, parser_class=_Parser)
@@ -463,38 +479,31 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from api.app import create_app
     from api.schemas import JobCreate
-    from services.service import ServiceSettings, SynthesisService
+    from api.settings import EnvSettings, redacted
+    from services.service import SynthesisService
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("paampc.serve")
-    settings = ServiceSettings(
-        data_dir=args.data_dir,
-        database_url=args.database_url,
-        store=args.store,
-        ray_address=args.ray_address,
-        num_cpus=args.num_cpus,
-        max_in_flight=args.max_in_flight,
-        max_attempts=args.max_attempts,
-        run_training=not args.no_training,
-    )
+    env = EnvSettings().with_flags(args)
+    settings = env.service(run_training=not args.no_training)
     _output_dir(settings.store_root, "--store")  # reject an unsupported store before starting anything
-    if args.host not in LOOPBACK and not args.auth:
+    if env.host not in LOOPBACK and not env.auth:
         raise InvalidInputError(
             "--host",
-            f"{args.host} is reachable from other machines: run with --auth "
+            f"{env.host} is reachable from other machines: run with --auth "
             "(and an admin token from `paampc token create --scope admin`)",
         )
     _data_dir(settings.data_dir)  # made once the arguments are known to be good
     _check_ray(settings.ray_address)
-    if args.auth and _admin_tokens(settings) == 0:
+    if env.auth and _admin_tokens(settings) == 0:
         raise InvalidInputError(
             "--auth",
-            f"needs at least one admin token: `paampc token create --scope admin --data-dir {args.data_dir}`",
+            f"needs at least one admin token: `paampc token create --scope admin --data-dir {env.data_dir}`",
         )
     with _database(settings.resolved_database_url):
         service = SynthesisService(settings)
-    url = f"http://{args.host}:{args.port}"
-    log.info("job store: %s", settings.resolved_database_url)
+    url = f"http://{env.host}:{env.port}"
+    log.info("job store: %s", redacted(settings.resolved_database_url))
     log.info("dataset store: %s", service.store_root)
     log.info("ray: %s", settings.ray_address or "local instance")
     if args.demo:
@@ -503,10 +512,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         log.info("demo job %s: %s/api/v1/jobs/%s", job.id, url, job.id)
     log.info("dashboard %s/ · API %s/api/v1 (docs %s/docs); Ctrl-C stops and re-queues running shards", url, url, url)
     try:
-        if not args.auth:
-            log.warning("running open, without authentication, for a single user on %s", args.host)
-        app = create_app(service=service, auth_required=args.auth)
-        uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+        if not env.auth:
+            log.warning("running open, without authentication, for a single user on %s", env.host)
+        app = create_app(service=service, auth_required=env.auth)
+        # the access log (a line per request, uvicorn.access) at info; uvicorn's own chatter at warning
+        logging.getLogger("uvicorn.access").setLevel(logging.INFO)
+        uvicorn.run(app, host=env.host, port=env.port, log_level="warning", access_log=env.access_log)
     except KeyboardInterrupt:  # uvicorn re-raises the captured Ctrl-C after its graceful shutdown
         pass
     finally:
@@ -520,29 +531,31 @@ def _cmd_training_service(args: argparse.Namespace) -> int:
     import signal
     import threading
 
+    from api.settings import EnvSettings, redacted
     from services.job_store import JobStore
     from services.leader import LeaderElection
-    from services.service import ServiceSettings
     from services.synthesis import init_ray
     from services.training_service import TrainingRunner, TrainingStore
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log = logging.getLogger("paampc.training-service")
-    settings = ServiceSettings(
-        data_dir=_data_dir(args.data_dir), database_url=args.database_url, ray_address=args.ray_address
-    )
+    env = EnvSettings().with_flags(args)
+    settings = env.service()
+    _data_dir(settings.data_dir)
     _check_ray(settings.ray_address)  # before the database, whose migrations log
     with _database(settings.resolved_database_url):
         jobs = JobStore(settings.resolved_database_url)
-    init_ray(settings.ray_address, num_cpus=args.num_cpus)
-    runner = TrainingRunner(TrainingStore(jobs), max_attempts=args.max_attempts)
+    init_ray(settings.ray_address, num_cpus=env.num_cpus)
+    runner = TrainingRunner(TrainingStore(jobs), max_attempts=env.max_attempts or 2)
     # one runner per database at a time; another training service waits as a standby
     lease = LeaderElection(jobs.engine, "training", runner.start, runner.stop)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     lease.start()
-    log.info("training service on %s; ray: %s", settings.resolved_database_url, settings.ray_address or "local")
+    log.info(
+        "training service on %s; ray: %s", redacted(settings.resolved_database_url), settings.ray_address or "local"
+    )
     stop.wait()
     lease.stop()
     jobs.engine.dispose()

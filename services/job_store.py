@@ -168,6 +168,15 @@ class JobStore:
         self.refresh_job_state(job_id)
         return self.get_job(job_id)
 
+    def state_counts(self) -> tuple[dict[str, int], dict[str, int], int]:
+        """Jobs per state, shards per state and the samples of all committed shards: three
+        aggregates, for /metrics."""
+        with self.session() as s:
+            jobs = {state: n for state, n in s.execute(select(JobRow.state, func.count()).group_by(JobRow.state))}
+            shards = {state: n for state, n in s.execute(select(ShardRow.state, func.count()).group_by(ShardRow.state))}
+            done = s.scalar(select(func.sum(ShardRow.n_rows)).where(ShardRow.state == ShardState.SUCCEEDED.value))
+            return jobs, shards, int(done or 0)
+
     def shard_page(self, job_id: str, limit: int, offset: int) -> tuple[list[ShardRow], int]:
         """One page of a job's shards in index order, and how many the job has."""
         with self.session() as s:

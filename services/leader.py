@@ -147,6 +147,11 @@ class LeaderElection:
             self._depose()
         self._lease.release()
 
+    @property
+    def alive(self) -> bool:
+        """Whether the election thread runs (it tries for, or checks, the lease)."""
+        return self._thread.is_alive()
+
     def _run(self) -> None:
         while not self._stop.wait(self.poll_s):
             self._step()

@@ -76,6 +76,11 @@ class Scheduler:
         self._started.clear()
         self.store.requeue_running()
 
+    @property
+    def running(self) -> bool:
+        """Whether the dispatch thread runs."""
+        return self._thread is not None and self._thread.is_alive()
+
     def _run(self) -> None:
         while not self._stop.is_set():
             try:

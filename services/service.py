@@ -9,6 +9,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow.parquet as pq
+import ray
+from sqlalchemy import text
+from sqlalchemy.exc import SQLAlchemyError
 
 from services.dataset_stats import dataset_histograms
 from services.dataset_store import Dataset
@@ -128,6 +131,23 @@ class SynthesisService:
     def is_leader(self) -> bool:
         """Whether this process dispatches synthesis (holds the synthesis lease)."""
         return any(lease.is_leader for lease in self.leases if lease.role == "synthesis")
+
+    def readiness(self) -> list[str]:
+        """Why this process cannot serve now (empty: ready): the database does not answer, Ray
+        is not initialised where this process dispatches, a lease thread died, or this process
+        leads synthesis and its scheduler thread is not running."""
+        reasons = []
+        try:
+            with self.jobs.engine.connect() as conn:
+                conn.execute(text("SELECT 1"))
+        except SQLAlchemyError as exc:
+            reasons.append(f"database unreachable: {str(exc.orig if hasattr(exc, 'orig') else exc).splitlines()[0]}")
+        if self.scheduler is not None and not ray.is_initialized():
+            reasons.append("Ray is not initialised")
+        reasons += [f"the {lease.role} lease thread stopped" for lease in self.leases if not lease.alive]
+        if self.scheduler is not None and self.is_leader and not self.scheduler.running:
+            reasons.append("this process leads synthesis but its scheduler thread is not running")
+        return reasons
 
     def close(self) -> None:
         self.tuning.close()
