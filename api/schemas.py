@@ -634,3 +634,41 @@ class StudyOut(BaseModel):
     trust_region: TrustRegionOut | None
     best: BestOut | None
     trials: list[TrialOut]
+
+
+# -- trials told by hand (POST /studies/{id}/trials) ----------------------------------------------
+
+ThetaIn = Annotated[
+    dict[Annotated[str, Field(min_length=1, max_length=64)], float],
+    Field(
+        min_length=1,
+        max_length=64,
+        description="every tuned parameter of the study by name, each within its bounds (else 422)",
+        examples=[{"M": 0.55, "m_add": 0.1}],
+    ),
+]
+ManualClientId = Annotated[
+    str, Field(min_length=1, max_length=200, description="who ran the episode, shown as the trial's client")
+]
+
+
+class AddTrialReward(TellReward):
+    """A θ tried by hand and the reward its episode gave."""
+
+    theta: ThetaIn
+    client_id: ManualClientId = "manual"
+
+
+class AddTrialFailed(TellFailed):
+    """A θ tried by hand whose episode crashed: recorded with the study's failure reward."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+    theta: ThetaIn
+    client_id: ManualClientId = "manual"
+
+
+AddTrialIn = Annotated[
+    AddTrialReward | AddTrialFailed,
+    Field(description="a θ and exactly one of its reward or failed: true; a repeat of its request_id is a no-op"),
+]
+"""A trial run outside ask/tell, told to the study as if it had been asked."""

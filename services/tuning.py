@@ -331,3 +331,73 @@ class TuningEngine:
                     return True
             time.sleep(0.01)
         return False
+
+    # -- trials told by hand ----------------------------------------------------------------
+
+    def add_trial(
+        self,
+        study_id: str,
+        theta: dict[str, float],
+        reward: float | None,
+        failed: bool,
+        reason: str | None,
+        client_id: str,
+        request_id: str | None,
+    ) -> tuple[TrialRow, bool]:
+        """Record a θ run outside ask/tell, with its reward (or a crash, recorded with the study's
+        failure reward), as a told trial that TuRBO's replay counts like an asked one; returns
+        (trial, created). A repeat of ``request_id`` returns the first trial. θ names every tuned
+        parameter within its bounds (else InvalidInputError); a closed study takes none (ConflictError)."""
+        with self._lock(study_id), self.session() as s:
+            study = s.get(StudyRow, study_id)
+            if study is None:
+                raise NotFoundError("study", study_id)
+            if request_id is not None:
+                first = s.scalar(
+                    select(TrialRow).where(TrialRow.study_id == study_id, TrialRow.request_id == request_id)
+                )
+                if first is not None:
+                    return first, False
+            if study.state != "open":
+                raise ConflictError("study", study_id, study.state, "a closed study takes no more trials")
+            params = {p["name"]: p for p in study.parameters}
+            for name, value in theta.items():
+                if name not in params:
+                    raise InvalidInputError(
+                        f"theta.{name}", f"not a tuned parameter; the study tunes {', '.join(params)}"
+                    )
+                lower, upper = params[name]["lower"], params[name]["upper"]
+                if not (math.isfinite(value) and lower <= value <= upper):
+                    raise InvalidInputError(f"theta.{name}", f"{value:g} is outside the bounds [{lower:g}, {upper:g}]")
+            missing = [name for name in params if name not in theta]
+            if missing:
+                raise InvalidInputError("theta", f"every tuned parameter is needed; missing {', '.join(missing)}")
+            now = utcnow()
+            trial = TrialRow(
+                study_id=study_id,
+                number=s.scalar(select(func.count()).select_from(TrialRow).where(TrialRow.study_id == study_id)) or 0,
+                theta={name: float(theta[name]) for name in params},
+                x=_to_unit(study.parameters, theta).tolist(),
+                status=FAILED if failed else COMPLETED,
+                reward=study.failure_reward if failed else float(reward),  # type: ignore[arg-type]
+                failure_reason=reason if failed else None,
+                client_id=client_id,
+                request_id=request_id,
+                told_seq=(s.scalar(select(func.max(TrialRow.told_seq)).where(TrialRow.study_id == study_id)) or 0) + 1,
+                created_at=now,
+                finished_at=now,
+                leased_until=None,
+            )
+            s.add(trial)
+            s.flush()
+            told = list(
+                s.scalars(
+                    select(TrialRow)
+                    .where(TrialRow.study_id == study_id, TrialRow.status.in_([COMPLETED, FAILED]))
+                    .order_by(TrialRow.told_seq)
+                )
+            )
+            study.turbo_state = replay([t.reward for t in told], len(study.parameters), turbo_settings(study)).to_json()
+            s.commit()
+        self._mark_dirty(study_id)
+        return trial, True

@@ -13,6 +13,8 @@ from fastapi.responses import PlainTextResponse
 from api.errors import problems
 from api.routes import Id, IdempotencyKey, Limit, Number, Offset, Service, conditional, link, not_modified, repeated
 from api.schemas import (
+    AddTrialFailed,
+    AddTrialIn,
     AskIn,
     AskOut,
     BestOut,
@@ -109,7 +111,11 @@ def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
     response_model=StudyOut,
     responses={
         201: {
-            "links": {**link("getStudy", study_id="$response.body#/id"), **link("ask", study_id="$response.body#/id")}
+            "links": {
+                **link("getStudy", study_id="$response.body#/id"),
+                **link("ask", study_id="$response.body#/id"),
+                **link("addTrial", study_id="$response.body#/id"),
+            }
         },
         **repeated(StudyOut),
         **problems(404, 409),
@@ -169,6 +175,35 @@ def tell(study_id: Id, trial_id: Number, body: TellIn, eng: Engine) -> TrialOut:
     reward = None if failed else body.reward
     t = eng.tell(study_id, trial_id, reward, failed, body.reason if failed else None, body.request_id)
     return trial_out(t)
+
+
+@router.post(
+    "/{study_id}/trials",
+    status_code=201,
+    response_model=TrialOut,
+    responses={
+        201: {"links": link("getStudy", study_id="$request.path.study_id")},
+        200: {"model": TrialOut, "description": "a repeat of the request_id: the first trial"},
+        **problems(404, 409),
+    },
+)
+def add_trial(study_id: Id, body: AddTrialIn, eng: Engine, response: Response) -> TrialOut:
+    """Tell a θ tried by hand (outside ask/tell) with its reward or crash: a told trial that
+    TuRBO counts like an asked one. A θ that misses a tuned parameter, names another or leaves
+    the bounds gives 422; a closed study 409; a repeat of the request_id the first trial (200)."""
+    failed = isinstance(body, AddTrialFailed)
+    trial, created = eng.add_trial(
+        study_id,
+        body.theta,
+        None if failed else body.reward,
+        failed,
+        body.reason if failed else None,
+        body.client_id,
+        body.request_id,
+    )
+    if not created:
+        response.status_code = 200
+    return trial_out(trial)
 
 
 @router.post("/{study_id}/close", response_model=StudyOut, responses=problems(404))
