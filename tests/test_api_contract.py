@@ -10,6 +10,8 @@ from api.app import create_app
 from services.service import ServiceSettings, SynthesisService
 
 LISTS = ["/api/v1/jobs", "/api/v1/models", "/api/v1/studies", "/api/v1/trainings"]
+NESTED_LISTS = ["/api/v1/jobs/{job_id}/shards"]
+"""Lists below one record (its id in the path)."""
 ENVELOPE = {"items", "total", "limit", "offset"}
 
 
@@ -34,7 +36,7 @@ def test_every_paged_list_is_documented_as_the_one_envelope(openapi):
         for path, ops in openapi["paths"].items()
         if "get" in ops and {"limit", "offset"} <= {p["name"] for p in ops["get"].get("parameters", [])}
     )
-    assert paged == LISTS
+    assert paged == sorted(LISTS + NESTED_LISTS)
     for path in paged:
         page = _component(openapi, _success_schema(openapi["paths"][path]["get"]))
         assert set(page["properties"]) == ENVELOPE and set(page["required"]) == ENVELOPE, path
@@ -134,8 +136,8 @@ def test_every_json_answer_is_typed(openapi):
         for method, operation in ops.items():
             for status, response in operation["responses"].items():
                 schema = response.get("content", {}).get("application/json", {}).get("schema")
-                if schema is None or schema.get("format") == "binary":
-                    continue  # CSV, problems, files (a model's model.json among them)
+                if schema is None or schema.get("format") == "binary" or path.endswith("/artifacts/{fmt}"):
+                    continue  # CSV, problems, files (a model's model.json, its card, among them)
                 typed = schema.get("$ref") or schema.get("items", {}).get("$ref")
                 assert typed, f"{method.upper()} {path} {status} answers an untyped body"
                 assert _component(openapi, {"$ref": typed})["properties"], (path, typed)
@@ -184,7 +186,8 @@ def test_with_auth_on_every_operation_but_health_declares_its_token_scope(guarde
     for path, ops in doc["paths"].items():
         for operation in ops.values():
             robot = operation["operationId"] in ("ask", "tell")
-            expected = None if path.endswith("/health") else [{"bearer": ["robot" if robot else "admin"]}]
+            health = path.rsplit("/", 2)[-2:] in (["v1", "health"], ["health", "live"], ["health", "ready"])
+            expected = None if health else [{"bearer": ["robot" if robot else "admin"]}]
             assert operation.get("security") == expected, path
 
 

@@ -66,7 +66,12 @@ def get_model_history(model_id: Id, service: Service) -> list[EpochRecord]:
     responses={
         200: {
             "content": {
-                media: {"schema": {"type": "string", "format": "binary"}}
+                # the json artifact is the model card itself; the others are files
+                media: {
+                    "schema": {"type": "object"}
+                    if media == "application/json"
+                    else {"type": "string", "format": "binary"}
+                }
                 for _, media in SynthesisService.ARTIFACTS.values()
             }
         },
