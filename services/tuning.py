@@ -47,7 +47,8 @@ def _from_unit(params: list[dict], x: np.ndarray) -> dict[str, float]:
 
 
 def turbo_settings(study: StudyRow) -> TurboSettings:
-    return TurboSettings(**(study.settings or {}))
+    """The study's TuRBO settings; its failure reward is the plateau (episodes that did not work)."""
+    return TurboSettings(**{"plateau_reward": study.failure_reward, **(study.settings or {})})
 
 
 class TuningEngine:
@@ -183,11 +184,12 @@ class TuningEngine:
         state = replay([t.reward for t in told], dim, settings)
         x = np.array([t.x for t in told]).reshape(-1, dim)
         y = np.array([t.reward for t in told])
+        failed = np.array([t.status == FAILED for t in told], dtype=bool)
         pending = np.array([t.x for t in trials if t.status == PENDING]).reshape(-1, dim)
         if not len(told):  # only pending points: spread around the initial point
             x = _to_unit(params, {p["name"]: p["initial"] for p in params})[None, :]
-            y = np.zeros(1)
-        return turbo_suggest(x, y, pending, state, settings, seed)
+            y, failed = np.zeros(1), np.zeros(1, dtype=bool)
+        return turbo_suggest(x, y, pending, state, settings, seed, failed=failed, design_seed=study.seed)
 
     def ask(self, study_id: str, client_id: str) -> TrialRow:
         """The client's pending trial (lease renewed), or a new one."""

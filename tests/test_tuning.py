@@ -14,7 +14,7 @@ from services.service import ServiceSettings, SynthesisService
 from services.tuning import TuningEngine
 from workers.errors import ConflictError, NotFoundError
 from workers.systems import get_system
-from workers.turbo import TurboSettings, initial_state, sobol_suggest, turbo_suggest, update_state
+from workers.turbo import TurboSettings, initial_state, replay, sobol_suggest, turbo_suggest, update_state
 
 SPEC = {
     "system": "cartpole",
@@ -130,6 +130,61 @@ def test_turbo_beats_sobol_on_a_smooth_5d_problem():
             state = update_state(state, st, ys[-1])
         sobol = max([ys[0]] + [f(sobol_suggest(i, 5, seed)) for i in range(24)])
         assert max(ys) > sobol
+
+
+def test_a_flat_start_widens_the_region_and_a_collapse_restarts_it():
+    flat = TurboSettings(length_init=0.4, n_init=0, widen_when_flat=True, plateau_reward=0.0)
+    state = replay([0.0, -0.2], 5, flat)  # θ_nom and the next failed: the region is the whole box
+    assert state.flat and state.length == 1.6 and state.failure_counter == 0
+    state = update_state(state, flat, 0.5)  # off the plateau: a fresh region around it
+    assert not state.flat and state.length == 0.4 and state.success_counter == 0
+    state = update_state(state, flat, 0.0)  # a failure again is TuRBO's failure, not a plateau
+    assert not state.flat and state.length == 0.4 and state.failure_counter == 1
+    shrinking = replay([0.0] * 11, 5, TurboSettings(length_init=0.4, n_init=0, widen_when_flat=False))
+    assert shrinking.length == 0.1  # the paper's rule: two failure streaks of 5 halve it twice
+    restarting = TurboSettings(length_init=0.4, n_init=0, failure_tolerance=1, restart_on_collapse=True)
+    state = replay([1.0] + [0.0] * 6, 5, restarting)  # 0.4 / 2^6 < L_min = 0.5^7
+    assert state.restarts == 1 and state.length == 0.4 and not state.collapsed
+    collapsing = replay([1.0] + [0.0] * 6, 5, TurboSettings(length_init=0.4, n_init=0, failure_tolerance=1))
+    assert collapsing.collapsed and collapsing.restarts == 0
+
+
+def test_the_initial_design_fills_the_initial_region_before_the_gp_decides():
+    st = TurboSettings(length_init=0.4, n_init=4)
+    xs, ys = [np.full(5, 0.5)], [1.0]
+    state = replay(ys, 5, st)
+    for k in range(4):
+        x = turbo_suggest(np.array(xs), np.array(ys), np.zeros((0, 5)), state, st, seed=k, design_seed=7)
+        assert np.all(np.abs(x - 0.5) <= 0.2 + 1e-12)
+        xs.append(x)
+        ys.append(0.0)
+        state = update_state(state, st, 0.0)
+    assert len({tuple(x) for x in xs}) == 5
+    assert state.failure_counter == 0 and state.length == 0.4  # the design moves no counter
+    # the design depends on design_seed alone, and a pending point takes the next design point
+    again = turbo_suggest(np.array(xs[:1]), np.array(ys[:1]), np.array(xs[1:2]), replay(ys[:1], 5, st), st, 99, None, 7)
+    np.testing.assert_allclose(again, xs[2])
+    # on a plateau the design spans the whole box, and a reward off it ends the design
+    plateau = TurboSettings(length_init=0.4, n_init=4, widen_when_flat=True, plateau_reward=0.0)
+    x0, zero = np.full((1, 5), 0.5), np.zeros((0, 5))
+    far = [turbo_suggest(x0, np.zeros(1), zero, replay([0.0], 5, plateau), plateau, 0, None, d) for d in range(6)]
+    assert np.max(np.abs(np.array(far) - 0.5)) > 0.3  # beyond the initial region's 0.2
+    off = replay([0.0, 0.3], 5, plateau)
+    xs2 = np.vstack([x0, far[:1]])
+    after = turbo_suggest(xs2, np.array([0.0, 0.3]), zero, off, plateau, 1, None, 0)
+    design_next = turbo_suggest(x0, np.zeros(1), far[:1], replay([0.0], 5, plateau), plateau, 1, None, 0)
+    assert off.length == 0.4 and not np.allclose(after, design_next)
+
+
+def test_crashes_as_a_constraint_keep_suggestions_out_of_the_crashing_half():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(size=(14, 2))
+    crashed = x[:, 0] > 0.5
+    y = np.where(crashed, -1.0, x[:, 0])  # better towards the crashing half: the reward alone would go there
+    st = TurboSettings(length_init=1.6, n_init=0, crashes="constraint")
+    state = replay(list(y), 2, st)
+    picks = [turbo_suggest(x, y, np.zeros((0, 2)), state, st, seed, failed=crashed)[0] for seed in range(4)]
+    assert max(picks) < 0.55
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,10 @@ import numpy as np
 
 @dataclass(frozen=True)
 class TurboSettings:
-    """TuRBO's knobs; defaults are BoTorch's tutorial values unless the paper says otherwise."""
+    """TuRBO's knobs; defaults are BoTorch's tutorial values unless the paper says otherwise, and
+    the plateau handling and the design as measured on the noisy cartpole study
+    (``bench/simulation_study.py``): n_init 4 and widen_when_flat put TuRBO ahead of Sobol after
+    5, 10 and 20 episodes; the centre and L_init 0.8 made no or a worse difference."""
 
     length_init: float = 0.8
     """Initial base side length L of the trust region in the unit cube (a system's study sets its own)."""
@@ -36,6 +39,30 @@ class TurboSettings:
     """Upper bound (rewards measured on a robot are noisy; BoTorch's tutorial uses 1e-3)."""
     restart_on_collapse: bool = False
     """Start a fresh region at L_init once L < L_min; the paper lets the region collapse."""
+    n_init: int = 4
+    """Points of a scrambled Sobol design in the initial region around the initial point,
+    suggested right after it and before the GP decides; their rewards move no counter."""
+    centre: str = "observed"
+    """Where the region is centred: ``observed`` (the best observed reward, TuRBO's rule) or
+    ``mean`` (the observed point of highest posterior mean, which one lucky noisy episode does
+    not move)."""
+    widen_when_flat: bool = True
+    """While every reward so far lies on the plateau (see ``plateau_reward``: nothing worked yet),
+    the region is the whole box (L_max), a global search instead of failures that shrink it onto
+    the plateau; the first reward off it restarts the region at L_init around that point."""
+    plateau_reward: float | None = None
+    """Rewards at or below this are the plateau (a study's failure reward: a failed or crashed
+    episode); None: there is none."""
+    crashes: str = "reward"
+    """How a crashed episode enters: ``reward`` (its failure reward, in the reward GP) or
+    ``constraint`` (the reward GP on the episodes that did not crash, a second GP on the crash
+    indicator, candidates sampled feasible first: SCBO's constrained Thompson sampling)."""
+
+    def __post_init__(self) -> None:
+        if self.centre not in ("observed", "mean"):
+            raise ValueError(f"centre must be 'observed' or 'mean', not {self.centre!r}")
+        if self.crashes not in ("reward", "constraint"):
+            raise ValueError(f"crashes must be 'reward' or 'constraint', not {self.crashes!r}")
 
     def failure_tol(self, dim: int) -> int:
         return self.failure_tolerance or math.ceil(max(4.0, float(dim)))
@@ -55,6 +82,10 @@ class TurboState:
     best_value: float = -math.inf
     collapsed: bool = False
     restarts: int = 0
+    observed: int = 0
+    """Observations so far (the initial point and the design move no counter)."""
+    flat: bool = True
+    """Every reward so far has been on the plateau (see ``TurboSettings.plateau_reward``)."""
     history: list[float] = field(default_factory=list)
     """L after each observation (for plots)."""
 
@@ -73,18 +104,26 @@ def initial_state(dim: int, settings: TurboSettings) -> TurboState:
 def update_state(state: TurboState, settings: TurboSettings, value: float) -> TurboState:
     """The state after one more observed reward (maximisation)."""
     s = TurboState(**{**asdict(state), "history": list(state.history)})
-    if value > s.best_value + 1e-3 * abs(s.best_value):
-        s.success_counter += 1
-        s.failure_counter = 0
-    else:
-        s.success_counter = 0
-        s.failure_counter += 1
-    if s.success_counter >= settings.success_tolerance:
-        s.length = min(2.0 * s.length, settings.length_max)
-        s.success_counter = 0
-    elif s.failure_counter >= settings.failure_tol(s.dim):
-        s.length /= 2.0
-        s.failure_counter = 0
+    was_flat = s.flat
+    s.flat = s.flat and settings.plateau_reward is not None and value <= settings.plateau_reward
+    s.observed += 1
+    if settings.widen_when_flat and s.flat:
+        s.length = settings.length_max
+    elif settings.widen_when_flat and was_flat:  # the first reward off the plateau: a region around it
+        s.length, s.success_counter, s.failure_counter = settings.length_init, 0, 0
+    elif s.observed > 1 + settings.n_init:  # the initial point and the design only set the best
+        if value > s.best_value + 1e-3 * abs(s.best_value):
+            s.success_counter += 1
+            s.failure_counter = 0
+        else:
+            s.success_counter = 0
+            s.failure_counter += 1
+        if s.success_counter >= settings.success_tolerance:
+            s.length = min(2.0 * s.length, settings.length_max)
+            s.success_counter = 0
+        elif s.failure_counter >= settings.failure_tol(s.dim):
+            s.length /= 2.0
+            s.failure_counter = 0
     s.best_value = max(s.best_value, value)
     if s.length < settings.length_min:
         if settings.restart_on_collapse:
@@ -130,27 +169,62 @@ def turbo_suggest(
     state: TurboState,
     settings: TurboSettings,
     seed: int,
+    failed: np.ndarray | None = None,
+    design_seed: int = 0,
 ) -> np.ndarray:
     """The next point in [0, 1]^d.
 
-    x: (n, d) observed points, y: (n,) rewards (maximised), pending: (m, d) points suggested and
-    not yet told, which enter as the GP's posterior mean (kriging believer) so that concurrent
-    robots get distinct suggestions. With fewer than two observations there is no GP yet: a
-    Sobol point in the region around the best (or only) point.
+    x: (n, d) observed points (the first is the initial point), y: (n,) rewards (maximised),
+    pending: (m, d) points suggested and not yet told, which enter as the GP's posterior mean
+    (kriging believer) so that concurrent robots get distinct suggestions. failed: (n,) which
+    observations were crashes (``settings.crashes``). The first ``settings.n_init`` suggestions
+    after the initial point are the Sobol design in the region around it (sequence seeded by
+    ``design_seed``, the same for all its points; the whole box while on a plateau); with
+    fewer than two observations there is no GP yet either: a Sobol
+    point in the region around the best (or only) point. ``seed`` drives the step's candidates
+    and Thompson sample.
     """
     import torch
-    from botorch.generation import MaxPosteriorSampling
+    from botorch.generation.sampling import ConstrainedMaxPosteriorSampling, MaxPosteriorSampling
+    from botorch.models import ModelListGP
     from torch.quasirandom import SobolEngine
 
     dim = state.dim
     torch.manual_seed(seed)
     xt = torch.as_tensor(np.asarray(x, dtype=float).reshape(-1, dim), dtype=torch.float64)
     yt = torch.as_tensor(np.asarray(y, dtype=float).reshape(-1, 1), dtype=torch.float64)
-    centre = xt[int(torch.argmax(yt))] if len(xt) else torch.full((dim,), 0.5, dtype=torch.float64)
+    crashed = torch.zeros(len(xt), dtype=torch.bool)
+    if failed is not None:
+        crashed = torch.as_tensor(np.asarray(failed, dtype=bool).reshape(-1))
+    design_index = len(xt) + len(pending) - 1
+    # a reward off the plateau that the initial point was on ends the design: the GP goes there
+    left_plateau = (
+        settings.widen_when_flat
+        and settings.plateau_reward is not None
+        and len(yt) > 0
+        and float(yt[0, 0]) <= settings.plateau_reward
+        and not state.flat
+    )
+    if len(xt) and design_index < settings.n_init and not left_plateau:
+        engine = SobolEngine(dim, scramble=True, seed=design_seed)
+        if design_index:
+            engine.fast_forward(design_index)
+        lb = torch.clamp(xt[0] - state.length / 2, 0.0, 1.0)
+        ub = torch.clamp(xt[0] + state.length / 2, 0.0, 1.0)
+        return (lb + (ub - lb) * engine.draw(1, dtype=torch.float64)[0]).numpy()
+    # crashes as a constraint: the reward GP sees only the episodes that ran (if two did)
+    modelled = ~crashed if settings.crashes == "constraint" and int((~crashed).sum()) >= 2 else torch.ones_like(crashed)
+    centre = torch.full((dim,), 0.5, dtype=torch.float64)
+    if len(xt):
+        centre = xt[modelled][int(torch.argmax(yt[modelled]))]
     weights = torch.ones(dim, dtype=torch.float64)
-    model = None
+    model = constraint = None
     if len(xt) >= 2:
-        model = _fit_gp(xt, yt, settings)
+        model = _fit_gp(xt[modelled], yt[modelled], settings)
+        if settings.centre == "mean":
+            with torch.no_grad():
+                mean = model.posterior(xt[modelled]).mean.reshape(-1)
+            centre = xt[modelled][int(torch.argmax(mean))]
         ls = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
         weights = ls / ls.mean()
         weights = weights / torch.prod(weights.pow(1.0 / dim))
@@ -159,6 +233,9 @@ def turbo_suggest(
             with torch.no_grad():
                 believed = model.posterior(pt).mean
             model = model.condition_on_observations(pt, believed)
+        if settings.crashes == "constraint" and bool(crashed.any()):
+            # c(x) ≤ 0 is feasible: +1 where it crashed, −1 where it ran
+            constraint = _fit_gp(xt, (2.0 * crashed.double() - 1.0).reshape(-1, 1), settings)
     lb = torch.clamp(centre - weights * state.length / 2, 0.0, 1.0)
     ub = torch.clamp(centre + weights * state.length / 2, 0.0, 1.0)
     n_cand = settings.candidates(dim)
@@ -170,7 +247,11 @@ def turbo_suggest(
     if model is None:
         return cand[0].numpy()
     with torch.no_grad():
-        choice = MaxPosteriorSampling(model=model, replacement=False)(cand, num_samples=1)
+        if constraint is None:
+            choice = MaxPosteriorSampling(model=model, replacement=False)(cand, num_samples=1)
+        else:
+            sampler = ConstrainedMaxPosteriorSampling(model, ModelListGP(constraint), replacement=False)
+            choice = sampler(cand, num_samples=1)
     return choice[0].numpy()
 
 
