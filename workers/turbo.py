@@ -1,6 +1,9 @@
 """TuRBO-1 (Eriksson et al., 2019) as the paper uses it, in the unit cube: one trust region
 around the best point, shaped by the GP's ARD lengthscales, Thompson sampling on Sobol
-candidates, success/failure counters that grow and shrink it. Also the Sobol baseline.
+candidates, success/failure counters that grow and shrink it. Beyond the paper, for a robot's
+noisy rewards with plateaus of failed episodes: a small Sobol design around the initial point
+before the GP decides, the whole box while nothing has left the plateau, and (optionally) the
+posterior mean as the region's centre and crashes as a constraint. Also the Sobol baseline.
 
 Everything is a pure function of (observations, pending points, state, seed), so a study is
 rebuilt exactly from its stored trials.
