@@ -429,11 +429,12 @@ def _cmd_robot_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_token(args: argparse.Namespace) -> int:
+    from api.settings import EnvSettings
     from services.job_store import JobStore
-    from services.service import ServiceSettings
     from services.tokens import TokenStore
 
-    settings = ServiceSettings(data_dir=_data_dir(args.data_dir), database_url=args.database_url)
+    settings = EnvSettings().with_flags(args).service()  # PAAMPC_DATABASE_URL, or the flag
+    _data_dir(settings.data_dir)
     with _database(settings.resolved_database_url):
         jobs = JobStore(settings.resolved_database_url)
     store = TokenStore(jobs)

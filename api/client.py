@@ -217,7 +217,7 @@ class _Http:
                     raise TuningError(res.status_code, _body(res))
                 why = f"HTTP {res.status_code}"
             attempt += 1
-            log.warning(
+            log.info(  # INFO: a robot's loop sees it where it logs; a CLI error stays one line
                 "%s %s: %s; try %d of %d in %.3f s", method, path, why, attempt + 1, self.retry.retries + 1, wait
             )
             time.sleep(wait)

@@ -216,7 +216,7 @@ def _waits(caplog) -> list[float]:
 
 
 def test_429_and_503_are_retried_honouring_retry_after(scripted, caplog):
-    caplog.set_level(logging.WARNING, logger="paampc.client")
+    caplog.set_level(logging.INFO, logger="paampc.client")
     scripted.script = [(503, {"Retry-After": "1"}, b"busy"), (429, {}, b""), ASKED]
     policy = RetryPolicy(retries=3, backoff_s=0.05, max_wait_s=5)
     with TuningClient(scripted.base, "s1", "robot", retry=policy) as client:

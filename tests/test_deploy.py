@@ -47,8 +47,22 @@ def test_images_volumes_and_dependencies_are_consistent():
     # trainings to the training service
     api, training = services["api"]["command"], services["training"]["command"]
     assert "--no-training" in api and training[1] == "training-service"
-    for flag in ("--database-url", "--ray-address", "--data-dir"):
-        assert api[api.index(flag) + 1] == training[training.index(flag) + 1], flag
+    assert services["api"]["environment"] == services["training"]["environment"]
+    assert {"PAAMPC_DATABASE_URL", "PAAMPC_RAY_ADDRESS", "PAAMPC_DATA_DIR"} <= set(services["api"]["environment"])
+    for name, svc in services.items():
+        assert svc.get("restart") == "unless-stopped", name
+        assert "healthcheck" in svc, name
+
+
+def test_no_password_is_on_a_command_line():
+    for svc in _compose()["services"].values():
+        assert not any(
+            "POSTGRES_PASSWORD" in str(arg) or "--database-url" in str(arg) for arg in svc.get("command", [])
+        )
+    for doc in _kube_docs():
+        for pod in _pod_specs(doc):
+            for c in pod["containers"]:
+                assert "--database-url" not in c.get("command", []), c["name"]
 
 
 def test_no_secret_has_a_default():
@@ -105,6 +119,8 @@ def test_kuberay_manifests_are_consistent_and_run_real_commands():
                     commands.append(c["command"])
                 for e in c.get("env", []):
                     assert "value" not in e or "postgres" not in e["value"], "credentials come from a Secret"
+                if c.get("command", [""])[0] == "paampc":
+                    assert "PAAMPC_DATABASE_URL" in env, c["name"]
     assert len(images) == 1, images  # one image for every role
     assert len(commands) == 2
     for cmd in commands:

@@ -29,16 +29,20 @@ spec:
           image: registry.example.com/paampc:0.1.0
           command: ["paampc", "serve", "--host", "0.0.0.0", "--port", "8000", "--auth", "--no-training",
                     "--data-dir", "/data", "--store", "/data/datasets",
-                    "--ray-address", "paampc-head-svc:6379", "--database-url", "$(DATABASE_URL)"]
+                    "--ray-address", "paampc-head-svc:6379"]
           env:
-            - name: DATABASE_URL
+            - name: PAAMPC_DATABASE_URL  # read from the environment: never on a command line
               valueFrom:
                 secretKeyRef: {name: paampc-db, key: url}
           ports:
             - {containerPort: 8000, name: http}
           readinessProbe:
-            httpGet: {path: /api/v1/health, port: http}
+            httpGet: {path: /api/v1/health/ready, port: http}
             periodSeconds: 5
+          livenessProbe:
+            httpGet: {path: /api/v1/health/live, port: http}
+            periodSeconds: 10
+            failureThreshold: 6
           resources:
             requests: {cpu: "2", memory: 4Gi}
           volumeMounts:
@@ -73,9 +77,9 @@ spec:
         - name: training
           image: registry.example.com/paampc:0.1.0
           command: ["paampc", "training-service", "--data-dir", "/data",
-                    "--ray-address", "paampc-head-svc:6379", "--database-url", "$(DATABASE_URL)"]
+                    "--ray-address", "paampc-head-svc:6379"]
           env:
-            - name: DATABASE_URL
+            - name: PAAMPC_DATABASE_URL
               valueFrom:
                 secretKeyRef: {name: paampc-db, key: url}
           resources:
