@@ -4,6 +4,7 @@ CLI, images and volumes are consistent, and no secret has a default."""
 from __future__ import annotations
 
 import re
+import tomllib
 from pathlib import Path
 
 import yaml
@@ -134,3 +135,25 @@ def test_ray_cluster_launcher_config_parses():
     cfg = yaml.safe_load((ROOT / "deploy" / "ray-cluster.yaml").read_text())
     assert cfg["provider"]["type"] == "local" and cfg["max_workers"] == len(cfg["provider"]["worker_ips"])
     assert any("--num-cpus=0" in c for c in cfg["head_start_ray_commands"])
+
+
+def test_image_installs_pinned_dependencies_before_the_code_and_runs_as_a_user():
+    lines = [line for line in (ROOT / "deploy" / "Dockerfile").read_text().splitlines() if line.strip()]
+    steps = [line.split()[0] for line in lines if not line.startswith(("#", " "))]
+    assert steps[0] == "FROM" and steps[-1] == "CMD"
+    first_code = next(i for i, line in enumerate(lines) if line.startswith("COPY workers"))
+    deps = next(i for i, line in enumerate(lines) if "-r /tmp/requirements.txt" in line)
+    assert deps < first_code, "dependencies are installed before the code is copied"
+    installs = [line for line in lines if "pip install" in line and "--no-deps" not in line]
+    assert installs and all("-c deploy/constraints.txt" in line for line in installs)
+    user = next(line for line in lines if line.startswith("USER "))
+    assert user.split()[1] not in ("root", "0")
+    # the image and the cluster launcher install the same pins, which name every runtime dependency
+    cfg = yaml.safe_load((ROOT / "deploy" / "ray-cluster.yaml").read_text())
+    assert any("-c ~/paampc/deploy/constraints.txt" in c for c in cfg["setup_commands"])
+    pins = {
+        line.split("==")[0] for line in (ROOT / "deploy" / "constraints.txt").read_text().splitlines() if "==" in line
+    }
+    for dep in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]:
+        name = re.split(r"[\[<>=!~; ]", dep, maxsplit=1)[0].lower().replace("_", "-")
+        assert name in pins, f"{name} is not pinned in deploy/constraints.txt"
