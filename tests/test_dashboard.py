@@ -17,6 +17,7 @@ import httpx
 import pytest
 import uvicorn
 from selenium import webdriver
+from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
 from selenium.webdriver.chrome.service import Service as DriverService
 from selenium.webdriver.common.by import By
 from selenium.webdriver.support.ui import Select, WebDriverWait
@@ -83,7 +84,9 @@ def browser(tmp_path_factory):
 
 
 def wait_until(driver, predicate, timeout: float = 180.0, what: str = "condition"):
-    return WebDriverWait(driver, timeout, poll_frequency=0.25).until(
+    # the page re-renders on every poll: an element read a moment ago may be gone, so try again
+    ignored = (NoSuchElementException, StaleElementReferenceException)
+    return WebDriverWait(driver, timeout, poll_frequency=0.25, ignored_exceptions=ignored).until(
         lambda d: predicate(d), message=f"timed out waiting for {what}"
     )
 
@@ -137,17 +140,29 @@ def test_submit_from_the_page_watch_it_succeed_and_browse_its_dataset(server, br
     wait_until(browser, finished, what="the job to finish on the page")
     assert "succeeded" in seen, seen
     assert seen & {"queued", "running"}, f"the page never showed the job in progress: {seen}"
-    rows = browser.find_elements(By.CSS_SELECTOR, "#shards-table tbody tr")
-    assert len(rows) == 4 and all(r.find_element(By.CSS_SELECTOR, ".state").text == "succeeded" for r in rows)
-    status_rows = browser.find_elements(By.CSS_SELECTOR, "#status-table tbody tr")
-    assert sum(int(r.find_elements(By.TAG_NAME, "td")[1].text) for r in status_rows) == 16
-    assert not browser.find_element(By.ID, "cancel-job").is_enabled()
+
+    def four_succeeded_shards(d) -> bool:
+        rows = d.find_elements(By.CSS_SELECTOR, "#shards-table tbody tr")
+        return len(rows) == 4 and all(r.find_element(By.CSS_SELECTOR, ".state").text == "succeeded" for r in rows)
+
+    wait_until(browser, four_succeeded_shards, 30, "the four shards shown as succeeded")
+
+    def sixteen_samples_by_status(d) -> bool:
+        rows = d.find_elements(By.CSS_SELECTOR, "#status-table tbody tr")
+        return sum(int(r.find_elements(By.TAG_NAME, "td")[1].text) for r in rows) == 16
+
+    wait_until(browser, sixteen_samples_by_status, 30, "the sixteen samples in the status table")
+    wait_until(browser, lambda d: not d.find_element(By.ID, "cancel-job").is_enabled(), 30, "a disabled cancel")
     browser.save_screenshot(str(ARTIFACTS / "dashboard-job.png"))
 
     browser.get(f"{base}/#/jobs")
-    wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, f"tr[data-job='{job_id}']"), 30, "the jobs list")
-    row = browser.find_element(By.CSS_SELECTOR, f"tr[data-job='{job_id}']")
-    assert row.find_element(By.CSS_SELECTOR, ".bar").get_attribute("data-done") == "16"
+    bar = f"tr[data-job='{job_id}'] .bar"
+    wait_until(
+        browser,
+        lambda d: d.find_element(By.CSS_SELECTOR, bar).get_attribute("data-done") == "16",
+        30,
+        "the job's full bar in the jobs list",
+    )
 
     browser.get(f"{base}/#/datasets/{job_id}")
     wait_until(browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#state-histograms svg"), 30, "the histograms")
