@@ -1,127 +1,265 @@
 """The paper's simulation study: TuRBO against Sobol on random plant instances, all with the
-same networks and no retraining.
+same networks and no retraining, under a robot's randomness.
 
-For each instance (true parameters uniform in the paper's bounds) and each strategy, a study of
-E episodes: the first episode runs θ_nom, then each strategy suggests θ in the paper's bounds
-(TuRBO with the system's study defaults: cartpole L_init = 0.4, wheelbot τ_fail = 3; Sobol the
-baseline). Instances run as Ray tasks. Writes a CSV of every episode's reward and a PNG of the
-mean, min and max of the best-so-far reward per episode for each strategy, with the initial
-reward as a reference line.
+For each instance (true parameters uniform in the paper's bounds), each seed and each strategy,
+a study of E episodes: the first episode runs θ_nom, then the strategy suggests θ in the paper's
+bounds (TuRBO with the system's study defaults and the tuned TurboSettings defaults, Sobol the
+baseline). Episodes carry the system's noise (:attr:`System.episode_noise`), seeded by
+(instance, seed, episode) and so the same for both strategies at the same episode: the two are
+paired per instance and seed (common random numbers). Studies run on ``--workers`` processes.
 
-    .venv/bin/python bench/simulation_study.py [--instances 100] [--episodes 20] [--out DIR]
-    .venv/bin/python bench/simulation_study.py --model DIR-OF-A-WHEELBOT-MODEL --instances 6
+Prints the mean best-so-far reward after 5, 10 and 20 episodes per strategy, a paired bootstrap
+95 % interval of TuRBO − Sobol at each (resampling instances; each instance's difference is the
+mean over its seeds) and the share of studies whose best beats the θ_nom episode; writes a CSV of
+every episode, a JSON of the summary and the figure: mean, min and max of the best-so-far reward
+per episode for each strategy, with the θ_nom reward as a reference line.
+
+    .venv/bin/python bench/simulation_study.py [--instances 100] [--seeds 3] [--episodes 20]
+    .venv/bin/python bench/simulation_study.py --instances 12 --turbo '{"n_init": 4}' --strategies turbo
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
+import os
 import time
 import warnings
+from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
-import ray
 
 from workers.model_card import load_model_card
 
 ROOT = Path(__file__).resolve().parents[1]
+STRATEGIES = ("turbo", "sobol")
+CHECKPOINTS = (5, 10, 20)
+"""Episodes after which the best so far is compared."""
 
 
-def run_instance(instance: int, strategy: str, episodes: int, model_dir: str) -> list[float]:
-    """Rewards of one study on one instance (episode 0 is θ_nom)."""
+def _single_threaded() -> None:
+    """Each worker process one core: the GP fits would otherwise fight over both."""
     warnings.filterwarnings("ignore")
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_study(
+    instance: int, seed: int, strategy: str, episodes: int, model_dir: str, turbo: dict, noisy: bool
+) -> tuple[list[float], list[bool]]:
+    """Rewards and crashes of one study on one instance (episode 0 is θ_nom)."""
     from api.client import load_policy
     from workers.robot_sim import SimulatedRobot
     from workers.systems import get_system
     from workers.turbo import TurboSettings, initial_state, sobol_suggest, turbo_suggest, update_state
 
     policy = load_policy(model_dir)
-    robot = SimulatedRobot(policy, instance_seed=10_000 + instance)
+    robot = SimulatedRobot(policy, instance_seed=10_000 + instance, noisy=noisy)
     nom = policy.theta_nominal
     bound = policy.card.theta_bound
     lo, hi = nom - bound, nom + bound
     defaults = get_system(policy.card.system).study
-    settings = TurboSettings(length_init=defaults.length_init, failure_tolerance=defaults.failure_tolerance)
-    xs = [np.full(nom.size, 0.5)]
-    ys = [robot.run(nom).reward]
+    settings = TurboSettings(
+        **{
+            "length_init": defaults.length_init,
+            "failure_tolerance": defaults.failure_tolerance,
+            "plateau_reward": defaults.failure_reward,
+            **turbo,
+        }
+    )
+    study_seed = instance * 1000 + seed
+
+    def episode(theta: np.ndarray, k: int) -> tuple[float, bool]:
+        out = robot.run(theta, seed=study_seed * 1000 + k)  # the same noise for both strategies
+        return out.reward, out.crashed
+
+    xs = [(nom - lo) / (hi - lo)]
+    first = episode(nom, 0)
+    ys, crashed = [first[0]], [first[1]]
     state = update_state(initial_state(nom.size, settings), settings, ys[0])
     for k in range(1, episodes):
         if strategy == "sobol":
-            x = sobol_suggest(k - 1, nom.size, seed=instance)
+            x = sobol_suggest(k - 1, nom.size, seed=study_seed)
         else:
             x = turbo_suggest(
-                np.array(xs), np.array(ys), np.zeros((0, nom.size)), state, settings, seed=instance * 1000 + k
+                np.array(xs),
+                np.array(ys),
+                np.zeros((0, nom.size)),
+                state,
+                settings,
+                seed=study_seed * 100 + k,
+                failed=np.array(crashed),
+                design_seed=study_seed,
             )
-        reward = robot.run(lo + x * (hi - lo)).reward
+        reward, crash = episode(lo + x * (hi - lo), k)
         xs.append(x)
         ys.append(reward)
+        crashed.append(crash)
         state = update_state(state, settings, reward)
-    return ys
+    return ys, crashed
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--instances", type=int, default=100)
-    ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--model", type=Path, default=ROOT / "models" / "cartpole")
-    ap.add_argument("--out", type=Path, default=ROOT / "paampc-data" / "simulation-study")
-    args = ap.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
-    system = load_model_card(args.model).system
-    ray.init(num_cpus=None, include_dashboard=False, log_to_driver=False)
-    task = ray.remote(num_cpus=1)(run_instance)
-    t0 = time.perf_counter()
-    refs = {
-        (i, s): task.remote(i, s, args.episodes, str(args.model))
-        for i in range(args.instances)
-        for s in ("turbo", "sobol")
-    }
-    results = {key: ray.get(ref) for key, ref in refs.items()}
-    wall = time.perf_counter() - t0
-    with open(args.out / "rewards.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["instance", "strategy", "episode", "reward"])
-        for (i, s), ys in sorted(results.items()):
-            for k, y in enumerate(ys):
-                w.writerow([i, s, k, y])
+def _run(args: tuple) -> tuple[tuple[int, int, str], list[float], list[bool]]:
+    ys, crashed = run_study(*args)
+    return (args[0], args[1], args[2]), ys, crashed
+
+
+def paired_bootstrap(diff: np.ndarray, rng: np.random.Generator, draws: int = 10_000) -> tuple[float, float]:
+    """95 % percentile interval of the mean of ``diff`` (one value per instance), instances resampled."""
+    idx = rng.integers(0, diff.size, size=(draws, diff.size))
+    means = diff[idx].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def summarise(rewards: dict[tuple[int, int, str], list[float]], strategies: tuple[str, ...]) -> dict:
+    """The study's figures: mean best after each checkpoint, paired intervals, share improved."""
+    instances = sorted({i for i, _, _ in rewards})
+    seeds = sorted({s for _, s, _ in rewards})
+    # best[strategy]: (instances, seeds, episodes) best so far
     best = {
-        s: np.maximum.accumulate(np.array([results[(i, s)] for i in range(args.instances)]), axis=1)
-        for s in ("turbo", "sobol")
+        st: np.maximum.accumulate(np.array([[rewards[(i, s, st)] for s in seeds] for i in instances]), axis=2)
+        for st in strategies
     }
-    initial = np.array([results[(i, "turbo")][0] for i in range(args.instances)])
-    print(
-        f"== simulation study ({system}): {args.instances} instances x {args.episodes} episodes, {wall:.0f} s "
-        f"on {int(ray.cluster_resources().get('CPU', 1))} CPUs =="
-    )
-    print(f"initial (θ_nom) reward: mean {initial.mean():.3f}, min {initial.min():.3f}")
-    for s, b in best.items():
-        final = b[:, -1]
-        improved = np.mean(final > initial + 1e-3)
-        print(
-            f"{s:<6} best after {args.episodes} episodes: mean {final.mean():.3f}, min {final.min():.3f}, "
-            f"max {final.max():.3f}; improved on θ_nom in {improved:.0%} of instances; mean best after 5 / 10 "
-            f"episodes {b[:, min(4, b.shape[1] - 1)].mean():.3f} / {b[:, min(9, b.shape[1] - 1)].mean():.3f}"
-        )
+    first = strategies[0]
+    initial = np.array([[rewards[(i, s, first)][0] for s in seeds] for i in instances])
+    n_ep = best[first].shape[2]
+    out: dict = {
+        "instances": len(instances),
+        "seeds": len(seeds),
+        "episodes": n_ep,
+        "initial_mean": float(initial.mean()),
+        "initial_min": float(initial.min()),
+    }
+    for st, b in best.items():
+        out[st] = {
+            "mean_best": {k: float(b[:, :, k - 1].mean()) for k in CHECKPOINTS if k <= n_ep},
+            "improved_share": float(np.mean(b[:, :, -1] > initial + 1e-3)),
+            "min_final": float(b[:, :, -1].min()),
+        }
+    if set(STRATEGIES) <= set(strategies):
+        rng = np.random.default_rng(0)
+        out["turbo_minus_sobol"] = {}
+        for k in CHECKPOINTS:
+            if k > n_ep:
+                continue
+            diff = (best["turbo"][:, :, k - 1] - best["sobol"][:, :, k - 1]).mean(axis=1)
+            lo, hi = paired_bootstrap(diff, rng)
+            out["turbo_minus_sobol"][k] = {
+                "mean": float(diff.mean()),
+                "ci95": [lo, hi],
+                "instances_ahead": int(np.sum(diff > 1e-9)),
+                "instances_behind": int(np.sum(diff < -1e-9)),
+            }
+    out["_best"] = best
+    return out
+
+
+def plot(summary: dict, system: str, path: Path, noisy: bool) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    episodes = np.arange(1, args.episodes + 1)
-    for s, colour in (("turbo", "tab:blue"), ("sobol", "tab:brown")):
-        b = best[s]
-        ax.plot(episodes, b.mean(0), color=colour, lw=2, label=f"{s} (mean best so far)")
-        ax.fill_between(episodes, b.min(0), b.max(0), color=colour, alpha=0.2)
-    ax.axhline(initial.mean(), color="gray", ls="--", label="initial θ_nom (mean)")
+    colours = {"turbo": "tab:blue", "sobol": "tab:brown"}
+    for st, b in summary["_best"].items():
+        flat = b.reshape(-1, b.shape[2])
+        episodes = np.arange(1, flat.shape[1] + 1)
+        ax.plot(episodes, flat.mean(0), color=colours[st], lw=2, label=f"{st} (mean best so far)")
+        ax.fill_between(episodes, flat.min(0), flat.max(0), color=colours[st], alpha=0.15)
+    ax.axhline(summary["initial_mean"], color="gray", ls="--", label="θ_nom episode (mean)")
     ax.set_xlabel("episode")
-    ax.set_ylabel("reward R")
-    ax.set_title(f"{system}, {args.instances} random instances, same networks")
+    ax.set_ylabel("best reward so far")
+    ax.set_ylim(bottom=max(ax.get_ylim()[0], -0.1))
+    ax.set_title(
+        f"{system}: {summary['instances']} instances × {summary['seeds']} seeds, "
+        f"{'noisy' if noisy else 'noise-free'} episodes",
+        fontsize=9,
+    )
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    fig.savefig(args.out / "simulation_study.png", dpi=120)
-    print(f"wrote {args.out / 'rewards.csv'} and {args.out / 'simulation_study.png'}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--instances", type=int, default=100)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--model", type=Path, default=ROOT / "models" / "cartpole")
+    ap.add_argument("--strategies", default="turbo,sobol", help="comma-separated, of turbo and sobol")
+    ap.add_argument("--turbo", default="{}", help="TurboSettings overrides as JSON (variants)")
+    ap.add_argument("--deterministic", action="store_true", help="noise-free episodes")
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--out", type=Path, default=ROOT / "paampc-data" / "simulation-study")
+    ap.add_argument("--figure", type=Path, default=None, help="default: docs/simulation_study_<system>.png")
+    args = ap.parse_args()
+    strategies = tuple(s for s in args.strategies.split(",") if s)
+    if not strategies or not set(strategies) <= set(STRATEGIES):
+        ap.error(f"--strategies takes {', '.join(STRATEGIES)}")
+    turbo = json.loads(args.turbo)
+    args.out.mkdir(parents=True, exist_ok=True)
+    system = load_model_card(args.model).system
+    noisy = not args.deterministic
+    tasks = [
+        (i, s, st, args.episodes, str(args.model), turbo, noisy)
+        for st in strategies  # TuRBO's studies first: they are the long ones
+        for i in range(args.instances)
+        for s in range(args.seeds)
+    ]
+    t0 = time.perf_counter()
+    rewards: dict[tuple[int, int, str], list[float]] = {}
+    crashes: dict[tuple[int, int, str], list[bool]] = {}
+    with Pool(args.workers, initializer=_single_threaded) as pool:
+        for key, ys, crashed in pool.imap_unordered(_run, tasks):
+            rewards[key], crashes[key] = ys, crashed
+    wall = time.perf_counter() - t0
+    with open(args.out / "rewards.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["instance", "seed", "strategy", "episode", "reward", "crashed"])
+        for key in sorted(rewards):
+            for k, (y, c) in enumerate(zip(rewards[key], crashes[key], strict=True)):
+                w.writerow([*key, k, y, int(c)])
+    summary = summarise(rewards, strategies)
+    summary.update(
+        system=system,
+        noisy=noisy,
+        turbo_settings=turbo,
+        wall_s=wall,
+        workers=args.workers,
+        crash_share=float(np.mean([c for cs in crashes.values() for c in cs])),
+    )
+    print(
+        f"== simulation study ({system}, {'noisy' if noisy else 'noise-free'} episodes, TuRBO overrides {turbo}): "
+        f"{summary['instances']} instances x {summary['seeds']} seeds x {summary['episodes']} episodes, "
+        f"{wall:.0f} s on {args.workers} processes =="
+    )
+    print(
+        f"θ_nom episode: mean {summary['initial_mean']:.3f}, min {summary['initial_min']:.3f}; "
+        f"crashed episodes {summary['crash_share']:.1%}"
+    )
+    for st in strategies:
+        r = summary[st]
+        means = " / ".join(f"{v:.4f}" for v in r["mean_best"].values())
+        print(
+            f"{st:<6} mean best after {'/'.join(map(str, r['mean_best']))} episodes: {means}; "
+            f"improved on θ_nom in {r['improved_share']:.1%} of studies; worst final {r['min_final']:.3f}"
+        )
+    for k, d in summary.get("turbo_minus_sobol", {}).items():
+        print(
+            f"turbo − sobol after {k:>2}: {d['mean']:+.4f}, paired bootstrap 95 % [{d['ci95'][0]:+.4f}, "
+            f"{d['ci95'][1]:+.4f}]; instances ahead {d['instances_ahead']}, behind {d['instances_behind']}"
+        )
+    best = summary.pop("_best")
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    figure = args.figure or ROOT / "docs" / f"simulation_study_{system}.png"
+    summary["_best"] = best
+    plot(summary, system, figure, noisy)
+    print(f"wrote {args.out / 'rewards.csv'}, {args.out / 'summary.json'} and {figure}")
 
 
 if __name__ == "__main__":

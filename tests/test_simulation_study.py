@@ -1,0 +1,42 @@
+"""The simulation study's statistics: paired per instance, bootstrap over instances."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+_spec = importlib.util.spec_from_file_location(
+    "simulation_study", Path(__file__).resolve().parents[1] / "bench" / "simulation_study.py"
+)
+study = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(study)  # type: ignore[union-attr]
+
+
+def _rewards(offset: float, n_instances: int = 6) -> dict:
+    rng = np.random.default_rng(0)
+    out = {}
+    for i in range(n_instances):
+        for s in range(3):
+            base = list(rng.uniform(0.5, 0.8, size=20))
+            base[0] = 0.5  # θ_nom
+            out[(i, s, "sobol")] = base
+            out[(i, s, "turbo")] = [base[0]] + [y + offset for y in base[1:]]
+    return out
+
+
+def test_a_constant_lead_is_measured_exactly_and_the_interval_is_paired():
+    summary = study.summarise(_rewards(0.05), ("turbo", "sobol"))
+    for k in (5, 10, 20):
+        d = summary["turbo_minus_sobol"][k]
+        assert np.allclose([d["mean"], *d["ci95"]], 0.05, atol=1e-12) and d["instances_ahead"] == 6
+        assert abs(summary["turbo"]["mean_best"][k] - summary["sobol"]["mean_best"][k] - 0.05) < 1e-12
+    assert summary["turbo"]["improved_share"] == summary["sobol"]["improved_share"] == 1.0
+
+
+def test_the_bootstrap_interval_covers_the_mean_of_noisy_differences():
+    rng = np.random.default_rng(1)
+    diff = rng.normal(0.02, 0.05, size=100)
+    lo, hi = study.paired_bootstrap(diff, rng)
+    assert lo < diff.mean() < hi and hi - lo < 4 * 0.05 / np.sqrt(100) * 1.2
