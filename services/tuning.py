@@ -272,21 +272,26 @@ class TuningEngine:
                     )
             trial.status, trial.reward, trial.failure_reason = status, value, reason if failed else None
             trial.request_id, trial.finished_at, trial.leased_until = request_id, utcnow(), None
-            trial.told_seq = (
-                s.scalar(select(func.max(TrialRow.told_seq)).where(TrialRow.study_id == study_id)) or 0
-            ) + 1
-            s.flush()
-            told = list(
-                s.scalars(
-                    select(TrialRow)
-                    .where(TrialRow.study_id == study_id, TrialRow.status.in_([COMPLETED, FAILED]))
-                    .order_by(TrialRow.told_seq)
-                )
-            )
-            study.turbo_state = replay([t.reward for t in told], len(study.parameters), turbo_settings(study)).to_json()
+            self._record_told(s, study, trial)
             s.commit()
         self._mark_dirty(study_id)
         return trial
+
+    @staticmethod
+    def _record_told(s, study: StudyRow, trial: TrialRow) -> None:
+        """Give a newly told ``trial`` the next place in the told order and replay the study's
+        TuRBO state over every told trial in that order (asked and told, or added by hand)."""
+        trial.told_seq = (s.scalar(select(func.max(TrialRow.told_seq)).where(TrialRow.study_id == study.id)) or 0) + 1
+        s.add(trial)
+        s.flush()
+        told = list(
+            s.scalars(
+                select(TrialRow)
+                .where(TrialRow.study_id == study.id, TrialRow.status.in_([COMPLETED, FAILED]))
+                .order_by(TrialRow.told_seq)
+            )
+        )
+        study.turbo_state = replay([t.reward for t in told], len(study.parameters), turbo_settings(study)).to_json()
 
     # -- background -------------------------------------------------------------------------
 
@@ -385,21 +390,11 @@ class TuningEngine:
                 failure_reason=reason if failed else None,
                 client_id=client_id,
                 request_id=request_id,
-                told_seq=(s.scalar(select(func.max(TrialRow.told_seq)).where(TrialRow.study_id == study_id)) or 0) + 1,
                 created_at=now,
                 finished_at=now,
                 leased_until=None,
             )
-            s.add(trial)
-            s.flush()
-            told = list(
-                s.scalars(
-                    select(TrialRow)
-                    .where(TrialRow.study_id == study_id, TrialRow.status.in_([COMPLETED, FAILED]))
-                    .order_by(TrialRow.told_seq)
-                )
-            )
-            study.turbo_state = replay([t.reward for t in told], len(study.parameters), turbo_settings(study)).to_json()
+            self._record_told(s, study, trial)
             s.commit()
         self._mark_dirty(study_id)
         return trial, True
