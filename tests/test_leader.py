@@ -54,23 +54,38 @@ def test_one_lease_holder_and_takeover(database_url):
         b_store.engine.dispose()
 
 
+def _serve_up(data_dir, url: str, *extra: str):
+    """A ``paampc serve`` that is up, and its base URL. A free port can be taken by another
+    process (a Ray worker of the other service binds ephemeral ports too) before serve binds it:
+    then serve exits saying so, and another port is tried."""
+    for _ in range(3):
+        port = _free_port()
+        proc = _serve(data_dir, port, url, *extra)
+        try:
+            _wait_up(f"http://127.0.0.1:{port}", proc)
+            return proc, f"http://127.0.0.1:{port}"
+        except AssertionError:
+            logs = "".join(p.read_text() for p in data_dir.glob("serve-*.log"))
+            if proc.poll() is None or "address already in use" not in logs:
+                raise
+            for log in data_dir.glob("serve-*.log"):
+                log.unlink()
+    raise AssertionError("no free port for serve in three tries")
+
+
 @pytest.mark.slow
 def test_two_services_one_leader_kill_9_and_the_follower_finishes_the_job(tmp_path):
     url = _fresh_postgres_database(f"paampc_leader_{os.getpid()}")
     store = tmp_path / "datasets"  # one dataset store, as every node of a deployment mounts it
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    ports = _free_port(), _free_port()
-    bases = [f"http://127.0.0.1:{p}" for p in ports]
     extra = ("--store", str(store), "--max-in-flight", "2")
-    leader = _serve(tmp_path / "a", ports[0], url, *extra)
-    follower = None
+    leader = follower = None
     try:
-        _wait_up(bases[0], leader)
-        follower = _serve(tmp_path / "b", ports[1], url, *extra)
-        _wait_up(bases[1], follower)
+        leader, _ = _serve_up(tmp_path / "a", url, *extra)
+        follower, follower_base = _serve_up(tmp_path / "b", url, *extra)
         body = {"system": "cartpole", "samples": 40, "shard_size": 2, "seed": 9, "check_fraction": 0.0}
-        with httpx.Client(base_url=bases[1], timeout=30) as api:  # the follower takes writes too
+        with httpx.Client(base_url=follower_base, timeout=30) as api:  # the follower takes writes too
             job_id = api.post("/api/v1/jobs", json=body).json()["id"]
             _wait(lambda: api.get(f"/api/v1/jobs/{job_id}").json()["progress"]["shards_done"] >= 3, 240)
             os.killpg(leader.pid, signal.SIGKILL)
