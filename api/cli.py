@@ -171,6 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="around the networks: the system's own controller (wheelbot: its LQR plus a bounded residual) or the "
         "plain AMPC (default: system)",
     )
+    tr.add_argument(
+        "--sobolev-weight",
+        type=float,
+        default=0.0,
+        help="also fit Ũ's Jacobian ∂Ũ/∂x to the stored ∂u*_0/∂x0 with this weight (default 0: off)",
+    )
     tr.add_argument("--instances", type=int, default=20, help="random plant instances for validation (0: none)")
 
     robot = sub.add_parser("robot-sim", help="a simulated robot (the model's system) that runs episodes for a study")
@@ -368,6 +374,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "sensitivity_hidden": args.sensitivity_hidden,
         "linear_skip": args.linear_skip,
         "structure": args.structure,
+        "sobolev_weight": args.sobolev_weight,
         "epochs": args.epochs,
         "batch_size": args.batch_size,
         "patience": args.patience,

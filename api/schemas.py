@@ -61,7 +61,7 @@ def _system_enum(schema: dict[str, Any]) -> None:
 SystemName = Annotated[
     str, Field(description="a registered system (GET /systems)", examples=["cartpole"], json_schema_extra=_system_enum)
 ]
-SamplingMode = Literal["uniform", "closed_loop", "policy"]
+SamplingMode = Literal["uniform", "closed_loop", "policy", "task"]
 Strategy = Literal["turbo", "sobol"]
 
 
@@ -101,7 +101,11 @@ class JobCreate(Strict):
         json_schema_extra={
             "if": {"properties": {"sampling": {"const": "policy"}}, "required": ["sampling"]},
             "then": {"required": ["policy_model_id"], "properties": {"policy_model_id": {"type": "string"}}},
-            "else": {"properties": {"policy_model_id": {"type": "null"}}},
+            "else": {
+                "if": {"properties": {"sampling": {"const": "task"}}, "required": ["sampling"]},
+                "then": {},
+                "else": {"properties": {"policy_model_id": {"type": "null"}}},
+            },
         },
     )
 
@@ -119,7 +123,8 @@ class JobCreate(Strict):
     )
     sampling: SamplingMode = Field(
         JobSpec.sampling,
-        description="uniform in the region, along noisy closed-loop runs of the MPC, or of a trained model (DAgger)",
+        description="uniform in the region, along noisy closed-loop runs of the MPC or of a trained model (DAgger), "
+        "or whole episodes of the system's task on random plants (driven by the MPC, or by policy_model_id)",
     )
     rollout_steps: JsonInt = Field(
         JobSpec.rollout_steps, ge=1, le=100_000, description="closed_loop, policy: control steps per run"
@@ -127,7 +132,8 @@ class JobCreate(Strict):
     policy_model_id: str | None = Field(
         None,
         pattern=ID_PATTERN,
-        description="given exactly when sampling is policy (else 422): the model whose π(s, θ_nom) drives the runs",
+        description="required with sampling policy, optional with task, else absent (422): the model whose π(s, θ) "
+        "drives the runs",
     )
     priority: JsonInt = Field(
         0, ge=-100, le=100, description="higher runs first; equal priorities are first come first served"
@@ -157,8 +163,10 @@ class JobCreate(Strict):
 
     @model_validator(mode="after")
     def _policy_model_with_policy_sampling(self) -> JobCreate:
-        if (self.sampling == "policy") != (self.policy_model_id is not None):
-            raise ValueError("policy_model_id is given exactly when sampling is policy")
+        if self.sampling == "policy" and self.policy_model_id is None:
+            raise ValueError("policy_model_id is required with sampling policy")
+        if self.sampling not in ("policy", "task") and self.policy_model_id is not None:
+            raise ValueError("policy_model_id is given only with sampling policy or task")
         return self
 
 
@@ -373,6 +381,12 @@ class TrainingCreate(Strict):
         None, description="a linear map of the state added to both networks' outputs; None: the system's"
     )
     sensitivity_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
+    sobolev_weight: float = Field(
+        TrainingSettings.sobolev_weight,
+        ge=0.0,
+        le=1e3,
+        description="weight of fitting Ũ's Jacobian ∂Ũ/∂x to the stored ∂u*_0/∂x0 (Sobolev training); 0: off",
+    )
     structure: Literal["system", "ampc"] = Field(
         "system",
         description="around the networks: the system's own controller (wheelbot: its deployed LQR plus the networks' "

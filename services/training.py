@@ -70,6 +70,11 @@ class TrainingSettings:
     """The structure around the networks: ``system`` the system's own (:attr:`System.policy_structure`
     at :attr:`System.policy_dt`, e.g. the wheelbot's deployed LQR plus the bounded residual), or
     ``ampc`` the plain AMPC at the OCP's dt, for comparison."""
+    sobolev_weight: float = 0.0
+    """Weight of the Sobolev term of Ũ's loss: its Jacobian ∂Ũ/∂x (autograd through the features)
+    is also fitted to the stored ∂u*_0/∂x0 (plus the feedback's K around an ``lqr_residual``), each
+    entry normalised by 3 × its training spread and clipped like G̃'s targets. 0: off; needs
+    datasets with du0_dx0 (schema 2 and later)."""
     augment: bool = True
     """Add the mirror images of the training samples under the system's symmetries
     (:attr:`System.symmetries`; exact labels, free states redrawn). No effect without any."""
@@ -89,6 +94,8 @@ class TrainingSettings:
             raise InvalidInputError("val_fraction", "must lie in (0, 0.5)")
         if self.loss not in ("l1.5", "mse"):
             raise InvalidInputError("loss", "must be l1.5 or mse")
+        if not 0.0 <= self.sobolev_weight <= 1e3:
+            raise InvalidInputError("sobolev_weight", "must lie in [0, 1000]")
         if self.structure not in STRUCTURE_OPTIONS:
             raise InvalidInputError("structure", f"must be one of {', '.join(STRUCTURE_OPTIONS)}")
 
@@ -121,14 +128,15 @@ def settings_from_options(options: dict) -> TrainingSettings:
         ),
         **{
             k: options.get(k, getattr(base, k))
-            for k in ("epochs", "batch_size", "patience", "loss", "structure", "seed")
+            for k in ("epochs", "batch_size", "patience", "loss", "structure", "sobolev_weight", "seed")
         },
     )
 
 
 @dataclass
 class TrainingData:
-    """The ok samples of a dataset: states (M, nx), u0 (M, nu), g0 (M, nu, n_theta)."""
+    """The ok samples of a dataset: states (M, nx), u0 (M, nu), g0 (M, nu, n_theta), and
+    dx0 (M, nu, nx) = ∂u*_0/∂x0 where every dataset stores it (schema 2 and later), else None."""
 
     states: np.ndarray
     u0: np.ndarray
@@ -137,6 +145,7 @@ class TrainingData:
     n_rows_total: int
     n_shards: int = 0
     """Committed shards read (of all datasets together)."""
+    dx0: np.ndarray | None = None
 
 
 SCAN_BATCH_ROWS = 8192
@@ -158,10 +167,11 @@ def _load_one(dataset_dir: Path) -> TrainingData:
     # version-1 datasets have no flat first-step columns: the first step leads each row of the
     # trajectories (row-major (N, nu) and (N, nu, n_theta)), so its first nu and nu·n_theta values
     flat = "u0" in arrow.schema.names
-    columns = ["x0", "u0", "du0_dtheta"] if flat else ["x0", "u_opt", "du_dtheta"]
+    columns = ["x0", "u0", "du0_dtheta", "du0_dx0"] if flat else ["x0", "u_opt", "du_dtheta"]
     ok = pads.field("status") == "ok"
     n_ok = arrow.count_rows(filter=ok)
     states, u, g = np.empty((n_ok, nx)), np.empty((n_ok, nu)), np.empty((n_ok, nu * nt))
+    dx0 = np.empty((n_ok, nu * nx)) if flat else None
     start = 0
     # little readahead: pyarrow's default (16 batches of 4 files) would hold ~1 GB of a version-1
     # dataset's trajectories at once
@@ -173,9 +183,12 @@ def _load_one(dataset_dir: Path) -> TrainingData:
         states[start:stop] = column_matrix(batch.column(0))
         u[start:stop] = column_matrix(batch.column(1))[:, :nu]
         g[start:stop] = column_matrix(batch.column(2))[:, : nu * nt]
+        if dx0 is not None:
+            dx0[start:stop] = column_matrix(batch.column(3))
         start = stop
     n_rows = sum(e.n_rows for e in entries.values())
-    return TrainingData(states, u, g.reshape(n_ok, nu, nt), meta, n_rows, len(entries))
+    jac = None if dx0 is None else dx0.reshape(n_ok, nu, nx)
+    return TrainingData(states, u, g.reshape(n_ok, nu, nt), meta, n_rows, len(entries), jac)
 
 
 def load_training_data(dataset_dirs: Path | list[Path]) -> TrainingData:
@@ -198,6 +211,7 @@ def load_training_data(dataset_dirs: Path | list[Path]) -> TrainingData:
         {**first, "datasets": [str(d) for d in dirs]},
         sum(p.n_rows_total for p in parts),
         sum(p.n_shards for p in parts),
+        None if any(p.dx0 is None for p in parts) else np.concatenate([p.dx0 for p in parts]),  # type: ignore[misc]
     )
 
 
@@ -210,6 +224,7 @@ class MirroredSamples:
 
     states, u0, g0: (R, nx), (R, nu), (R, nu, n_theta) arrays of which ``index`` (M,) picks the
     samples (default all R), so a split needs no copy; ``rows`` (idx) → arrays of len(idx) rows.
+    dx0: (R, nu, nx) ∂u*_0/∂x0 or None; its image is S_u (∂u*_0/∂x0) S (``jacobians``).
     """
 
     def __init__(
@@ -222,8 +237,9 @@ class MirroredSamples:
         region: tuple[tuple[float, ...], tuple[float, ...]],
         symmetric: bool = True,
         index: np.ndarray | None = None,
+        dx0: np.ndarray | None = None,
     ) -> None:
-        self.states, self.u0, self.g0 = states, u0, g0
+        self.states, self.u0, self.g0, self.dx0 = states, u0, g0, dx0
         self.index = np.arange(len(states)) if index is None else np.asarray(index)
         self.n = len(self.index)
         syms = system.symmetries if symmetric else ()
@@ -249,6 +265,13 @@ class MirroredSamples:
             x[image, i] = self.free_values[k[image] - 1, j, b[image]]
         su = self.input_signs[k]
         return x, self.u0[rows] * su, self.g0[rows] * su[:, :, None]
+
+    def jacobians(self, idx: np.ndarray) -> np.ndarray:
+        """∂u*_0/∂x0 (m, nu, nx) of virtual rows ``idx``: u' = S_u u*(S x) gives S_u J S."""
+        if self.dx0 is None:
+            raise DatasetError("du0_dx0", "the datasets do not store ∂u*_0/∂x0 (schema 1)")
+        k, b = np.divmod(np.asarray(idx), self.n)
+        return self.dx0[self.index[b]] * self.input_signs[k][:, :, None] * self.state_signs[k][:, None, :]
 
 
 class _Moments:
@@ -312,18 +335,36 @@ def _loss(kind: str):
     return l15 if kind == "l1.5" else mse
 
 
+def _torch_inputs(states, angles: list[int], in_mean, in_scale):
+    """The networks' normalised inputs from states (B, nx) in torch (see
+    :func:`workers.policy.state_features`), differentiable in the states."""
+    import torch
+
+    cols = []
+    for i in range(states.shape[1]):
+        if i in angles:
+            cols += [torch.sin(states[:, i]), torch.cos(states[:, i])]
+        else:
+            cols.append(states[:, i])
+    return (torch.stack(cols, dim=1) - in_mean) / in_scale
+
+
 def _fit(
     net_settings: NetworkSettings,
     n_train: int,
-    batch: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    batch: Callable[[np.ndarray], tuple[np.ndarray, ...]],
     x_va: np.ndarray,
     y_va: np.ndarray,
     st: TrainingSettings,
     name: str,
     on_epoch: Callable[[dict], None] | None,
+    sobolev: Callable[..., Any] | None = None,
+    sobolev_va: tuple[np.ndarray, ...] = (),
 ):
     """AdamW with a cosine schedule and early stopping over ``n_train`` rows whose (inputs,
-    targets) ``batch`` builds from row indices; returns (best model, history)."""
+    targets, *extra) ``batch`` builds from row indices; returns (best model, history).
+    ``sobolev(model, *extra)``: a loss term added with weight ``st.sobolev_weight`` (and on the
+    validation rows, with ``sobolev_va``), so that early stopping sees it too."""
     import torch
 
     model = _mlp(x_va.shape[1], y_va.shape[1], net_settings)
@@ -339,9 +380,11 @@ def _fit(
         total = 0.0
         for i in range(0, n_train, st.batch_size):
             idx = perm[i : i + st.batch_size]
-            x, y = batch(idx)
+            x, y, *extra = batch(idx)
             opt.zero_grad()
             loss = loss_fn(model(torch.from_numpy(x)), torch.from_numpy(y))
+            if sobolev is not None:
+                loss = loss + st.sobolev_weight * sobolev(model, *extra)
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
@@ -349,6 +392,8 @@ def _fit(
         model.eval()
         with torch.no_grad():
             val = float(loss_fn(model(xv), yv))
+        if sobolev is not None:  # needs autograd through the inputs, so outside no_grad
+            val += st.sobolev_weight * float(sobolev(model, *sobolev_va).detach())
         record = {"network": name, "epoch": epoch, "train_loss": total / n_train, "val_loss": val}
         history.append(record)
         if on_epoch:
@@ -424,6 +469,14 @@ def action_labels(structure: PolicyStructure, states: np.ndarray, u0: np.ndarray
     return u0 - feedback_input(structure, states, u0.shape[-1])
 
 
+def action_label_jacobian(structure: PolicyStructure, du0_dx0: np.ndarray) -> np.ndarray:
+    """∂(Ũ's label)/∂x (M, nu, nx) from ∂u*_0/∂x0 (M, nu, nx): itself for the plain AMPC, plus K
+    around an ``lqr_residual`` structure (r* = u*_0 + K x)."""
+    if not isinstance(structure, LqrResidualStructure):
+        return du0_dx0
+    return du0_dx0 + structure.gain_matrix(du0_dx0.shape[-1])[None]
+
+
 def _action_scale(system: System, structure: PolicyStructure) -> np.ndarray:
     """(nu,) normalisation of Ũ's outputs: the residual's clip, or the input bounds."""
     if isinstance(structure, LqrResidualStructure):
@@ -463,9 +516,13 @@ def train(
     # images after the split: an image of a held-out sample in the training set would leak it
     region = meta.get("region") or {"lower": system.default_region.lower, "upper": system.default_region.upper}
     bounds = (region["lower"], region["upper"])
-    samples = MirroredSamples(data.states, data.u0, data.g0, system, rng, bounds, st.augment, index=tr)
+    sobolev = st.sobolev_weight > 0
+    if sobolev and data.dx0 is None:
+        raise InvalidInputError("sobolev_weight", "needs datasets that store du0_dx0 (schema 2 and later)")
+    dx0 = data.dx0 if sobolev else None
+    samples = MirroredSamples(data.states, data.u0, data.g0, system, rng, bounds, st.augment, index=tr, dx0=dx0)
     structure, control_dt = policy_structure(system, st.structure, meta["dt"])
-    nu, nt = data.g0.shape[1], data.g0.shape[2]
+    nu, nt, nx = data.g0.shape[1], data.g0.shape[2], data.states.shape[1]
 
     def features_and_labels(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         # the labels at the (mirrored) states themselves: u_fb depends on the redrawn free states
@@ -473,13 +530,16 @@ def train(
         return state_features(x, angles), action_labels(structure, x, u), g.reshape(len(idx), nu * nt)
 
     # normalisation and the training labels' spread, in one pass over the virtual rows
-    feats, labels_u, labels_g, per_theta = _Moments(), _Moments(), _Moments(), _Moments()
+    feats, labels_u, labels_g, per_theta, labels_j = _Moments(), _Moments(), _Moments(), _Moments(), _Moments()
     for i in range(0, len(samples), STATS_CHUNK_ROWS):
-        f, r, g = features_and_labels(np.arange(i, min(i + STATS_CHUNK_ROWS, len(samples))))
+        chunk = np.arange(i, min(i + STATS_CHUNK_ROWS, len(samples)))
+        f, r, g = features_and_labels(chunk)
         feats.add(f)
         labels_u.add(r.reshape(-1, 1))
         labels_g.add(g)
         per_theta.add(g.reshape(-1, nt))
+        if sobolev:
+            labels_j.add(action_label_jacobian(structure, samples.jacobians(chunk)).reshape(len(chunk), nu * nx))
     in_mean, in_scale = feats.mean, feats.std + 1e-9
     u_mean = np.zeros(nu)
     u_scale = _action_scale(system, structure)
@@ -492,9 +552,35 @@ def train(
         yg = np.clip((g_flat - g_mean) / g_scale, -st.sensitivity_clip, st.sensitivity_clip)
         return (r - u_mean) / u_scale, yg
 
-    def action_batch(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    sobolev_term = None
+    if sobolev:
+        import torch
+
+        # each entry of ∂r*/∂x against 3 × its spread, floored at a hundredth of its input's
+        # largest, so that an entry that is zero in truth (a state the OCP ignores) still counts
+        spread = (3 * labels_j.std).reshape(nu, nx)
+        j_scale = spread + 0.01 * spread.max(axis=1, keepdims=True) + 1e-12
+        t_mean, t_scale = torch.from_numpy(in_mean), torch.from_numpy(in_scale)
+        t_u_scale, t_j_scale = torch.from_numpy(np.asarray(u_scale, float)), torch.from_numpy(j_scale)
+        jac_loss = _loss(st.loss)
+
+        def jacobian_targets(jac: np.ndarray) -> np.ndarray:
+            norm = action_label_jacobian(structure, jac) / j_scale
+            return np.clip(norm, -st.sensitivity_clip, st.sensitivity_clip)
+
+        def sobolev_term(model, states: np.ndarray, target: np.ndarray):
+            xs = torch.from_numpy(states).requires_grad_(True)
+            y = model(_torch_inputs(xs, angles, t_mean, t_scale))
+            rows = [torch.autograd.grad(y[:, j].sum(), xs, create_graph=True)[0] for j in range(nu)]
+            jac = torch.stack(rows, dim=1) * t_u_scale[None, :, None]
+            return jac_loss(jac / t_j_scale, torch.from_numpy(target))
+
+    def action_batch(idx: np.ndarray) -> tuple[np.ndarray, ...]:
         f, r, g = features_and_labels(idx)
-        return inputs(f), targets(r, g)[0]
+        if not sobolev:
+            return inputs(f), targets(r, g)[0]
+        x = samples.rows(idx)[0]
+        return inputs(f), targets(r, g)[0], x, jacobian_targets(samples.jacobians(idx))
 
     def sensitivity_batch(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         f, r, g = features_and_labels(idx)
@@ -505,7 +591,10 @@ def train(
     yu_va, yg_va = targets(action_labels(structure, x_va, data.u0[va]), data.g0[va].reshape(len(va), nu * nt))
 
     t0 = time.perf_counter()
-    action, hist_u = _fit(st.action, len(samples), action_batch, z_va, yu_va, st, "action", on_epoch)
+    sobolev_va = (x_va, jacobian_targets(data.dx0[va])) if sobolev else ()  # type: ignore[index]
+    action, hist_u = _fit(
+        st.action, len(samples), action_batch, z_va, yu_va, st, "action", on_epoch, sobolev_term, sobolev_va
+    )
     sens, hist_g = _fit(st.sensitivity, len(samples), sensitivity_batch, z_va, yg_va, st, "sensitivity", on_epoch)
     train_time = time.perf_counter() - t0
 
@@ -520,7 +609,14 @@ def train(
         history=tuple(hist_u + hist_g),
         provenance=provenance,
     )
-    metrics = held_out_metrics(card, x_va, data.u0[va], data.g0[va], (float(labels_u.std[0]), per_theta.std))
+    metrics = held_out_metrics(
+        card,
+        x_va,
+        data.u0[va],
+        data.g0[va],
+        (float(labels_u.std[0]), per_theta.std),
+        None if data.dx0 is None else data.dx0[va],
+    )
     metrics.update(
         {
             "n_train": len(tr),
@@ -548,12 +644,15 @@ def held_out_metrics(
     u0: np.ndarray,
     g0: np.ndarray,
     reference: tuple[float, np.ndarray] | None = None,
+    dx0: np.ndarray | None = None,
 ) -> dict:
     """RMSE of Ũ and G̃ on held-out samples (states (M, nx), optimal first inputs u0 (M, nu),
     g0 (M, nu, n_theta)) against their labels (see :func:`action_labels`: u0, or the residual
     around the card's feedback), absolute and relative to ``reference``: the std of Ũ's training
     labels (all entries) and of G̃'s per parameter (n_theta,) (default: those of the held-out
-    ones). The training split's spread is the yardstick: a hold-out of a few rows has next to none."""
+    ones). The training split's spread is the yardstick: a hold-out of a few rows has next to none.
+    With dx0 (M, nu, nx), also the RMSE of ∂Ũ/∂x (central differences of the network) against
+    :func:`action_label_jacobian`, relative to that label's spread."""
     labels = action_labels(card.structure, states, u0)
     std_u, std_g = reference if reference is not None else (float(labels.std()), g0.std(axis=(0, 1)))
     pol = AmpcPolicy(card)
@@ -562,12 +661,23 @@ def held_out_metrics(
     rmse_u = float(np.sqrt(np.mean(eu**2)))
     rmse_g = np.sqrt(np.mean(eg**2, axis=(0, 1)))
     std_g = std_g + 1e-12
-    return {
+    metrics: dict[str, Any] = {
         "rmse_u": rmse_u,
         "rmse_u_rel": rmse_u / (std_u + 1e-12),
         "rmse_g": dict(zip(card.parameter_names, rmse_g.tolist(), strict=True)),
         "rmse_g_rel": dict(zip(card.parameter_names, (rmse_g / std_g).tolist(), strict=True)),
     }
+    if dx0 is not None and len(states):
+        label = action_label_jacobian(card.structure, dx0)
+        h = 1e-6 * np.maximum(states.std(axis=0), 1e-3)
+        jac = np.empty_like(label)
+        for i in range(states.shape[1]):
+            step = np.zeros(states.shape[1])
+            step[i] = h[i]
+            jac[:, :, i] = (pol.nominal_action(states + step) - pol.nominal_action(states - step)) / (2 * h[i])
+        rmse_j = float(np.sqrt(np.mean((jac - label) ** 2)))
+        metrics.update({"rmse_dudx": rmse_j, "rmse_dudx_rel": rmse_j / (float(label.std()) + 1e-12)})
+    return metrics
 
 
 def torch_policy(card: ModelCard):
@@ -616,13 +726,7 @@ def torch_policy(card: ModelCard):
                 self.cutoff_angle = structure.cutoff_angle
 
         def forward(self, state, theta):
-            cols = []
-            for i in range(self.nx):
-                if i in self.angles:
-                    cols += [torch.sin(state[:, i]), torch.cos(state[:, i])]
-                else:
-                    cols.append(state[:, i])
-            z = (torch.stack(cols, dim=1) - self.input_mean) / self.input_scale
+            z = _torch_inputs(state, self.angles, self.input_mean, self.input_scale)
             u = self.action(z) * self.u_scale + self.u_mean
             g = (self.sensitivity(z) * self.g_scale + self.g_mean).reshape(-1, nu, nt)
             u = u + torch.einsum("bij,bj->bi", g, theta - self.theta_nominal)

@@ -73,7 +73,10 @@ def test_solve_json_reports_inputs_sensitivities_and_check(tmp_path):
             "region.x: lower 1.0 must be below upper -1.0",
         ),
         (["synth", "--samples", "10"], "--out"),
-        (["synth", "--samples", "2", "--out", "x", "--sampling", "policy"], "policy_model: is given exactly"),
+        (
+            ["synth", "--samples", "2", "--out", "x", "--sampling", "policy"],
+            "policy_model: policy sampling needs the model",
+        ),
         (
             ["synth", "--samples", "2", "--out", "x", "--sampling", "policy", "--policy-model", "/nowhere"],
             "cannot read a model at /nowhere",

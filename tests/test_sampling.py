@@ -13,7 +13,8 @@ from workers.errors import InvalidInputError
 from workers.job import JobSpec, closed_loop_noise
 from workers.model_card import load_model_card
 from workers.policy import AmpcPolicy
-from workers.shard import run_shard, sample_rng
+from workers.sample import sample_rng
+from workers.shard import run_shard
 from workers.systems import get_system
 
 CARTPOLE_MODEL = Path(__file__).resolve().parents[1] / "models" / "cartpole"
@@ -54,5 +55,5 @@ def test_policy_sampling_needs_a_model_of_the_same_system(tmp_path):
         JobSpec("cartpole", 4, 2, sampling="policy", policy_model=str(tmp_path)).validate()
     with pytest.raises(InvalidInputError, match="cartpole model, not wheelbot"):
         JobSpec("wheelbot", 4, 2, sampling="policy", policy_model=str(CARTPOLE_MODEL)).validate()
-    with pytest.raises(InvalidInputError, match="exactly when"):
+    with pytest.raises(InvalidInputError, match="only with sampling policy or task"):
         JobSpec("cartpole", 4, 2, policy_model=str(CARTPOLE_MODEL)).validate()

@@ -12,7 +12,7 @@ import pytest
 from services.dataset_store import Dataset
 from workers.errors import DatasetError, InvalidInputError
 from workers.job import JobSpec
-from workers.shard import run_shard
+from workers.shard import SCHEMA_VERSION, run_shard
 
 SPEC = JobSpec("cartpole", 6, shard_size=3, seed=11, check_fraction=1.0)
 
@@ -82,7 +82,7 @@ def test_flat_first_step_columns_read_without_extension_types(shard, tmp_path):
     path = tmp_path / "s.parquet"
     pq.write_table(table, path)
     back = pq.read_table(path)
-    assert json.loads(back.schema.metadata[b"paampc"])["schema_version"] == 2
+    assert json.loads(back.schema.metadata[b"paampc"])["schema_version"] == SCHEMA_VERSION
     for name, shape in (("u0", [1]), ("du0_dtheta", [1, 5]), ("du0_dx0", [1, 4])):
         field = back.schema.field(name)
         assert field.type == pa.list_(pa.float64(), int(np.prod(shape)))

@@ -10,7 +10,7 @@ import casadi as ca
 import numpy as np
 
 from workers.ocp import ParametricOcp, rk4_step
-from workers.solve import SUCCESS_STATUSES, OcpSolution, call_solver, solve_along, solve_ocp
+from workers.solve import OcpSolution, solve_continued, solve_ocp
 from workers.systems.base import System
 from workers.systems.defaults import EpisodeNoise
 
@@ -134,9 +134,10 @@ class MpcPolicy:
     """The receding-horizon MPC at a given θ: the exact controller the networks approximate.
 
     Each call starts IPOPT from the previous solution shifted by one interval (the standard
-    real-time continuation); if that start fails, it follows the system's homotopy
-    (:meth:`System.homotopy`) from the same start, and only then falls back to the full
-    multi-start.
+    real-time continuation, :func:`workers.solve.solve_continued`); if that start fails, it
+    follows the system's homotopy from the same start, and only then falls back to the full
+    multi-start. ``previous`` is the last call's solution (with its timing) and ``continued``
+    whether it came from the continuation.
     """
 
     def __init__(self, ocp: ParametricOcp, theta: np.ndarray | None = None, seed: int = 0) -> None:
@@ -144,47 +145,17 @@ class MpcPolicy:
         self.theta = ocp.system.theta_nominal if theta is None else np.asarray(theta, dtype=float)
         self.seed = seed
         self.previous: OcpSolution | None = None
+        self.continued = False
         self.fallbacks = 0
         """How many steps needed the multi-start because the shifted start failed."""
 
-    def _shifted_start(self, x0: np.ndarray) -> np.ndarray:
-        lay = self.ocp.layout
-        w = self.previous.w  # type: ignore[union-attr]
-        xs, us, ss = lay.split(w)
-        us = np.vstack([us[1:], us[-1:]])
-        xs = np.vstack([xs[1:], xs[-1:]])
-        xs[0] = x0
-        ss = np.vstack([ss[1:], ss[-1:]])
-        cs = lay.stages(w)
-        return lay.join(xs, us, ss, np.concatenate([cs[1:], cs[-1:]]) if lay.n_stages else None)
-
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        ocp = self.ocp
         sol = None
         if self.previous is not None:
-            w0 = self._shifted_start(x)
-            out, stats, _ = call_solver(ocp.solver, ocp, ocp.parameter_vector(x, self.theta), w0)
-            path = ocp.system.homotopy(self.theta)
-            if stats.get("return_status") not in SUCCESS_STATUSES and len(path) > 1:
-                out, stats, _, _ = solve_along(ocp, x, path, w0)
-            if stats.get("return_status") in SUCCESS_STATUSES:
-                sol = out
-        if sol is None:
+            sol = solve_continued(self.ocp, x, self.theta, self.previous)
+        self.continued = sol is not None and sol.converged
+        if not self.continued:
             self.fallbacks += self.previous is not None
-            full = solve_ocp(ocp, x, self.theta, seed=self.seed)
-            self.previous = full
-            return ocp.layout.split(full.w)[1][0]
-        w = np.asarray(sol["x"]).ravel()
-        self.previous = OcpSolution(
-            x,
-            self.theta,
-            w,
-            np.asarray(sol["lam_g"]).ravel(),
-            np.asarray(sol["lam_x"]).ravel(),
-            float(sol["f"]),
-            "Solve_Succeeded",
-            0,
-            0.0,
-            1,
-        )
-        return ocp.layout.split(w)[1][0]
+            sol = solve_ocp(self.ocp, x, self.theta, seed=self.seed)
+        self.previous = sol
+        return self.ocp.layout.split(sol.w)[1][0]  # type: ignore[union-attr]

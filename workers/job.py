@@ -15,7 +15,7 @@ from workers.model_card import load_model_card
 from workers.systems import get_system
 from workers.systems.base import SamplingRegion, System
 
-SAMPLING_MODES = ("uniform", "closed_loop", "policy")
+SAMPLING_MODES = ("uniform", "closed_loop", "policy", "task")
 """How a job draws its initial states (see :attr:`JobSpec.sampling`)."""
 
 Box = tuple[tuple[float, ...], tuple[float, ...]]
@@ -42,7 +42,10 @@ class JobSpec:
     """uniform: every state uniform in the region. closed_loop: states along noisy closed-loop
     runs of the MPC itself, where its policy will be used. policy: runs driven by a trained
     model's π(s, θ_nom), labelled by the MPC (DAgger: the states the learned policy's own errors
-    take it to)."""
+    take it to). task: whole episodes of the system's task (start, setpoints, a robot's noise) on
+    nominal and random plants, driven by the MPC, or with ``policy_model`` by that policy (DAgger
+    along the task), every OCP interval a sample continued from the one before
+    (:mod:`workers.task_sampling`); ``region`` and ``rollout_steps`` do not apply."""
     rollout_steps: int = 40
     """closed_loop, policy: samples (control steps) per run before a fresh state is drawn."""
     policy_model: str | None = None
@@ -71,8 +74,10 @@ class JobSpec:
             raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
         if self.rollout_steps <= 0:
             raise InvalidInputError("rollout_steps", "must be a positive integer")
-        if (self.sampling == "policy") != (self.policy_model is not None):
-            raise InvalidInputError("policy_model", "is given exactly when sampling is policy")
+        if self.sampling == "policy" and self.policy_model is None:
+            raise InvalidInputError("policy_model", "policy sampling needs the model that drives the runs")
+        if self.sampling not in ("policy", "task") and self.policy_model is not None:
+            raise InvalidInputError("policy_model", "is given only with sampling policy or task")
         unknown = sorted(set(dict(self.solver_options)) - set(system.ocp_settings.as_dict()))
         if unknown:
             raise InvalidInputError("options", f"unknown solver options: {', '.join(unknown)}")

@@ -10,7 +10,7 @@ import numpy as np
 
 from workers.ocp import ParametricOcp
 from workers.sensitivity import compute_sensitivities, finite_difference_check, finite_difference_check_x0
-from workers.solve import solve_ocp
+from workers.solve import OcpSolution, solve_ocp
 
 FD_TOLERANCE = 1e-3
 """A checked sample agrees with finite differences when its max relative errors (in θ and in x0)
@@ -65,6 +65,11 @@ class SampleResult:
     """Of ∂u*/∂x0 over the horizon against central differences in x0."""
     error: str | None = None
     """Exception text for status ``failed`` caused by an exception."""
+    continued: bool = False
+    """Solved from the previous sample's shifted solution (task sampling), not by multi-start."""
+    multistart_cost: float | None = None
+    """On a checked continued sample: the cost the full multi-start reaches from the same state,
+    to count how often the continuation ends in a worse local optimum."""
 
     @property
     def fd_agrees(self) -> bool:
@@ -73,17 +78,29 @@ class SampleResult:
         return self.fd_checked and all(e is not None and e <= FD_TOLERANCE for e in errors)
 
 
+def sample_rng(seed: int, sample_index: int) -> np.random.Generator:
+    """The generator of one sample (or of the episode starting at it), independent of every other's."""
+    return np.random.default_rng(np.random.SeedSequence([seed, sample_index]))
+
+
 def solve_sample(
     ocp: ParametricOcp, x0: np.ndarray, seed: int, check_fd: bool = False, theta: np.ndarray | None = None
 ) -> SampleResult:
-    """Solve from x0 at θ (default θ_nom), compute ∂u*/∂θ and ∂u*/∂x0, optionally check both by
-    finite differences. Never raises for numerical trouble: it is recorded in the status."""
+    """Solve from x0 at θ (default θ_nom) by multi-start, compute ∂u*/∂θ and ∂u*/∂x0, optionally
+    check both by finite differences. Never raises for numerical trouble: it is recorded in the status."""
     theta = ocp.system.theta_nominal if theta is None else np.asarray(theta, dtype=float)
     x0 = np.asarray(x0, dtype=float)
     try:
         sol = solve_ocp(ocp, x0, theta, seed=seed)
     except Exception as exc:  # any solver crash is a per-sample status, not a shard failure
         return SampleResult(x0, SampleStatus.FAILED, "exception", error=f"{type(exc).__name__}: {exc}")
+    return label_solution(ocp, sol, check_fd)
+
+
+def label_solution(ocp: ParametricOcp, sol: OcpSolution, check_fd: bool = False) -> SampleResult:
+    """The sample of a solution however it was found (multi-start or continued from the step
+    before): its status, ∂u*/∂θ and ∂u*/∂x0, and optionally their finite-difference check."""
+    x0 = sol.x0
     if not sol.converged:
         statuses = {r.return_status for r in sol.starts}
         status = SampleStatus.INFEASIBLE if statuses == {"Infeasible_Problem_Detected"} else SampleStatus.FAILED

@@ -89,8 +89,10 @@ def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityRe
     KKT system; no re-solve."""
     lay = ocp.layout
     p = ocp.parameter_vector(sol.x0, sol.theta)
-    grad_f, jac_g, hess, d2_wp, dg_dp, g = (np.asarray(a) for a in ocp.derivatives(sol.w, p, sol.lam_g))
-    grad_f, g = grad_f.ravel(), g.ravel()
+    # CasADi's sparse matrices straight to scipy's: a dense copy of them (np.asarray) cost 0.3 s
+    # of the wheelbot's 0.8 s per sample
+    grad_f, jac_g, hess, d2_wp, dg_dp, g = (sp.csr_matrix(a.sparse()) for a in ocp.derivatives(sol.w, p, sol.lam_g))
+    grad_f, g = grad_f.toarray().ravel(), g.toarray().ravel()
     lam_g, lam_x, w = sol.lam_g, sol.lam_x, sol.w
 
     stationarity = grad_f + jac_g.T @ lam_g + lam_x
@@ -129,8 +131,9 @@ def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityRe
 
     free = ~act_w
     rows = is_eq | act_g
-    j_a = jac_g[np.ix_(rows, free)]
-    h_ff = hess[np.ix_(free, free)]
+    j_sp = sp.csc_matrix(jac_g[rows][:, free])
+    h_ff = sp.csc_matrix(hess[free][:, free])
+    j_a = j_sp.toarray()
     n_f, m = int(free.sum()), int(rows.sum())
 
     licq = m <= n_f
@@ -147,7 +150,7 @@ def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityRe
             if null_dim == 0:
                 second_order = True
             else:
-                rh = z.T @ h_ff @ z
+                rh = z.T @ (h_ff @ z)
                 eig = np.linalg.eigvalsh(0.5 * (rh + rh.T))
                 second_order = bool(eig[0] > 1e-10 * max(1.0, abs(eig[-1])))
 
@@ -155,9 +158,8 @@ def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityRe
     if licq and second_order:
         # the KKT matrix of an OCP is sparse (banded by node): a sparse LU is ~10× faster than
         # a dense solve at n_f + m ≈ 2500
-        j_sp = sp.csc_matrix(j_a)
-        kkt = sp.bmat([[sp.csc_matrix(h_ff), j_sp.T], [j_sp, None]], format="csc")
-        rhs = -np.vstack([d2_wp[free], dg_dp[rows]])  # columns: x0 (nx) | θ (n_theta)
+        kkt = sp.bmat([[h_ff, j_sp.T], [j_sp, None]], format="csc")
+        rhs = -np.vstack([d2_wp[free].toarray(), dg_dp[rows].toarray()])  # columns: x0 (nx) | θ (n_theta)
         try:
             sol_dw = spla.splu(kkt).solve(rhs)
         except (RuntimeError, ValueError):  # SuperLU: "Factor is exactly singular"

@@ -23,13 +23,15 @@ from workers.job import ShardSpec, closed_loop_noise
 from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
 from workers.policy import AmpcPolicy
-from workers.sample import SampleResult, SampleStatus, solve_sample
+from workers.sample import SampleResult, SampleStatus, sample_rng, solve_sample
 from workers.systems import get_system
+from workers.task_sampling import task_samples
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Version of the sample-row layout below; stored in the schema metadata. 2 added the flat
 first-step columns (u0, du0_dtheta, du0_dx0) and ``fd_x0_max_rel_error``; readers derive u0 and
-du0_dtheta of version-1 datasets from the first step of u_opt and du_dtheta."""
+du0_dtheta of version-1 datasets from the first step of u_opt and du_dtheta. 3 added
+``continued`` and ``multistart_cost`` (task sampling's continued solves and their check)."""
 
 
 @dataclass
@@ -55,11 +57,6 @@ class ShardResult:
 
     def to_json(self) -> dict[str, object]:
         return asdict(self)
-
-
-def sample_rng(seed: int, sample_index: int) -> np.random.Generator:
-    """The generator of one sample, independent of every other sample's."""
-    return np.random.default_rng(np.random.SeedSequence([seed, sample_index]))
 
 
 @lru_cache(maxsize=8)
@@ -109,6 +106,8 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         pa.field("fd_max_rel_error", f64),
         pa.field("fd_x0_max_rel_error", f64),
         pa.field("error", pa.string()),
+        pa.field("continued", pa.bool_(), nullable=False),
+        pa.field("multistart_cost", f64),
     ]
     job = spec.job
     region = job.sampling_region(sys)
@@ -195,10 +194,47 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
     job = spec.job
     job.validate()
     ocp = cached_ocp(job.system, job.solver_options)
+    t0 = time.perf_counter()
+    if job.sampling == "task":
+        results = task_samples(spec, ocp, should_stop)
+    else:
+        results = _region_samples(spec, ocp, should_stop)
+    table = rows_to_table(arrow_schema(ocp, spec), spec, results)
+    counts: dict[str, int] = {s.value: 0 for s in SampleStatus}
+    for r in results:
+        counts[r.status.value] += 1
+    summary = ShardResult(
+        shard_index=spec.shard_index,
+        n_rows=len(results),
+        status_counts=counts,
+        fd_checked=sum(r.fd_checked for r in results),
+        fd_passed=sum(r.fd_agrees for r in results),
+        compute_time_s=time.perf_counter() - t0,
+        solve_time_s=sum(r.solve_time_s for r in results),
+        starts_used=sum(r.starts_used for r in results),
+        extra=continuation_summary(results, ocp.settings.agree_tol),
+    )
+    return table, summary
+
+
+def continuation_summary(results: list[SampleResult], agree_tol: float) -> dict[str, object]:
+    """How the continued solves fared: how many samples were continued, how many of those the
+    full multi-start re-solved, and how many of those it found a lower cost for (by more than the
+    multi-start's own agreement tolerance): the continuation's worse optima. Empty without any."""
+    continued = [r for r in results if r.continued]
+    if not continued:
+        return {}
+    checked = [r for r in continued if r.multistart_cost is not None and r.cost is not None]
+    worse = sum(r.cost - r.multistart_cost > agree_tol * max(1.0, abs(r.multistart_cost)) for r in checked)  # type: ignore[operator]
+    return {"continued": len(continued), "multistart_checked": len(checked), "worse_optimum": int(worse)}
+
+
+def _region_samples(spec: ShardSpec, ocp: ParametricOcp, should_stop: Callable[[], bool] | None) -> list[SampleResult]:
+    """Samples of the region modes (uniform, closed_loop, policy), each solved by multi-start."""
+    job = spec.job
     sys = ocp.system
     region = job.sampling_region(sys)
     noise = closed_loop_noise(sys)
-    t0 = time.perf_counter()
     results: list[SampleResult] = []
     plant = Plant(sys, control_dt=ocp.settings.dt) if job.sampling != "uniform" else None
     driver = _driving_policy(spec)
@@ -222,18 +258,4 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
         solver_seed = int(rng.integers(0, 2**31 - 1))
         check = bool(rng.random() < job.check_fraction)
         results.append(solve_sample(ocp, x0, solver_seed, check_fd=check))
-    table = rows_to_table(arrow_schema(ocp, spec), spec, results)
-    counts: dict[str, int] = {s.value: 0 for s in SampleStatus}
-    for r in results:
-        counts[r.status.value] += 1
-    summary = ShardResult(
-        shard_index=spec.shard_index,
-        n_rows=len(results),
-        status_counts=counts,
-        fd_checked=sum(r.fd_checked for r in results),
-        fd_passed=sum(r.fd_agrees for r in results),
-        compute_time_s=time.perf_counter() - t0,
-        solve_time_s=sum(r.solve_time_s for r in results),
-        starts_used=sum(r.starts_used for r in results),
-    )
-    return table, summary
+    return results

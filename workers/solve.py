@@ -141,6 +141,50 @@ def solve_ocp(
     )
 
 
+def shifted_start(ocp: ParametricOcp, previous: OcpSolution, x0: np.ndarray) -> np.ndarray:
+    """The primal start of the next control step: ``previous``'s trajectory shifted by one
+    interval (its last interval repeated) with its first state replaced by x0 (the real-time
+    continuation of receding-horizon MPC)."""
+    lay = ocp.layout
+    xs, us, ss = lay.split(previous.w)
+    xs = np.vstack([xs[1:], xs[-1:]])
+    xs[0] = x0
+    us = np.vstack([us[1:], us[-1:]])
+    ss = np.vstack([ss[1:], ss[-1:]])
+    cs = lay.stages(previous.w)
+    return lay.join(xs, us, ss, np.concatenate([cs[1:], cs[-1:]]) if lay.n_stages else None)
+
+
+def solve_continued(ocp: ParametricOcp, x0: np.ndarray, theta: np.ndarray, previous: OcpSolution) -> OcpSolution:
+    """Solve at (x0, θ) from ``previous`` (the solution one control step earlier) shifted by one
+    interval; if that start fails, follow the system's homotopy from it. One start, no
+    multi-start: the returned solution may not have converged (see :attr:`OcpSolution.converged`),
+    and then the caller falls back to :func:`solve_ocp`."""
+    x0 = np.asarray(x0, float)
+    w0 = shifted_start(ocp, previous, x0)
+    out, stats, elapsed = call_solver(ocp.solver, ocp, ocp.parameter_vector(x0, theta), w0)
+    iterations = int(stats.get("iter_count", -1))
+    path = ocp.system.homotopy(theta)
+    if stats.get("return_status") not in SUCCESS_STATUSES and len(path) > 1:
+        out, stats, more, dt_path = solve_along(ocp, x0, path, w0)
+        iterations, elapsed = iterations + more, elapsed + dt_path
+    status = str(stats.get("return_status", "unknown"))
+    rec = StartRecord(-1, status, iterations, float(out["f"]), elapsed)
+    return OcpSolution(
+        x0,
+        np.asarray(theta, float),
+        np.asarray(out["x"]).ravel(),
+        np.asarray(out["lam_g"]).ravel(),
+        np.asarray(out["lam_x"]).ravel(),
+        rec.cost,
+        status,
+        iterations,
+        elapsed,
+        1,
+        [rec],
+    )
+
+
 def resolve_warm(ocp: ParametricOcp, base: OcpSolution, theta: np.ndarray, x0: np.ndarray | None = None) -> OcpSolution:
     """Re-solve from a neighbouring solution's primal-dual point at a new θ (and x0)."""
     x0 = base.x0 if x0 is None else np.asarray(x0, float)

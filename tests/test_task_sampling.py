@@ -1,0 +1,126 @@
+"""Task sampling: the samples are the states the expert (or a driving policy) sees through the
+system's own episode task, each solve continued from the step before, and a retried shard
+reproduces its rows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workers.episode import MpcPolicy, Plant
+from workers.errors import InvalidInputError
+from workers.job import JobSpec
+from workers.model_card import load_model_card
+from workers.policy import AmpcPolicy
+from workers.sample import sample_rng, solve_sample
+from workers.shard import cached_ocp, run_shard
+from workers.systems import get_system
+from workers.task_sampling import NOMINAL_SHARE, TOLD_TRUE_SHARE
+
+CARTPOLE_MODEL = Path(__file__).resolve().parents[1] / "models" / "cartpole"
+
+
+@pytest.fixture(scope="module")
+def cartpole_task():
+    spec = JobSpec("cartpole", 30, shard_size=30, seed=5, sampling="task", check_fraction=0.2)
+    return spec, *run_shard(spec.shard("t", 0))
+
+
+def test_samples_are_the_states_the_expert_sees_along_the_task(cartpole_task):
+    spec, table, _ = cartpole_task
+    system, ocp = get_system("cartpole"), cached_ocp("cartpole")
+    # the episode replayed by hand from the shard's first sample: its plant, noise and MPC seed
+    rng = sample_rng(spec.seed, 0)
+    theta = system.theta_nominal if rng.random() < NOMINAL_SHARE else system.random_instance(rng)
+    expert = MpcPolicy(ocp, seed=int(rng.integers(0, 2**31 - 1)))
+    rng.integers(0, 2**63 - 1)  # the finite-difference checks' generator
+    seen: list[np.ndarray] = []
+
+    def recording(state: np.ndarray) -> np.ndarray:
+        seen.append(state.copy())
+        return expert(state)
+
+    task = system.task()
+    task.run(Plant(system, theta), recording, duration_s=30 * ocp.settings.dt, noise=system.episode_noise, rng=rng)
+    x0 = table.column("x0").combine_chunks().to_numpy_ndarray()
+    np.testing.assert_allclose(x0, np.array(seen), atol=1e-9)
+
+
+def test_solves_are_continued_and_checked_against_the_multistart(cartpole_task):
+    _, table, summary = cartpole_task
+    continued = table.column("continued").to_pylist()
+    assert not continued[0] and sum(continued) >= 25  # the first solve of an episode is a multi-start
+    starts = table.column("starts_used").to_pylist()
+    assert all(s == 1 for s, c in zip(starts, continued, strict=True) if c)
+    ms = table.column("multistart_cost").to_pylist()
+    checked = [i for i, c in enumerate(ms) if c is not None]
+    assert checked and all(continued[i] for i in checked)
+    assert summary.extra["continued"] == sum(continued)
+    assert summary.extra["multistart_checked"] == len(checked)
+    assert 0 <= summary.extra["worse_optimum"] <= len(checked)
+    # a continued label is a converged optimum: the multi-start from the same state finds none
+    # that is lower by more than its agreement tolerance, or the row counts as a worse optimum
+    cost = table.column("cost").to_pylist()
+    worse = sum(cost[i] - ms[i] > ocp_tol(ms[i]) for i in checked)
+    assert worse == summary.extra["worse_optimum"]
+
+
+def ocp_tol(cost: float) -> float:
+    return cached_ocp("cartpole").settings.agree_tol * max(1.0, abs(cost))
+
+
+def test_a_continued_label_equals_the_multistart_label_at_the_same_optimum(cartpole_task):
+    _, table, _ = cartpole_task
+    ocp = cached_ocp("cartpole")
+    x0 = table.column("x0").combine_chunks().to_numpy_ndarray()
+    u0, g0 = table.column("u0").to_pylist(), table.column("du0_dtheta").to_pylist()
+    continued = table.column("continued").to_pylist()
+    k = next(i for i in range(10, len(g0)) if g0[i] is not None and continued[i])
+    fresh = solve_sample(ocp, x0[k], seed=0)
+    if abs(fresh.cost - table.column("cost")[k].as_py()) > ocp_tol(fresh.cost):
+        pytest.skip("the multi-start found another optimum at this state")
+    np.testing.assert_allclose(fresh.u_opt[0], u0[k], atol=1e-5)
+    np.testing.assert_allclose(fresh.du_dtheta[0].ravel(), g0[k], rtol=1e-4, atol=1e-5)
+
+
+def test_a_retried_shard_reproduces_its_rows(cartpole_task):
+    spec, table, _ = cartpole_task
+    again, _ = run_shard(spec.shard("t", 0))
+    for name in ("x0", "u0", "du0_dx0", "continued", "multistart_cost"):
+        assert again.column(name).to_pylist() == table.column(name).to_pylist(), name
+
+
+def test_dagger_along_the_task_labels_the_states_the_policy_sees():
+    spec = JobSpec(
+        "cartpole", 12, shard_size=12, seed=2, sampling="task", policy_model=str(CARTPOLE_MODEL), check_fraction=0.0
+    )
+    spec.validate()
+    table, summary = run_shard(spec.shard("d", 0))
+    assert table.num_rows == 12 and summary.status_counts["ok"] >= 10
+    system = get_system("cartpole")
+    card = load_model_card(CARTPOLE_MODEL, "cartpole")
+    every = max(1, round(cached_ocp("cartpole").settings.dt / card.control_dt))
+    rng = sample_rng(spec.seed, 0)
+    theta = system.theta_nominal if rng.random() < NOMINAL_SHARE else system.random_instance(rng)
+    told = theta if rng.random() < TOLD_TRUE_SHARE else None
+    rng.integers(0, 2**31 - 1), rng.integers(0, 2**63 - 1)  # the expert's seed, the checks' generator
+    policy, seen = AmpcPolicy(card), []
+
+    def recording(state: np.ndarray) -> np.ndarray:
+        seen.append(state.copy())
+        return policy(state, told)
+
+    task = system.task()
+    plant = Plant(system, theta, card.control_dt)
+    task.run(plant, recording, duration_s=12 * every * card.control_dt, noise=system.episode_noise, rng=rng)
+    x0 = table.column("x0").combine_chunks().to_numpy_ndarray()
+    np.testing.assert_allclose(x0, np.array(seen[::every][:12]), atol=1e-9)
+
+
+def test_policy_model_only_with_policy_or_task_sampling():
+    JobSpec("cartpole", 4, sampling="task", policy_model=str(CARTPOLE_MODEL)).validate()
+    with pytest.raises(InvalidInputError, match="only with sampling policy or task") as err:
+        JobSpec("cartpole", 4, sampling="closed_loop", policy_model=str(CARTPOLE_MODEL)).validate()
+    assert err.value.field == "policy_model"
