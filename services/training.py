@@ -72,8 +72,8 @@ class TrainingSettings:
     ``ampc`` the plain AMPC at the OCP's dt, for comparison."""
     sobolev_weight: float = 0.0
     """Weight of the Sobolev term of Ũ's loss: its Jacobian ∂Ũ/∂x (autograd through the features)
-    is also fitted to the stored ∂u*_0/∂x0 (plus the feedback's K around an ``lqr_residual``), each
-    entry normalised by 3 × its training spread and clipped like G̃'s targets. 0: off; needs
+    is also fitted to the stored ∂u*_0/∂x0 (plus the feedback's K around an ``lqr_residual``), in
+    Ũ's output scale per training spread of each state (the value loss's units). 0: off; needs
     datasets with du0_dx0 (schema 2 and later)."""
     augment: bool = True
     """Add the mirror images of the training samples under the system's symmetries
@@ -522,7 +522,7 @@ def train(
     dx0 = data.dx0 if sobolev else None
     samples = MirroredSamples(data.states, data.u0, data.g0, system, rng, bounds, st.augment, index=tr, dx0=dx0)
     structure, control_dt = policy_structure(system, st.structure, meta["dt"])
-    nu, nt, nx = data.g0.shape[1], data.g0.shape[2], data.states.shape[1]
+    nu, nt = data.g0.shape[1], data.g0.shape[2]
 
     def features_and_labels(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         # the labels at the (mirrored) states themselves: u_fb depends on the redrawn free states
@@ -530,7 +530,7 @@ def train(
         return state_features(x, angles), action_labels(structure, x, u), g.reshape(len(idx), nu * nt)
 
     # normalisation and the training labels' spread, in one pass over the virtual rows
-    feats, labels_u, labels_g, per_theta, labels_j = _Moments(), _Moments(), _Moments(), _Moments(), _Moments()
+    feats, labels_u, labels_g, per_theta, state_spread = _Moments(), _Moments(), _Moments(), _Moments(), _Moments()
     for i in range(0, len(samples), STATS_CHUNK_ROWS):
         chunk = np.arange(i, min(i + STATS_CHUNK_ROWS, len(samples)))
         f, r, g = features_and_labels(chunk)
@@ -538,8 +538,7 @@ def train(
         labels_u.add(r.reshape(-1, 1))
         labels_g.add(g)
         per_theta.add(g.reshape(-1, nt))
-        if sobolev:
-            labels_j.add(action_label_jacobian(structure, samples.jacobians(chunk)).reshape(len(chunk), nu * nx))
+        state_spread.add(samples.rows(chunk)[0])
     in_mean, in_scale = feats.mean, feats.std + 1e-9
     u_mean = np.zeros(nu)
     u_scale = _action_scale(system, structure)
@@ -556,17 +555,15 @@ def train(
     if sobolev:
         import torch
 
-        # each entry of ∂r*/∂x against 3 × its spread, floored at a hundredth of its input's
-        # largest, so that an entry that is zero in truth (a state the OCP ignores) still counts
-        spread = (3 * labels_j.std).reshape(nu, nx)
-        j_scale = spread + 0.01 * spread.max(axis=1, keepdims=True) + 1e-12
+        # ∂r*/∂x in the units the networks see: output per its scale, state per its spread (the
+        # slope's share of Ũ's range across one spread of the state), the value loss's units
+        j_scale = np.asarray(u_scale, float)[:, None] / state_spread.std[None, :]
         t_mean, t_scale = torch.from_numpy(in_mean), torch.from_numpy(in_scale)
         t_u_scale, t_j_scale = torch.from_numpy(np.asarray(u_scale, float)), torch.from_numpy(j_scale)
         jac_loss = _loss(st.loss)
 
         def jacobian_targets(jac: np.ndarray) -> np.ndarray:
-            norm = action_label_jacobian(structure, jac) / j_scale
-            return np.clip(norm, -st.sensitivity_clip, st.sensitivity_clip)
+            return action_label_jacobian(structure, jac) / j_scale
 
         def sobolev_term(model, states: np.ndarray, target: np.ndarray):
             xs = torch.from_numpy(states).requires_grad_(True)

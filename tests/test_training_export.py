@@ -251,6 +251,15 @@ def test_mirror_images_carry_exact_labels_and_stay_out_of_the_hold_out():
         q_r, -np.tile(states[:, 7], 3)
     )
 
+    # ∂u/∂x of the (clipped) LQR by central differences: the Sobolev label, mirrored as S_u J S
+    def lqr_jacobian(x: np.ndarray) -> np.ndarray:
+        eye = 1e-7 * np.eye(10)
+        return np.stack([(wheelbot.lqr_input(x + e) - wheelbot.lqr_input(x - e)) / 2e-7 for e in eye], axis=1)
+
+    dx0 = np.array([lqr_jacobian(x) for x in states])
+    with_jac = MirroredSamples(states, u0, g0, wheelbot, rng, (region.lower, region.upper), dx0=dx0)
+    np.testing.assert_allclose(with_jac.jacobians(np.arange(240)), [lqr_jacobian(x) for x in xs], atol=1e-6)
+
     data = TrainingData(states, u0, g0, {"system": "wheelbot", "dt": 0.02}, 60)
     small = TrainingSettings(
         action=NetworkSettings((16,), "relu-tanh"), sensitivity=NetworkSettings((16,)), epochs=5, patience=5
@@ -260,6 +269,35 @@ def test_mirror_images_carry_exact_labels_and_stay_out_of_the_hold_out():
     assert metrics["n_val"] == 6 and metrics["n_train_augmented"] == 4 * metrics["n_train"]
     plain = train(data, TrainingSettings(**{**small.__dict__, "augment": False}))
     assert plain.card.metrics["n_train_augmented"] == plain.card.metrics["n_train"] == 54
+
+
+def test_sobolev_training_fits_the_jacobian_it_is_given():
+    """With the Sobolev term Ũ's Jacobian ∂Ũ/∂x moves towards the labels' ∂r*/∂x (here of a
+    clipped LQR, around the deployed gains): its held-out error falls against the same run without."""
+    from services.training import TrainingData
+    from workers.systems import get_system
+
+    wheelbot = get_system("wheelbot")
+    rng = np.random.default_rng(1)
+    lo, hi = np.array(wheelbot.default_region.lower), np.array(wheelbot.default_region.upper)
+    states = rng.uniform(lo / 4, hi / 4, size=(300, 10))
+    u0 = np.array([wheelbot.lqr_input(x) for x in states])
+    eye = 1e-7 * np.eye(10)
+    dx0 = np.array(
+        [
+            np.stack([(wheelbot.lqr_input(x + e) - wheelbot.lqr_input(x - e)) / 2e-7 for e in eye], axis=1)
+            for x in states
+        ]
+    )
+    data = TrainingData(states, u0, np.zeros((300, 2, 11)), {"system": "wheelbot", "dt": 0.02}, 300, dx0=dx0)
+    nets = {"action": NetworkSettings((32, 32), "tanh"), "sensitivity": NetworkSettings((8,))}
+    runs = {
+        w: train(data, TrainingSettings(**nets, epochs=60, patience=60, batch_size=32, sobolev_weight=w)).card.metrics
+        for w in (0.0, 1.0)
+    }
+    assert runs[1.0]["rmse_dudx_rel"] < 0.7 * runs[0.0]["rmse_dudx_rel"]
+    with pytest.raises(InvalidInputError, match="du0_dx0"):
+        train(TrainingData(states, u0, data.g0, data.metadata, 300), TrainingSettings(**nets, sobolev_weight=1.0))
 
 
 def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, model):
