@@ -212,6 +212,9 @@ class TrialRow(Base):
     """The reward the engine uses: the measured one, or the study's failure reward."""
     failure_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
     client_id: Mapped[str] = mapped_column(String(200))
+    """Who asked for it (or told it by hand)."""
+    robot_id: Mapped[str] = mapped_column(String(256))
+    """The robot that runs it: one of the robots of a batch ask, else the client."""
     request_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
     told_seq: Mapped[int | None] = mapped_column(Integer, nullable=True)
     """Order in which trials were told (TuRBO's counters replay in this order)."""

@@ -463,18 +463,46 @@ def policy_structure(system: System, option: str, ocp_dt: float) -> tuple[Policy
     return system.policy_structure, system.policy_dt or ocp_dt
 
 
-def action_labels(structure: PolicyStructure, states: np.ndarray, u0: np.ndarray) -> np.ndarray:
+FREE_STATE_SCALE = 1e12
+"""Normalisation scale of a free state's features: |z| < 1e-9 for any value it takes on a robot."""
+
+
+def _feature_columns(system: System, states: tuple[int, ...]) -> list[int]:
+    """Columns of :func:`workers.policy.state_features` that hold the given states (two per angle)."""
+    cols, k = [], 0
+    for i in range(system.nx):
+        width = 2 if i in system.angle_states else 1
+        if i in states:
+            cols += list(range(k, k + width))
+        k += width
+    return cols
+
+
+def action_labels(
+    structure: PolicyStructure, states: np.ndarray, u0: np.ndarray, free_states: tuple[int, ...] = ()
+) -> np.ndarray:
     """What Ũ learns at states (M, nx) from the optimal first inputs u0 (M, nu): u0 itself for the
-    plain AMPC, the residual u0 − u_fb(states) around an ``lqr_residual`` structure's feedback."""
-    return u0 - feedback_input(structure, states, u0.shape[-1])
+    plain AMPC, the residual u0 − u_fb(states) around an ``lqr_residual`` structure's feedback.
+
+    The feedback's terms in the system's free states (which the networks do not see, see
+    :data:`FREE_STATE_SCALE`; the wheelbot's LQR feeds back the reaction-wheel angle) are left out
+    of the label: the networks cannot cancel them, so the policy keeps that part of the robot's
+    feedback on top of the expert's input."""
+    fb_states = np.array(states, dtype=float)
+    fb_states[..., list(free_states)] = 0.0
+    return u0 - feedback_input(structure, fb_states, u0.shape[-1])
 
 
-def action_label_jacobian(structure: PolicyStructure, du0_dx0: np.ndarray) -> np.ndarray:
+def action_label_jacobian(
+    structure: PolicyStructure, du0_dx0: np.ndarray, free_states: tuple[int, ...] = ()
+) -> np.ndarray:
     """∂(Ũ's label)/∂x (M, nu, nx) from ∂u*_0/∂x0 (M, nu, nx): itself for the plain AMPC, plus K
-    around an ``lqr_residual`` structure (r* = u*_0 + K x)."""
+    (without its free-state columns, see :func:`action_labels`) around an ``lqr_residual``."""
     if not isinstance(structure, LqrResidualStructure):
         return du0_dx0
-    return du0_dx0 + structure.gain_matrix(du0_dx0.shape[-1])[None]
+    gain = structure.gain_matrix(du0_dx0.shape[-1])
+    gain[:, list(free_states)] = 0.0
+    return du0_dx0 + gain[None]
 
 
 def _action_scale(system: System, structure: PolicyStructure) -> np.ndarray:
@@ -523,11 +551,12 @@ def train(
     samples = MirroredSamples(data.states, data.u0, data.g0, system, rng, bounds, st.augment, index=tr, dx0=dx0)
     structure, control_dt = policy_structure(system, st.structure, meta["dt"])
     nu, nt = data.g0.shape[1], data.g0.shape[2]
+    free = system.free_states
 
     def features_and_labels(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         # the labels at the (mirrored) states themselves: u_fb depends on the redrawn free states
         x, u, g = samples.rows(idx)
-        return state_features(x, angles), action_labels(structure, x, u), g.reshape(len(idx), nu * nt)
+        return state_features(x, angles), action_labels(structure, x, u, free), g.reshape(len(idx), nu * nt)
 
     # normalisation and the training labels' spread, in one pass over the virtual rows
     feats, labels_u, labels_g, per_theta, state_spread = _Moments(), _Moments(), _Moments(), _Moments(), _Moments()
@@ -540,6 +569,11 @@ def train(
         per_theta.add(g.reshape(-1, nt))
         state_spread.add(samples.rows(chunk)[0])
     in_mean, in_scale = feats.mean, feats.std + 1e-9
+    # a free state (the OCP ignores it, e.g. the wheelbot's reaction-wheel angle, which grows
+    # without bound as the wheel spins) must not be an input: its features are scaled to ~0, so
+    # that the policy cannot extrapolate on it at values the data never held
+    for i in _feature_columns(system, system.free_states):
+        in_mean[i], in_scale[i] = 0.0, FREE_STATE_SCALE
     u_mean = np.zeros(nu)
     u_scale = _action_scale(system, structure)
     g_mean, g_scale = labels_g.mean, 3 * labels_g.std + 1e-12
@@ -563,7 +597,7 @@ def train(
         jac_loss = _loss(st.loss)
 
         def jacobian_targets(jac: np.ndarray) -> np.ndarray:
-            return action_label_jacobian(structure, jac) / j_scale
+            return action_label_jacobian(structure, jac, free) / j_scale
 
         def sobolev_term(model, states: np.ndarray, target: np.ndarray):
             xs = torch.from_numpy(states).requires_grad_(True)
@@ -585,7 +619,7 @@ def train(
 
     x_va = data.states[va]
     z_va = inputs(state_features(x_va, angles))
-    yu_va, yg_va = targets(action_labels(structure, x_va, data.u0[va]), data.g0[va].reshape(len(va), nu * nt))
+    yu_va, yg_va = targets(action_labels(structure, x_va, data.u0[va], free), data.g0[va].reshape(len(va), nu * nt))
 
     t0 = time.perf_counter()
     sobolev_va = (x_va, jacobian_targets(data.dx0[va])) if sobolev else ()  # type: ignore[index]
@@ -650,7 +684,8 @@ def held_out_metrics(
     ones). The training split's spread is the yardstick: a hold-out of a few rows has next to none.
     With dx0 (M, nu, nx), also the RMSE of ∂Ũ/∂x (central differences of the network) against
     :func:`action_label_jacobian`, relative to that label's spread."""
-    labels = action_labels(card.structure, states, u0)
+    free = get_system(card.system).free_states
+    labels = action_labels(card.structure, states, u0, free)
     std_u, std_g = reference if reference is not None else (float(labels.std()), g0.std(axis=(0, 1)))
     pol = AmpcPolicy(card)
     eu = pol.nominal_action(states) - labels
@@ -665,7 +700,7 @@ def held_out_metrics(
         "rmse_g_rel": dict(zip(card.parameter_names, (rmse_g / std_g).tolist(), strict=True)),
     }
     if dx0 is not None and len(states):
-        label = action_label_jacobian(card.structure, dx0)
+        label = action_label_jacobian(card.structure, dx0, free)
         h = 1e-6 * np.maximum(states.std(axis=0), 1e-3)
         jac = np.empty_like(label)
         for i in range(states.shape[1]):

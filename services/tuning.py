@@ -2,7 +2,9 @@
 
 All optimiser state derives from the stored trials (the TuRBO state is replayed from the told
 trials in the order they were told and stored with every transition), so a restart restores
-every study exactly. Suggestions are deterministic in (study seed, trial number, data).
+every study exactly. Suggestions are deterministic in (study seed, trial number, data). One ask
+may be for several robots: their trials come from one GP fit (batch Thompson sampling) and each
+records the robot that runs it.
 """
 
 from __future__ import annotations
@@ -22,11 +24,13 @@ from services.job_store import JobStore, as_utc
 from services.models import StudyRow, TrialRow, utcnow
 from workers.errors import ConflictError, InvalidInputError, NotFoundError
 from workers.systems import get_system
-from workers.turbo import TurboSettings, replay, sobol_suggest, turbo_suggest
+from workers.turbo import TurboSettings, replay, sobol_batch, turbo_suggest_batch
 
 log = logging.getLogger("paampc.tuning")
 
 PENDING, COMPLETED, FAILED, ABANDONED = "pending", "completed", "failed", "abandoned"
+MAX_BATCH = 64
+"""Most robots one ask may be for (api.schemas.AskIn.q)."""
 
 
 def default_parameters(system_name: str) -> list[dict]:
@@ -58,10 +62,12 @@ class TuningEngine:
         self.session = jobs.session
         self._locks: dict[str, threading.Lock] = {}
         self._cache: dict[str, tuple[tuple, np.ndarray]] = {}
+        """study → (data key, (k, d) next suggestions): the first k' ≤ k rows are a batch of k'."""
+        self._batch: dict[str, int] = {}
+        """study → new trials its last ask made: how many the precompute prepares."""
         self._guard = threading.Lock()
-        # torch's global RNG drives the Thompson samples: one suggestion at a time keeps them
-        # reproducible when the precompute thread and a request compute concurrently
-        self._compute = threading.Lock()
+        # no lock around the computation: every suggestion draws from a torch.Generator of its
+        # own (workers.turbo), so the precompute thread and a request may compute at once
         self._work = threading.Condition()
         self._dirty: set[str] = set()
         self._stop = False
@@ -169,30 +175,52 @@ class TuningEngine:
         pending = tuple(sorted(t.number for t in trials if t.status == PENDING))
         return (len(trials), told, pending)
 
-    def _suggest(self, study: StudyRow, trials: list[TrialRow]) -> np.ndarray:
+    def _suggest(self, study: StudyRow, trials: list[TrialRow], k: int = 1) -> np.ndarray:
+        """The next ``k`` points of the study in the unit cube, shape (k, d), distinct and from
+        one GP fit; deterministic in (seed, trials), and the first k' rows of any larger k."""
         params = study.parameters
         dim, number = len(params), len(trials)
+        initial = _to_unit(params, {p["name"]: p["initial"] for p in params})
         seed = (study.seed * 1_000_003 + number) % (2**31)
-        if study.strategy == "sobol":
+        if study.strategy == "sobol":  # consecutive points; trial 0 is the initial point
             if number == 0:
-                return _to_unit(params, {p["name"]: p["initial"] for p in params})
-            return sobol_suggest(number - 1, dim, study.seed)
+                return np.vstack([initial[None, :], sobol_batch(0, k - 1, dim, study.seed)])
+            return sobol_batch(number - 1, k, dim, study.seed)
         told = sorted((t for t in trials if t.status in (COMPLETED, FAILED)), key=lambda t: t.told_seq or 0)
-        if number == 0 or (not told and not any(t.status == PENDING for t in trials)):
-            return _to_unit(params, {p["name"]: p["initial"] for p in params})
+        waiting = [t for t in trials if t.status == PENDING]
+        first = [initial[None, :]] if number == 0 or (not told and not waiting) else []
+        if len(first) == k:
+            return first[0]
         settings = turbo_settings(study)
         state = replay([t.reward for t in told], dim, settings)
         x = np.array([t.x for t in told]).reshape(-1, dim)
         y = np.array([t.reward for t in told])
         failed = np.array([t.status == FAILED for t in told], dtype=bool)
-        pending = np.array([t.x for t in trials if t.status == PENDING]).reshape(-1, dim)
-        if not len(told):  # only pending points: spread around the initial point
-            x = _to_unit(params, {p["name"]: p["initial"] for p in params})[None, :]
-            y, failed = np.zeros(1), np.zeros(1, dtype=bool)
-        return turbo_suggest(x, y, pending, state, settings, seed, failed=failed, design_seed=study.seed)
+        pending = np.array([t.x for t in waiting]).reshape(-1, dim)
+        if not told:  # only pending points: spread around the initial point
+            x, y, failed = initial[None, :], np.zeros(1), np.zeros(1, dtype=bool)
+            # the initial point stands in as the observation; pending as well, it would count
+            # twice and the design would skip its first point
+            pending = np.array([t.x for t in waiting if t.number != 0]).reshape(-1, dim)
+        rest = turbo_suggest_batch(
+            x, y, pending, state, settings, seed, k - len(first), failed=failed, design_seed=study.seed
+        )
+        return np.vstack([*first, rest])
 
     def ask(self, study_id: str, client_id: str) -> TrialRow:
-        """The client's pending trial (lease renewed), or a new one."""
+        """The client's pending trial (lease renewed), or a new one: :meth:`ask_batch` for one
+        robot named like the client."""
+        return self.ask_batch(study_id, client_id, [client_id])[0]
+
+    def ask_batch(self, study_id: str, client_id: str, robots: list[str]) -> list[TrialRow]:
+        """One trial per robot of ``robots`` (distinct ids, at most MAX_BATCH), in that order:
+        the pending trial this client asked for that robot (lease renewed), else a new one; the
+        new ones come from one GP fit and differ from each other and from every pending trial.
+        All are committed before they are returned, so a retried ask gets the same batch."""
+        if not 1 <= len(robots) <= MAX_BATCH:
+            raise InvalidInputError("robots", f"one ask is for 1 to {MAX_BATCH} robots, not {len(robots)}")
+        if len(set(robots)) != len(robots):
+            raise InvalidInputError("robots", "a robot is named twice")
         with self._lock(study_id), self.session() as s:
             study = s.get(StudyRow, study_id)
             if study is None:
@@ -201,38 +229,49 @@ class TuningEngine:
                 raise ConflictError("study", study_id, study.state, "a closed study takes no more trials")
             self._expire_leases(s, study)
             lease_until = utcnow() + timedelta(seconds=study.lease_s)
-            mine = s.scalar(
-                select(TrialRow).where(
-                    TrialRow.study_id == study_id, TrialRow.status == PENDING, TrialRow.client_id == client_id
+            mine = {
+                t.robot_id: t
+                for t in s.scalars(
+                    select(TrialRow).where(
+                        TrialRow.study_id == study_id,
+                        TrialRow.status == PENDING,
+                        TrialRow.client_id == client_id,
+                        TrialRow.robot_id.in_(robots),
+                    )
                 )
-            )
-            if mine is not None:
-                mine.leased_until = lease_until
-                s.commit()
-                return mine
-            trials = list(s.scalars(select(TrialRow).where(TrialRow.study_id == study_id).order_by(TrialRow.number)))
-            key = self._data_key(trials)
-            cached = self._cache.get(study_id)
-            if cached is not None and cached[0] == key:
-                x = cached[1]
-            else:
-                with self._compute:
-                    x = self._suggest(study, trials)
-            x = np.clip(np.asarray(x, dtype=float), 0.0, 1.0)
-            trial = TrialRow(
-                study_id=study_id,
-                number=len(trials),
-                theta=_from_unit(study.parameters, x),
-                x=x.tolist(),
-                status=PENDING,
-                client_id=client_id,
-                created_at=utcnow(),
-                leased_until=lease_until,
-            )
-            s.add(trial)
+            }
+            for t in mine.values():
+                t.leased_until = lease_until
+            new = [r for r in robots if r not in mine]
+            if new:
+                trials = list(
+                    s.scalars(select(TrialRow).where(TrialRow.study_id == study_id).order_by(TrialRow.number))
+                )
+                key = self._data_key(trials)
+                cached = self._cache.get(study_id)
+                if cached is not None and cached[0] == key and len(cached[1]) >= len(new):
+                    xs = cached[1][: len(new)]
+                else:
+                    xs = self._suggest(study, trials, len(new))
+                for j, (robot, x) in enumerate(zip(new, np.clip(np.asarray(xs, dtype=float), 0.0, 1.0), strict=True)):
+                    mine[robot] = TrialRow(
+                        study_id=study_id,
+                        number=len(trials) + j,
+                        theta=_from_unit(study.parameters, x),
+                        x=x.tolist(),
+                        status=PENDING,
+                        client_id=client_id,
+                        robot_id=robot,
+                        created_at=utcnow(),
+                        leased_until=lease_until,
+                    )
+                    s.add(mine[robot])
+                self._batch[study_id] = len(new)
             s.commit()
-        self._mark_dirty(study_id)
-        return trial
+            batch = [mine[r] for r in robots]
+        if new:
+            self._mark_dirty(study_id)
+        return batch
 
     # -- tell -------------------------------------------------------------------------------
 
@@ -321,11 +360,9 @@ class TuningEngine:
         trials = self.trials(study_id)
         key = self._data_key(trials)
         cached = self._cache.get(study_id)
-        if cached is not None and cached[0] == key:
+        if cached is not None and cached[0] == key and len(cached[1]) >= self._batch.get(study_id, 1):
             return
-        with self._compute:
-            x = self._suggest(study, trials)
-        self._cache[study_id] = (key, x)
+        self._cache[study_id] = (key, self._suggest(study, trials, self._batch.get(study_id, 1)))
 
     def wait_idle(self, timeout: float = 30.0) -> bool:
         """True once no precomputation is queued (tests and benchmarks)."""
@@ -389,6 +426,7 @@ class TuningEngine:
                 reward=study.failure_reward if failed else float(reward),  # type: ignore[arg-type]
                 failure_reason=reason if failed else None,
                 client_id=client_id,
+                robot_id=client_id,
                 request_id=request_id,
                 created_at=now,
                 finished_at=now,

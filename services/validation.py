@@ -36,7 +36,8 @@ def _episodes(task: EpisodeTask, policy: AmpcPolicy, plant: Plant, theta, starts
     out = []
     for x0 in starts:
         ep = task.run(plant, lambda s: policy(s, theta), x0, duration)
-        out.append({"ok": task.succeeded(ep), "reward": task.outcome(ep).reward, **task.metrics(ep)})
+        outcome = task.outcome(ep)
+        out.append({"ok": task.succeeded(ep), "reward": outcome.reward, "crashed": outcome.crashed, **task.metrics(ep)})
     return out
 
 
@@ -47,8 +48,9 @@ def _summary(results: list[dict]) -> dict:
         "success_rate": float(np.mean([r["ok"] for r in results])),
         "mean_reward": float(np.mean(rew)),
         "min_reward": float(np.min(rew)),
+        "crash_rate": float(np.mean([r["crashed"] for r in results])),
     }
-    for key in sorted(set(results[0]) - {"ok", "reward"}):
+    for key in sorted(set(results[0]) - {"ok", "reward", "crashed"}):
         values = np.array([r[key] for r in results], dtype=float)
         finite = values[np.isfinite(values)]
         summary[f"mean_{key}"] = float(np.mean(finite)) if finite.size else None

@@ -166,11 +166,17 @@ def test_training_learns_the_residual_around_the_deployed_lqr(wheelbot):
     rng = np.random.default_rng(3)
     region = wheelbot.default_region
     states = np.array([region.sample(rng) for _ in range(80)])
-    # an expert that is the deployed LQR plus a smooth correction of the yaw error
+    # an expert that is the deployed LQR plus a smooth correction of the yaw error, and, like the
+    # OCP, ignores the reaction-wheel angle q_R (a free state) that the LQR feeds back
     residual = np.stack([0.05 * np.tanh(states[:, 0]), -0.03 * np.tanh(states[:, 0])], axis=1)
-    u0 = feedback_input(DEPLOYED_STRUCTURE, states, 2) + residual
+    no_q_r = states.copy()
+    no_q_r[:, list(wheelbot.free_states)] = 0.0
+    u0 = feedback_input(DEPLOYED_STRUCTURE, no_q_r, 2) + residual
     g0 = rng.normal(size=(80, 2, wheelbot.n_theta))
-    np.testing.assert_allclose(action_labels(DEPLOYED_STRUCTURE, states, u0), residual, atol=1e-15)
+    np.testing.assert_allclose(
+        action_labels(DEPLOYED_STRUCTURE, states, u0, wheelbot.free_states), residual, atol=1e-15
+    )
+    np.testing.assert_allclose(action_labels(DEPLOYED_STRUCTURE, no_q_r, u0), residual, atol=1e-15)
     np.testing.assert_array_equal(action_labels(AmpcStructure(), states, u0), u0)
     data = TrainingData(states, u0, g0, {"system": "wheelbot", "dt": 0.02}, 80)
     small = TrainingSettings(
@@ -183,6 +189,12 @@ def test_training_learns_the_residual_around_the_deployed_lqr(wheelbot):
     val = np.random.default_rng(small.seed).permutation(80)[:8]  # the held-out split of train()
     rmse = np.sqrt(np.mean((AmpcPolicy(card).nominal_action(states[val]) - residual[val]) ** 2))
     assert card.metrics["rmse_u"] == pytest.approx(rmse, rel=1e-9)
+    # the networks do not see the free state: a reaction wheel spun 1000 rad further changes nothing
+    spun = states.copy()
+    spun[:, list(wheelbot.free_states)] += 1000.0
+    pol = AmpcPolicy(card)
+    np.testing.assert_allclose(pol.nominal_action(spun), pol.nominal_action(states), atol=1e-9)
+    np.testing.assert_allclose(pol.sensitivity(spun), pol.sensitivity(states), atol=1e-9)
     # the residual is small: measured against it, not against u0 (ten times its spread)
     assert card.metrics["rmse_u"] < 0.5 * residual.std()
     plain = train(data, TrainingSettings(**{**small.__dict__, "structure": "ampc"})).card
