@@ -23,7 +23,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -35,9 +34,6 @@ AMBIGUITY = 1e-3
 inactive when it is < AMBIGUITY, and ambiguous in between. At an interior-point solution an
 active constraint has r ≈ μ/λ ≪ λ and an inactive one λ ≈ μ/r ≪ r; a constraint that is
 active with a zero multiplier (strict complementarity fails) ends with r ≈ λ ≈ √μ."""
-LICQ_TOL = 1e-9
-"""LICQ holds when the smallest diagonal entry of R in the column-pivoted QR of J_Aᵀ exceeds
-this times the largest (a rank-revealing estimate of σ_min/σ_max)."""
 
 
 @dataclass
@@ -82,6 +78,76 @@ def _classify(residual: np.ndarray, multiplier: np.ndarray) -> tuple[np.ndarray,
     active = share > 1.0 - AMBIGUITY
     ambiguous = (share >= AMBIGUITY) & ~active
     return active, ambiguous
+
+
+@dataclass
+class ReducedKktCheck:
+    """LICQ and the second-order condition of a reduced KKT system, and its factorisation."""
+
+    licq: bool
+    second_order: bool
+    min_curvature: float | None
+    """Smallest eigenvalue of the reduced Hessian ZᵀHZ (Z: an orthonormal null-space basis of
+    J_A); None where LICQ fails or the null space is empty."""
+    factor: spla.SuperLU | None
+    """Sparse LU of K = [[H, J_Aᵀ], [J_A, 0]], or None where K is singular."""
+
+    @property
+    def regular(self) -> bool:
+        return self.licq and self.second_order and self.factor is not None
+
+
+GRAM_TOL = 1e-13
+"""LICQ holds when the smallest pivot of the row-normalised Gram matrix J_A J_Aᵀ exceeds this
+(σ_min of the row-normalised J_A above ~3e-7; rounding leaves ~1e-16 for dependent rows)."""
+CURVATURE_TOL = 1e-10
+"""The second-order condition holds when λ_min(ZᵀHZ) > this × max(1, λ_max(ZᵀHZ))."""
+
+
+def reduced_kkt_check(h: sp.csc_matrix, j_a: sp.csc_matrix, seed: int = 0) -> ReducedKktCheck:
+    """LICQ and second-order sufficiency of the KKT matrix K = [[H, J_Aᵀ], [J_A, 0]] (H: (n, n),
+    J_A: (m, n)) by sparse factorisations only.
+
+    LICQ: the sparse LU of the Gram matrix of J_A's rows scaled to unit norm (SPD exactly when J_A
+    has full row rank) has no pivot below GRAM_TOL. Second order: with K nonsingular, the (1,1) block of
+    K⁻¹ is Z (ZᵀHZ)⁻¹ Zᵀ; its range is found from k > n − m random right-hand sides of one sparse
+    LU of K, and the eigenvalues of its projection onto that range are those of (ZᵀHZ)⁻¹. A dense
+    pivoted QR of J_Aᵀ gave the same figures at 20× the cost (0.35 s of the wheelbot's 0.4 s)."""
+    n, m = h.shape[0], j_a.shape[0]
+    if m > n:
+        return ReducedKktCheck(False, False, None, None)
+    if m:
+        # rows scaled to unit norm: the Gram matrix has a unit diagonal, and its smallest pivot
+        # bounds its smallest eigenvalue, σ_min² of the scaled J_A
+        norms = np.sqrt(np.asarray(j_a.multiply(j_a).sum(axis=1)).ravel())
+        if np.any(norms == 0.0):
+            return ReducedKktCheck(False, False, None, None)
+        scaled = sp.diags(1.0 / norms) @ j_a
+        try:
+            pivots = np.abs(spla.splu(sp.csc_matrix(scaled @ scaled.T)).U.diagonal())
+            licq = bool(pivots.min() > GRAM_TOL)
+        except RuntimeError:  # SuperLU: "Factor is exactly singular"
+            licq = False
+        if not licq:
+            return ReducedKktCheck(False, False, None, None)
+    try:
+        factor = spla.splu(sp.bmat([[h, j_a.T], [j_a, None]], format="csc"))
+    except RuntimeError:  # singular with LICQ holding: ZᵀHZ is singular
+        return ReducedKktCheck(True, False, None, None)
+    null_dim = n - m
+    if null_dim == 0:
+        return ReducedKktCheck(True, True, None, factor)
+    rng = np.random.default_rng(seed)
+    probe = np.vstack([rng.standard_normal((n, null_dim + 8)), np.zeros((m, null_dim + 8))])
+    block = factor.solve(probe)[:n]  # = Z (ZᵀHZ)⁻¹ Zᵀ R
+    basis = np.linalg.svd(block, full_matrices=False)[0][:, :null_dim]
+    inverse = basis.T @ factor.solve(np.vstack([basis, np.zeros((m, null_dim))]))[:n]
+    mu = np.linalg.eigvalsh(0.5 * (inverse + inverse.T))  # eigenvalues of (ZᵀHZ)⁻¹
+    if not np.all(np.isfinite(mu)) or np.any(mu == 0.0):
+        return ReducedKktCheck(True, False, None, factor)
+    curvature = np.sort(1.0 / mu)  # the eigenvalues of ZᵀHZ
+    second_order = bool(curvature[0] > CURVATURE_TOL * max(1.0, abs(curvature[-1])))
+    return ReducedKktCheck(True, second_order, float(curvature[0]), factor)
 
 
 def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityResult:
@@ -133,44 +199,20 @@ def compute_sensitivities(ocp: ParametricOcp, sol: OcpSolution) -> SensitivityRe
     rows = is_eq | act_g
     j_sp = sp.csc_matrix(jac_g[rows][:, free])
     h_ff = sp.csc_matrix(hess[free][:, free])
-    j_a = j_sp.toarray()
-    n_f, m = int(free.sum()), int(rows.sum())
-
-    licq = m <= n_f
-    second_order = False
-    null_dim = n_f - m
-    if licq:
-        # one pivoted QR of J_Aᵀ gives LICQ and a null-space basis for the second-order check;
-        # it costs a tenth of an SVD at n_f ≈ 1300 (0.15 s against 1.3 s)
-        q, r, _ = sla.qr(j_a.T, mode="full", pivoting=True)
-        diag = np.abs(np.diag(r))
-        licq = bool(diag.size == 0 or diag[-1] > LICQ_TOL * diag[0])
-        if licq:
-            z = q[:, m:]
-            if null_dim == 0:
-                second_order = True
-            else:
-                rh = z.T @ (h_ff @ z)
-                eig = np.linalg.eigvalsh(0.5 * (rh + rh.T))
-                second_order = bool(eig[0] > 1e-10 * max(1.0, abs(eig[-1])))
-
+    n_f = int(free.sum())
+    check = reduced_kkt_check(h_ff, j_sp)
     du = dx = du_dx0 = None
-    if licq and second_order:
-        # the KKT matrix of an OCP is sparse (banded by node): a sparse LU is ~10× faster than
-        # a dense solve at n_f + m ≈ 2500
-        kkt = sp.bmat([[h_ff, j_sp.T], [j_sp, None]], format="csc")
+    if check.regular:
         rhs = -np.vstack([d2_wp[free].toarray(), dg_dp[rows].toarray()])  # columns: x0 (nx) | θ (n_theta)
-        try:
-            sol_dw = spla.splu(kkt).solve(rhs)
-        except (RuntimeError, ValueError):  # SuperLU: "Factor is exactly singular"
-            sol_dw = None
-        if sol_dw is not None and np.all(np.isfinite(sol_dw)):
+        sol_dw = check.factor.solve(rhs)  # type: ignore[union-attr]
+        if np.all(np.isfinite(sol_dw)):
             dw = np.zeros((lay.n_w, p.size))
             dw[free] = sol_dw[:n_f]
             n, th = lay.horizon, lay.theta_slice
             du_all = dw[lay.u_slice].reshape(n, lay.nu, -1)
             du, du_dx0 = du_all[:, :, th], du_all[:, :, : th.start]
             dx = dw[lay.x_slice].reshape(n + 1, lay.nx, -1)[:, :, th]
+    licq, second_order = check.licq, check.second_order
     return SensitivityResult(du, dx, du_dx0, kkt_residual, licq, strict, second_order, n_active, n_weak)
 
 

@@ -3,7 +3,8 @@ around the best point, shaped by the GP's ARD lengthscales, Thompson sampling on
 candidates, success/failure counters that grow and shrink it. Beyond the paper, for a robot's
 noisy rewards with plateaus of failed episodes: a small Sobol design around the initial point
 before the GP decides, the whole box while nothing has left the plateau, and (optionally) the
-posterior mean as the region's centre and crashes as a constraint. Also the Sobol baseline.
+posterior mean as the region's centre and crashes as a constraint. Several robots at once get
+a batch from one GP fit (batch Thompson sampling). Also the Sobol baseline.
 
 Everything is a pure function of (observations, pending points, state, seed), so a study is
 rebuilt exactly from its stored trials.
@@ -175,7 +176,22 @@ def turbo_suggest(
     failed: np.ndarray | None = None,
     design_seed: int = 0,
 ) -> np.ndarray:
-    """The next point in [0, 1]^d.
+    """The next point in [0, 1]^d, shape (d,): :func:`turbo_suggest_batch` with q = 1."""
+    return turbo_suggest_batch(x, y, pending, state, settings, seed, 1, failed, design_seed)[0]
+
+
+def turbo_suggest_batch(
+    x: np.ndarray,
+    y: np.ndarray,
+    pending: np.ndarray,
+    state: TurboState,
+    settings: TurboSettings,
+    seed: int,
+    q: int,
+    failed: np.ndarray | None = None,
+    design_seed: int = 0,
+) -> np.ndarray:
+    """The next ``q`` distinct points in [0, 1]^d, shape (q, d), from one GP fit.
 
     x: (n, d) observed points (the first is the initial point), y: (n,) rewards (maximised),
     pending: (m, d) points suggested and not yet told, which enter as the GP's posterior mean
@@ -183,23 +199,25 @@ def turbo_suggest(
     observations were crashes (``settings.crashes``). The first ``settings.n_init`` suggestions
     after the initial point are the Sobol design in the region around it (sequence seeded by
     ``design_seed``, the same for all its points; the whole box while on a plateau); with
-    fewer than two observations there is no GP yet either: a Sobol
-    point in the region around the best (or only) point. ``seed`` drives the step's candidates
-    and Thompson sample.
+    fewer than two observations there is no GP yet either: Sobol points in the region around
+    the best (or only) point. Past the design, batch Thompson sampling: q posterior samples,
+    each joint over the same candidates in the trust region, each picking its best candidate
+    not picked before it. ``seed`` drives the step's candidates and samples through a
+    ``torch.Generator`` of its own (never the global RNG, so concurrent calls stay
+    reproducible); the batch for q is the first q points of the batch for any larger q.
     """
     import torch
-    from botorch.generation.sampling import ConstrainedMaxPosteriorSampling, MaxPosteriorSampling
-    from botorch.models import ModelListGP
     from torch.quasirandom import SobolEngine
 
     dim = state.dim
-    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
     xt = torch.as_tensor(np.asarray(x, dtype=float).reshape(-1, dim), dtype=torch.float64)
     yt = torch.as_tensor(np.asarray(y, dtype=float).reshape(-1, 1), dtype=torch.float64)
+    pt = torch.as_tensor(np.asarray(pending, dtype=float).reshape(-1, dim), dtype=torch.float64)
     crashed = torch.zeros(len(xt), dtype=torch.bool)
     if failed is not None:
         crashed = torch.as_tensor(np.asarray(failed, dtype=bool).reshape(-1))
-    design_index = len(xt) + len(pending) - 1
+    design_index = len(xt) + len(pt) - 1
     # a reward off the plateau that the initial point was on ends the design: the GP goes there
     left_plateau = (
         settings.widen_when_flat
@@ -208,13 +226,19 @@ def turbo_suggest(
         and float(yt[0, 0]) <= settings.plateau_reward
         and not state.flat
     )
-    if len(xt) and design_index < settings.n_init and not left_plateau:
+    n_design = min(q, max(0, settings.n_init - design_index)) if len(xt) and not left_plateau else 0
+    design = torch.zeros((0, dim), dtype=torch.float64)
+    if n_design:
         engine = SobolEngine(dim, scramble=True, seed=design_seed)
         if design_index:
             engine.fast_forward(design_index)
         lb = torch.clamp(xt[0] - state.length / 2, 0.0, 1.0)
         ub = torch.clamp(xt[0] + state.length / 2, 0.0, 1.0)
-        return (lb + (ub - lb) * engine.draw(1, dtype=torch.float64)[0]).numpy()
+        design = lb + (ub - lb) * engine.draw(n_design, dtype=torch.float64)
+        if n_design == q:
+            return design.numpy()
+        pt = torch.cat([pt, design])  # the rest of the batch treats them as pending, as later asks would
+    rest = q - n_design
     # crashes as a constraint: the reward GP sees only the episodes that ran (if two did)
     modelled = ~crashed if settings.crashes == "constraint" and int((~crashed).sum()) >= 2 else torch.ones_like(crashed)
     centre = torch.full((dim,), 0.5, dtype=torch.float64)
@@ -231,8 +255,7 @@ def turbo_suggest(
         ls = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
         weights = ls / ls.mean()
         weights = weights / torch.prod(weights.pow(1.0 / dim))
-        if len(pending):
-            pt = torch.as_tensor(np.asarray(pending, dtype=float).reshape(-1, dim), dtype=torch.float64)
+        if len(pt):
             with torch.no_grad():
                 believed = model.posterior(pt).mean
             model = model.condition_on_observations(pt, believed)
@@ -241,28 +264,77 @@ def turbo_suggest(
             constraint = _fit_gp(xt, (2.0 * crashed.double() - 1.0).reshape(-1, 1), settings)
     lb = torch.clamp(centre - weights * state.length / 2, 0.0, 1.0)
     ub = torch.clamp(centre + weights * state.length / 2, 0.0, 1.0)
-    n_cand = settings.candidates(dim)
+    n_cand = max(settings.candidates(dim), rest)
     sobol = SobolEngine(dim, scramble=True, seed=seed)
     pert = lb + (ub - lb) * sobol.draw(n_cand, dtype=torch.float64)
-    mask = torch.rand(n_cand, dim, dtype=torch.float64) <= min(1.0, 20.0 / dim)
-    mask[torch.arange(n_cand), torch.randint(0, dim, (n_cand,))] = True  # perturb at least one coordinate
+    mask = torch.rand(n_cand, dim, dtype=torch.float64, generator=gen) <= min(1.0, 20.0 / dim)
+    # perturb at least one coordinate
+    mask[torch.arange(n_cand), torch.randint(0, dim, (n_cand,), generator=gen)] = True
     cand = torch.where(mask, pert, centre.expand(n_cand, dim))
     if model is None:
-        return cand[0].numpy()
+        return torch.cat([design, cand[:rest]]).numpy()
+    picks = _thompson(model, constraint, cand, rest, gen)
+    return torch.cat([design, cand[picks]]).numpy()
+
+
+def _posterior_samples(model, cand, z):
+    """Samples (q, N) of the latent function at ``cand`` (N, d), joint over the N candidates,
+    from standard normals ``z`` (q, N): mean + L z with L the Cholesky factor of the posterior
+    covariance. Exact (GPyTorch would take a randomised low-rank root beyond 800 candidates)."""
+    import torch
+
     with torch.no_grad():
-        if constraint is None:
-            choice = MaxPosteriorSampling(model=model, replacement=False)(cand, num_samples=1)
-        else:
-            sampler = ConstrainedMaxPosteriorSampling(model, ModelListGP(constraint), replacement=False)
-            choice = sampler(cand, num_samples=1)
-    return choice[0].numpy()
+        post = model.posterior(cand)
+        mean = post.mean.reshape(-1)
+        cov = post.distribution.covariance_matrix.reshape(len(cand), len(cand))
+    scale = float(cov.diagonal().mean().clamp(min=1e-30))
+    eye = torch.eye(len(cand), dtype=cov.dtype)
+    for jitter in (1e-10, 1e-8, 1e-6, 1e-4):  # near-duplicate candidates make it near-singular
+        chol, info = torch.linalg.cholesky_ex(cov + jitter * scale * eye)
+        if int(info) == 0:
+            return mean + z @ chol.T
+    vals, vecs = torch.linalg.eigh(cov)
+    return mean + z @ (vecs * vals.clamp(min=0).sqrt()).T
+
+
+def _thompson(model, constraint, cand, q: int, gen) -> list[int]:
+    """Indices of ``q`` distinct candidates: sample j picks its best candidate that no earlier
+    sample picked (BoTorch's MaxPosteriorSampling without replacement). With a ``constraint``
+    GP (c ≤ 0 feasible), SCBO's rule: the best feasible candidate of the sample, else the one of
+    least violation (BoTorch's ConstrainedMaxPosteriorSampling)."""
+    import torch
+
+    n = len(cand)
+    # sample by sample (reward, then constraint), so the first samples of a larger batch are
+    # those of a smaller one
+    z = torch.randn(q, 1 if constraint is None else 2, n, dtype=torch.float64, generator=gen)
+    f = _posterior_samples(model, cand, z[:, 0])
+    c = None if constraint is None else _posterior_samples(constraint, cand, z[:, 1])
+    taken = torch.zeros(n, dtype=torch.bool)
+    picks: list[int] = []
+    for j in range(q):
+        score = f[j]
+        if c is not None:
+            feasible = c[j] <= 0
+            score = torch.where(feasible, f[j], -math.inf) if bool((feasible & ~taken).any()) else -c[j]
+        i = int(torch.argmax(score.masked_fill(taken, -math.inf)))
+        taken[i] = True
+        picks.append(i)
+    return picks
+
+
+def sobol_batch(index: int, q: int, dim: int, seed: int) -> np.ndarray:
+    """Points ``index`` … ``index + q − 1`` of a scrambled Sobol sequence in [0, 1]^d, shape (q, d)."""
+    from torch.quasirandom import SobolEngine
+
+    if q == 0:  # torch draws no empty batch
+        return np.zeros((0, dim))
+    engine = SobolEngine(dim, scramble=True, seed=seed)
+    if index:
+        engine.fast_forward(index)
+    return engine.draw(q).double().numpy()
 
 
 def sobol_suggest(index: int, dim: int, seed: int) -> np.ndarray:
     """The ``index``-th point of a scrambled Sobol sequence in [0, 1]^d (the paper's baseline)."""
-    from torch.quasirandom import SobolEngine
-
-    engine = SobolEngine(dim, scramble=True, seed=seed)
-    if index:
-        engine.fast_forward(index)
-    return engine.draw(1).double()[0].numpy()
+    return sobol_batch(index, 1, dim, seed)[0]
