@@ -10,7 +10,7 @@ import numpy as np
 
 from workers.ocp import ParametricOcp
 from workers.sensitivity import compute_sensitivities, finite_difference_check, finite_difference_check_x0
-from workers.solve import OcpSolution, solve_ocp
+from workers.solve import OcpSolution, solve_continued, solve_ocp
 
 FD_TOLERANCE = 1e-3
 """A checked sample agrees with finite differences when its max relative errors (in θ and in x0)
@@ -95,6 +95,40 @@ def solve_sample(
     except Exception as exc:  # any solver crash is a per-sample status, not a shard failure
         return SampleResult(x0, SampleStatus.FAILED, "exception", error=f"{type(exc).__name__}: {exc}")
     return label_solution(ocp, sol, check_fd)
+
+
+def solve_sample_continued(
+    ocp: ParametricOcp, x0: np.ndarray, seed: int, previous: OcpSolution | None, check_fd: bool = False
+) -> tuple[SampleResult, OcpSolution | None]:
+    """The sample at x0 (θ_nom), solved from ``previous`` (the solution one OCP interval earlier
+    along the same run) shifted by one interval, and by the multi-start only where that fails or
+    there is none; a checked continued sample also records the multi-start's cost
+    (:func:`compare_with_multistart`). Returns the sample and its solution (None on an exception)."""
+    theta = ocp.system.theta_nominal
+    x0 = np.asarray(x0, dtype=float)
+    sol = None
+    try:
+        if previous is not None and previous.converged:
+            sol = solve_continued(ocp, x0, theta, previous)
+        continued = sol is not None and sol.converged
+        if not continued:
+            sol = solve_ocp(ocp, x0, theta, seed=seed)
+    except Exception as exc:  # any solver crash is a per-sample status, not a shard failure
+        return SampleResult(x0, SampleStatus.FAILED, "exception", error=f"{type(exc).__name__}: {exc}"), None
+    sample = label_solution(ocp, sol, check_fd)  # type: ignore[arg-type]
+    sample.continued = continued
+    if check_fd:
+        compare_with_multistart(ocp, sample, seed)
+    return sample, sol
+
+
+def compare_with_multistart(ocp: ParametricOcp, sample: SampleResult, seed: int) -> None:
+    """Record on a continued ok sample the cost the full multi-start reaches from its state (at
+    θ_nom), so that the continuation's worse optima can be counted."""
+    if not sample.continued or sample.status is not SampleStatus.OK:
+        return
+    full = solve_ocp(ocp, sample.x0, ocp.system.theta_nominal, seed=seed)
+    sample.multistart_cost = full.cost if full.converged else None
 
 
 def label_solution(ocp: ParametricOcp, sol: OcpSolution, check_fd: bool = False) -> SampleResult:

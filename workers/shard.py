@@ -23,7 +23,7 @@ from workers.job import ShardSpec, closed_loop_noise
 from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
 from workers.policy import AmpcPolicy
-from workers.sample import SampleResult, SampleStatus, sample_rng, solve_sample
+from workers.sample import SampleResult, SampleStatus, sample_rng, solve_sample_continued
 from workers.systems import get_system
 from workers.task_sampling import task_samples
 
@@ -230,7 +230,9 @@ def continuation_summary(results: list[SampleResult], agree_tol: float) -> dict[
 
 
 def _region_samples(spec: ShardSpec, ocp: ParametricOcp, should_stop: Callable[[], bool] | None) -> list[SampleResult]:
-    """Samples of the region modes (uniform, closed_loop, policy), each solved by multi-start."""
+    """Samples of the region modes (uniform, closed_loop, policy). A run's first state is drawn in
+    the region and solved by multi-start; each later state of a run is solved from the solution
+    before it (:func:`workers.sample.solve_sample_continued`)."""
     job = spec.job
     sys = ocp.system
     region = job.sampling_region(sys)
@@ -239,6 +241,7 @@ def _region_samples(spec: ShardSpec, ocp: ParametricOcp, should_stop: Callable[[
     plant = Plant(sys, control_dt=ocp.settings.dt) if job.sampling != "uniform" else None
     driver = _driving_policy(spec)
     lo, hi = np.asarray(sys.u_min), np.asarray(sys.u_max)
+    previous = None
     for i in range(spec.n_samples):
         if should_stop is not None and should_stop():
             break
@@ -246,16 +249,21 @@ def _region_samples(spec: ShardSpec, ocp: ParametricOcp, should_stop: Callable[[
         rng = sample_rng(job.seed, k)
         x0 = region.sample(rng)
         prev = results[-1] if results else None
+        from_previous = None
         if plant is not None and i % job.rollout_steps and prev is not None and (driver or prev.u_opt is not None):
             # continue the run: the plant under the MPC's (or the driving policy's) input plus noise
             u_run = driver(prev.x0) if driver else prev.u_opt[0]
             u = np.clip(u_run + rng.normal(0.0, noise, size=sys.nu), lo, hi)
             x_next = plant.step(prev.x0, u)
+            wrapped = x_next.copy()
             for a in sys.angle_states:  # the OCP is 2π-periodic in its angles: keep them in [-π, π)
-                x_next[a] = (x_next[a] + np.pi) % (2 * np.pi) - np.pi
-            if np.all(np.isfinite(x_next)) and region.contains(x_next, margin=1.0):
-                x0 = x_next
+                wrapped[a] = (x_next[a] + np.pi) % (2 * np.pi) - np.pi
+            if np.all(np.isfinite(wrapped)) and region.contains(wrapped, margin=1.0):
+                x0 = wrapped
+                # a wrapped angle moves the state by 2π: the shifted solution no longer starts near it
+                from_previous = previous if np.allclose(wrapped, x_next) else None
         solver_seed = int(rng.integers(0, 2**31 - 1))
         check = bool(rng.random() < job.check_fraction)
-        results.append(solve_sample(ocp, x0, solver_seed, check_fd=check))
+        sample, previous = solve_sample_continued(ocp, x0, solver_seed, from_previous, check_fd=check)
+        results.append(sample)
     return results

@@ -22,8 +22,7 @@ from workers.job import ShardSpec
 from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
 from workers.policy import AmpcPolicy
-from workers.sample import SampleResult, SampleStatus, label_solution, sample_rng
-from workers.solve import solve_ocp
+from workers.sample import SampleResult, SampleStatus, compare_with_multistart, label_solution, sample_rng
 
 NOMINAL_SHARE = 0.25
 """Share of a task job's episodes on the nominal plant; the others run on a random instance
@@ -80,9 +79,8 @@ class _LabellingPolicy:
         except Exception as exc:  # a solver crash is this sample's status, not the shard's failure
             return SampleResult(np.asarray(seen, float), SampleStatus.FAILED, "exception", error=repr(exc))
         sample.continued = self.expert.continued
-        if checked and sample.continued and sample.status is SampleStatus.OK:
-            full = solve_ocp(self.ocp, sol.x0, sol.theta, seed=self.expert.seed)
-            sample.multistart_cost = full.cost if full.converged else None
+        if checked:
+            compare_with_multistart(self.ocp, sample, self.expert.seed)
         return sample
 
 
