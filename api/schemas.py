@@ -6,7 +6,16 @@ import math
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from services.models import RunState
 from services.training import TrainingSettings
@@ -532,10 +541,63 @@ class StudyCreate(Strict):
         return spec
 
 
-class AskIn(Strict):
-    """Who asks for the next θ."""
+MAX_BATCH = 64
+"""Most robots one ask may be for (services.tuning.MAX_BATCH)."""
+RobotId = Annotated[str, Field(min_length=1, max_length=200, description="a robot of the asking client")]
+RobotList = Annotated[list[RobotId], Field(min_length=1, max_length=MAX_BATCH, json_schema_extra={"uniqueItems": True})]
 
-    client_id: str = Field(min_length=1, max_length=200, description="the robot asking; one pending trial each")
+
+class AskIn(Strict):
+    """Who asks for the next θ, and for how many robots.
+
+    One pending trial per robot of a client: asking again for a robot that has one returns it
+    (its lease renewed), so a retried ask returns the same batch; a robot whose trial was told
+    gets a new one. The new trials of one ask come from one GP fit (batch Thompson sampling:
+    one posterior sample per robot over the same candidates, each taking its best candidate not
+    taken before), distinct from each other and from every pending trial; a Sobol study gives
+    consecutive Sobol points."""
+
+    client_id: str = Field(
+        min_length=1,
+        max_length=200,
+        description="who asks: one robot, or the client of the robots named in robots",
+    )
+    q: Bounded(1, MAX_BATCH) = Field(
+        1,
+        description="how many robots this ask is for (q trials, distinct θ); with robots, default their number",
+    )
+    robots: RobotList | None = Field(
+        None,
+        description="the robots, q distinct ids: trial i of the answer runs on robots[i] (else 422); "
+        "default: the client itself for q = 1, else '<client_id>#1' … '<client_id>#q'",
+        examples=[["cartpole-1", "cartpole-2"]],
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _q_from_robots(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "q" not in data and isinstance(data.get("robots"), list):
+            return {**data, "q": len(data["robots"])}
+        return data
+
+    @field_validator("robots")
+    @classmethod
+    def _distinct_q_robots(cls, robots: list[str] | None, info: ValidationInfo) -> list[str] | None:
+        if robots is None:
+            return None
+        twice = sorted({r for r in robots if robots.count(r) > 1})
+        if twice:
+            raise ValueError(f"each robot once; named twice: {', '.join(twice)}")
+        q = info.data.get("q")
+        if q is not None and len(robots) != q:
+            raise ValueError(f"q = {q} needs {q} robots, not {len(robots)}")
+        return robots
+
+    def robot_ids(self) -> list[str]:
+        """The robots, one per trial of the answer, in its order."""
+        if self.robots is not None:
+            return list(self.robots)
+        return [self.client_id] if self.q == 1 else [f"{self.client_id}#{i}" for i in range(1, self.q + 1)]
 
 
 RequestId = Annotated[
@@ -570,25 +632,39 @@ TellIn = Annotated[TellReward | TellFailed, Field(description="exactly one of a 
 """An episode's outcome."""
 
 
-class AskOut(BaseModel):
-    """The θ for the robot's next episode."""
+class TrialTheta(BaseModel):
+    """A trial and its θ (the fields every trial answer starts with)."""
 
     trial_id: int = Field(description="the trial to tell the reward of")
     theta: dict[str, float] = Field(description="parameter name → value", examples=[{"M": 0.55, "m_add": 0.1}])
 
 
-class TrialOut(AskOut):
+class AskedTrial(TrialTheta):
+    """The θ for one robot's next episode."""
+
+    robot_id: str = Field(description="the robot that runs it")
+
+
+class AskOut(AskedTrial):
+    """The θ for the robot's next episode: trial_id, theta and robot_id are those of the first
+    robot; trials holds one per robot of the ask, in the order of its robots (one for q = 1)."""
+
+    trials: list[AskedTrial] = Field(description="one trial per robot asked for, distinct θ, in the robots' order")
+
+
+class TrialOut(TrialTheta):
     """A trial: the θ one episode ran with and its outcome."""
 
     status: TrialStatusName
     reward: float | None = Field(description="the measured reward, or the study's failure reward for a crash")
     failure_reason: str | None
-    client_id: str = Field(description="the robot that asked for it")
+    client_id: str = Field(description="who asked for it (or told it by hand)")
+    robot_id: str = Field(description="the robot that runs it: one of the robots of the ask, else the client")
     created_at: datetime
     finished_at: datetime | None
 
 
-class BestOut(AskOut):
+class BestOut(TrialTheta):
     """The told trial with the highest reward."""
 
     reward: float

@@ -15,6 +15,7 @@ from api.routes import Id, IdempotencyKey, Limit, Number, Offset, Service, condi
 from api.schemas import (
     AddTrialFailed,
     AddTrialIn,
+    AskedTrial,
     AskIn,
     AskOut,
     BestOut,
@@ -53,6 +54,7 @@ def trial_out(t: TrialRow) -> TrialOut:
         reward=t.reward,
         failure_reason=t.failure_reason,
         client_id=t.client_id,
+        robot_id=t.robot_id,
         created_at=as_utc(t.created_at),
         finished_at=t.finished_at and as_utc(t.finished_at),
     )
@@ -161,10 +163,15 @@ def get_study(study_id: Id, eng: Engine, request: Request) -> Response:
     },
 )
 def ask(study_id: Id, body: AskIn, eng: Engine) -> AskOut:
-    """θ for the robot's next episode: the same pending trial again if this client has one; a
-    closed study gives 409."""
-    t = eng.ask(study_id, body.client_id)
-    return AskOut(trial_id=t.number, theta=t.theta)
+    """θ for the next episode of each robot asked for (``q``, default 1; ``robots`` names them):
+    a robot's pending trial from this client again if it has one (lease renewed), else a new
+    trial. The new trials of one ask come from one GP fit (batch Thompson sampling), with
+    distinct θ; they are stored before the answer, so a retried ask returns the same batch. The
+    answer's trial_id and theta are the first robot's, ``trials`` holds every robot's. A q that
+    does not match the robots, or a robot named twice, gives 422; a closed study 409."""
+    batch = eng.ask_batch(study_id, body.client_id, body.robot_ids())
+    trials = [AskedTrial(trial_id=t.number, theta=t.theta, robot_id=t.robot_id) for t in batch]
+    return AskOut(**trials[0].model_dump(), trials=trials)
 
 
 @robot_router.post("/{study_id}/trials/{trial_id}/tell", response_model=TrialOut, responses=problems(404, 409))
@@ -218,12 +225,15 @@ def close_study(study_id: Id, eng: Engine) -> StudyOut:
     responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}, **problems(404)},
 )
 def get_trials_csv(study_id: Id, eng: Engine) -> str:
-    """Every trial as CSV: id, status, reward, client, one column per parameter, failure reason."""
+    """Every trial as CSV: id, status, reward, client, one column per parameter, failure reason,
+    robot."""
     study = eng.get_study(study_id)
     names = [p["name"] for p in study.parameters]
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["trial_id", "status", "reward", "client_id", *names, "failure_reason"])
+    # robot_id last: the columns before it stay where existing readers expect them
+    w.writerow(["trial_id", "status", "reward", "client_id", *names, "failure_reason", "robot_id"])
     for t in eng.trials(study_id):
-        w.writerow([t.number, t.status, t.reward, t.client_id, *(t.theta[n] for n in names), t.failure_reason or ""])
+        theta = (t.theta[n] for n in names)
+        w.writerow([t.number, t.status, t.reward, t.client_id, *theta, t.failure_reason or "", t.robot_id])
     return buf.getvalue()
