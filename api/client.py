@@ -19,7 +19,7 @@ import random
 import re
 import time
 import uuid
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from email.utils import parsedate_to_datetime
@@ -59,6 +59,8 @@ class TrialRecord(Trial):
     """the measured reward, or the study's failure reward for a crash; None while untold"""
     failure_reason: str | None
     client_id: str
+    robot_id: str
+    """the robot that ran it (the client, unless it asked for several robots)"""
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> TrialRecord:
@@ -69,6 +71,7 @@ class TrialRecord(Trial):
             reward=data["reward"],
             failure_reason=data["failure_reason"],
             client_id=str(data["client_id"]),
+            robot_id=str(data.get("robot_id", data["client_id"])),  # a service from before batches
         )
 
 
@@ -303,6 +306,14 @@ class TuningClient:
         """The θ to run next (the same trial again until it is told)."""
         data = self._http.request("POST", f"/studies/{self.study_id}/ask", {"client_id": self.client_id})
         return Trial(int(data["trial_id"]), dict(data["theta"]))
+
+    def ask_batch(self, robots: Sequence[str]) -> dict[str, Trial]:
+        """θ for each of this client's ``robots`` (distinct ids, at most 64) from one ask: robot →
+        its trial. A robot keeps its pending trial until it is told, so asking again for all
+        robots after some told tops up only those; the new θ come from one GP fit."""
+        body = {"client_id": self.client_id, "robots": list(robots)}
+        data = self._http.request("POST", f"/studies/{self.study_id}/ask", body)
+        return {str(t["robot_id"]): Trial(int(t["trial_id"]), dict(t["theta"])) for t in data["trials"]}
 
     def tell(self, trial_id: int, reward: float) -> TrialRecord:
         """Record the reward of the episode that ran ``trial_id``."""

@@ -13,7 +13,9 @@ import torch
 from fastapi.testclient import TestClient
 
 from api.app import create_app
+from api.client import TuningClient
 from services.service import ServiceSettings, SynthesisService
+from tests.test_client import served  # noqa: F401 - the fixture: a `paampc serve` on PostgreSQL
 from workers.turbo import TurboSettings, replay, sobol_batch, turbo_suggest, turbo_suggest_batch
 
 PARAMETERS = [
@@ -104,6 +106,18 @@ def test_a_robot_that_told_gets_a_new_trial_the_others_keep_theirs(client):
     # without robots a batch's robots are named after the client
     named = _ask(client, study, client_id="rig", q=2)["trials"]
     assert [t["robot_id"] for t in named] == ["rig#1", "rig#2"]
+
+
+def test_the_client_asks_for_its_robots_and_tells_each(served):  # noqa: F811 - the fixture
+    with TuningClient.create_study(served, "cartpole", "lab", seed=6, parameters=PARAMETERS) as client:
+        batch = client.ask_batch(ROBOTS[:3])
+        assert list(batch) == ROBOTS[:3] and len({tuple(t.theta.values()) for t in batch.values()}) == 3
+        assert client.ask_batch(ROBOTS[:3]) == batch  # asked again before a tell: the same trials
+        for trial in batch.values():
+            client.tell(trial.trial_id, reward_of(trial.theta))
+        assert [(t.robot_id, t.client_id, t.status) for t in client.trials()] == [
+            (r, "lab", "completed") for r in ROBOTS[:3]
+        ]
 
 
 def test_a_sobol_batch_is_consecutive_sobol_points(client):
