@@ -133,6 +133,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=JobSpec.rollout_steps,
         help="closed_loop, policy: control steps per run before a fresh state is drawn",
     )
+    synth.add_argument(
+        "--warm-start",
+        action="store_true",
+        help="closed_loop, policy: solve each later sample of a run from the one before (task always does)",
+    )
     synth.add_argument("--region-lower", type=_floats, help="lower corner of the sampling box")
     synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
     synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
@@ -331,6 +336,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         check_fraction=args.check_fraction,
         sampling=args.sampling,
         rollout_steps=args.rollout_steps,
+        warm_start=args.warm_start,
         policy_model=None if args.policy_model is None else str(Path(args.policy_model).resolve()),
     )
     spec.validate()

@@ -138,6 +138,11 @@ class JobCreate(Strict):
     rollout_steps: JsonInt = Field(
         JobSpec.rollout_steps, ge=1, le=100_000, description="closed_loop, policy: control steps per run"
     )
+    warm_start: bool = Field(
+        JobSpec.warm_start,
+        description="closed_loop, policy: solve each later sample of a run from the one before (multi-start "
+        "only where that fails); task sampling always does",
+    )
     policy_model_id: str | None = Field(
         None,
         pattern=ID_PATTERN,
@@ -227,6 +232,7 @@ class JobOut(BaseModel):
     sampling: SamplingMode
     rollout_steps: int
     policy_model: str | None = Field(description="policy sampling: directory of the driving model")
+    warm_start: bool
     priority: int
     region: Region | None = Field(description="the sampling box; None: the system's")
     options: dict[str, float] = Field(description="the solver overrides the job runs with (SolverOptions' names)")

@@ -16,6 +16,7 @@ per episode for each strategy, with the θ_nom reward as a reference line.
 
     .venv/bin/python bench/simulation_study.py [--instances 100] [--seeds 3] [--episodes 20]
     .venv/bin/python bench/simulation_study.py --instances 12 --turbo '{"n_init": 4}' --strategies turbo
+    .venv/bin/python bench/simulation_study.py --robots 4   # rounds of 4 robots (bench/batch_tuning.py compares)
 """
 
 from __future__ import annotations
@@ -48,13 +49,24 @@ def _single_threaded() -> None:
 
 
 def run_study(
-    instance: int, seed: int, strategy: str, episodes: int, model_dir: str, turbo: dict, noisy: bool
+    instance: int,
+    seed: int,
+    strategy: str,
+    episodes: int,
+    model_dir: str,
+    turbo: dict,
+    noisy: bool,
+    robots: int = 1,
 ) -> tuple[list[float], list[bool]]:
-    """Rewards and crashes of one study on one instance (episode 0 is θ_nom)."""
+    """Rewards and crashes of one study on one instance (episode 0 is θ_nom), in rounds of
+    ``robots`` episodes: every round one batch of that many θ (TuRBO: one GP fit; Sobol:
+    consecutive points), all told, in the batch's order, before the next round (robots in
+    lockstep); the first round starts with θ_nom. Episode k's noise is the same for any
+    ``robots`` and strategy."""
     from api.client import load_policy
     from workers.robot_sim import SimulatedRobot
     from workers.systems import get_system
-    from workers.turbo import TurboSettings, initial_state, sobol_suggest, turbo_suggest, update_state
+    from workers.turbo import TurboSettings, initial_state, sobol_batch, turbo_suggest_batch, update_state
 
     policy = load_policy(model_dir)
     robot = SimulatedRobot(policy, instance_seed=10_000 + instance, noisy=noisy)
@@ -71,34 +83,31 @@ def run_study(
         }
     )
     study_seed = instance * 1000 + seed
-
-    def episode(theta: np.ndarray, k: int) -> tuple[float, bool]:
-        out = robot.run(theta, seed=study_seed * 1000 + k)  # the same noise for both strategies
-        return out.reward, out.crashed
-
-    xs = [(nom - lo) / (hi - lo)]
-    first = episode(nom, 0)
-    ys, crashed = [first[0]], [first[1]]
-    state = update_state(initial_state(nom.size, settings), settings, ys[0])
-    for k in range(1, episodes):
-        if strategy == "sobol":
-            x = sobol_suggest(k - 1, nom.size, seed=study_seed)
-        else:
-            x = turbo_suggest(
-                np.array(xs),
-                np.array(ys),
-                np.zeros((0, nom.size)),
-                state,
-                settings,
-                seed=study_seed * 100 + k,
-                failed=np.array(crashed),
-                design_seed=study_seed,
+    x_nom = (nom - lo) / (hi - lo)
+    xs: list[np.ndarray] = []
+    ys: list[float] = []
+    crashed: list[bool] = []
+    state = initial_state(nom.size, settings)
+    while len(ys) < episodes:
+        k, q = len(ys), min(robots, episodes - len(ys))
+        batch = [x_nom] if k == 0 else []
+        rest = q - len(batch)
+        if rest and strategy == "sobol":
+            batch += list(sobol_batch(k + len(batch) - 1, rest, nom.size, seed=study_seed))
+        elif rest:
+            # before any reward θ_nom stands in as the observation (the service does the same)
+            x, y, failed = (np.array(xs), np.array(ys), np.array(crashed)) if k else (x_nom[None], [0.0], [False])
+            none = np.zeros((0, nom.size))
+            seed_k = study_seed * 100 + k
+            batch += list(
+                turbo_suggest_batch(x, np.array(y), none, state, settings, seed_k, rest, np.array(failed), study_seed)
             )
-        reward, crash = episode(lo + x * (hi - lo), k)
-        xs.append(x)
-        ys.append(reward)
-        crashed.append(crash)
-        state = update_state(state, settings, reward)
+        for j, x in enumerate(batch):
+            out = robot.run(lo + x * (hi - lo), seed=study_seed * 1000 + k + j)  # the same noise for all
+            xs.append(x)
+            ys.append(out.reward)
+            crashed.append(out.crashed)
+            state = update_state(state, settings, out.reward)
     return ys, crashed
 
 
@@ -194,6 +203,9 @@ def main() -> None:
     ap.add_argument("--strategies", default="turbo,sobol", help="comma-separated, of turbo and sobol")
     ap.add_argument("--turbo", default="{}", help="TurboSettings overrides as JSON (variants)")
     ap.add_argument("--deterministic", action="store_true", help="noise-free episodes")
+    ap.add_argument(
+        "--robots", type=int, default=1, help="robots in lockstep: rounds of this many episodes, one ask of as many"
+    )
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--out", type=Path, default=ROOT / "paampc-data" / "simulation-study")
     ap.add_argument("--figure", type=Path, default=None, help="default: docs/simulation_study_<system>.png")
@@ -201,12 +213,14 @@ def main() -> None:
     strategies = tuple(s for s in args.strategies.split(",") if s)
     if not strategies or not set(strategies) <= set(STRATEGIES):
         ap.error(f"--strategies takes {', '.join(STRATEGIES)}")
+    if not 1 <= args.robots <= 64:
+        ap.error("--robots takes 1 to 64 (what one ask may be for)")
     turbo = json.loads(args.turbo)
     args.out.mkdir(parents=True, exist_ok=True)
     system = load_model_card(args.model).system
     noisy = not args.deterministic
     tasks = [
-        (i, s, st, args.episodes, str(args.model), turbo, noisy)
+        (i, s, st, args.episodes, str(args.model), turbo, noisy, args.robots)
         for st in strategies  # TuRBO's studies first: they are the long ones
         for i in range(args.instances)
         for s in range(args.seeds)
@@ -229,13 +243,15 @@ def main() -> None:
         system=system,
         noisy=noisy,
         turbo_settings=turbo,
+        robots=args.robots,
         wall_s=wall,
         workers=args.workers,
         crash_share=float(np.mean([c for cs in crashes.values() for c in cs])),
     )
     print(
         f"== simulation study ({system}, {'noisy' if noisy else 'noise-free'} episodes, TuRBO overrides {turbo}): "
-        f"{summary['instances']} instances x {summary['seeds']} seeds x {summary['episodes']} episodes, "
+        f"{summary['instances']} instances x {summary['seeds']} seeds x {summary['episodes']} episodes "
+        f"({args.robots} per round), "
         f"{wall:.0f} s on {args.workers} processes =="
     )
     print(

@@ -7,6 +7,11 @@ and where the time of a sample goes (IPOPT's own timers, sensitivities, the chec
 
     .venv/bin/python bench/synthesis.py [--system cartpole] [--samples 80] [--check-fraction 0.25]
     .venv/bin/python bench/synthesis.py --system wheelbot   (smaller defaults: a sample takes seconds)
+    .venv/bin/python bench/synthesis.py --sampling closed_loop --warm-start [--rollout-steps 40]
+
+With --warm-start (closed_loop) or --sampling task the later samples of a run continue the solve
+before them; the run prints how many did and, of those the checks re-solved by the full multi-start, how
+many the multi-start found a lower cost for (the continuation's worse optima).
 """
 
 from __future__ import annotations
@@ -27,14 +32,26 @@ from services.dataset_store import Dataset
 from services.synthesis import init_ray, run_synthesis
 from workers.job import JobSpec
 from workers.ocp import ParametricOcp
+from workers.sample import worse_optimum
 from workers.sensitivity import compute_sensitivities
 from workers.solve import SUCCESS_STATUSES, OcpSolution, call_solver
 from workers.systems import get_system, system_names
 
 
-def _phase(root: Path, system: str, name: str, samples: int, workers: int, check_fraction: float, seed: int):
-    shard_size = get_system(system).benchmark.shard_size
-    spec = JobSpec(system, samples, shard_size=shard_size, seed=seed, check_fraction=check_fraction)
+def _phase(
+    root: Path, args: argparse.Namespace, name: str, samples: int, workers: int, check_fraction: float, seed: int
+):
+    shard_size = args.shard_size or get_system(args.system).benchmark.shard_size
+    spec = JobSpec(
+        args.system,
+        samples,
+        shard_size=shard_size,
+        seed=seed,
+        check_fraction=check_fraction,
+        sampling=args.sampling,
+        rollout_steps=args.rollout_steps,
+        warm_start=args.warm_start,
+    )
     t0 = time.perf_counter()
     progress = run_synthesis(name, spec, root / name, max_in_flight=workers)
     wall = time.perf_counter() - t0
@@ -92,6 +109,10 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=None, help="samples of the 1-worker phase (2-worker: twice)")
     ap.add_argument("--check-fraction", type=float, default=0.05, help="as in production (synth's default)")
     ap.add_argument("--fd-samples", type=int, default=None, help="samples of the all-checked agreement phase")
+    ap.add_argument("--sampling", choices=("uniform", "closed_loop", "task"), default="uniform")
+    ap.add_argument("--rollout-steps", type=int, default=JobSpec.rollout_steps, help="closed_loop: steps per run")
+    ap.add_argument("--shard-size", type=int, default=None, help="default: the system's benchmark size")
+    ap.add_argument("--warm-start", action="store_true", help="closed_loop: continue each run's solves")
     args = ap.parse_args()
     name = args.system
     sizes = get_system(name).benchmark
@@ -101,10 +122,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         # warm both workers (process start, OCP build) so that neither timed phase pays for it
-        _phase(root, name, "warmup", 4, 2, 0.0, seed=0)
-        p1, wall1, _ = _phase(root, name, "one", samples, 1, args.check_fraction, seed=1)
-        p2, wall2, table = _phase(root, name, "two", 2 * samples, 2, args.check_fraction, seed=1)
-        _, _, checked = _phase(root, name, "fd", fd_samples, 2, 1.0, seed=3)
+        _phase(root, args, "warmup", 4, 2, 0.0, seed=0)
+        p1, wall1, _ = _phase(root, args, "one", samples, 1, args.check_fraction, seed=1)
+        p2, wall2, table = _phase(root, args, "two", 2 * samples, 2, args.check_fraction, seed=1)
+        _, _, checked = _phase(root, args, "fd", fd_samples, 2, 1.0, seed=3)
     status = table.column("status").to_pylist()
     n = len(status)
     share = {s: status.count(s) / n for s in ("ok", "degenerate", "infeasible", "failed")}
@@ -140,6 +161,18 @@ def main() -> None:
         f"{np.median(solve / starts) * 1e3:.0f} ms"
     )
     print(f"mean starts per sample: {starts.mean():.2f}")
+    continued = np.array(table.column("continued").to_pylist())
+    if continued.any():
+        # the continuation's optima against the multi-start's, on every check of both phases
+        both = [t for t in (table, checked) if t.num_rows]
+        cost = np.concatenate([np.array(t.column("cost").to_pylist(), dtype=float) for t in both])
+        multi = np.concatenate([np.array(t.column("multistart_cost").to_pylist(), dtype=float) for t in both])
+        seen = np.isfinite(multi)
+        worse = np.array([worse_optimum(c, m) for c, m in zip(cost[seen], multi[seen], strict=True)], dtype=bool)
+        print(
+            f"continued from the sample before: {continued.mean():.1%} of the samples; worse optimum than the "
+            f"multi-start on {int(worse.sum())} of {int(seen.sum())} checked ({worse.mean() if seen.any() else 0:.1%})"
+        )
     print("status shares: " + ", ".join(f"{k} {v:.1%}" for k, v in share.items()))
     if fd.size:
         print(

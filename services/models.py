@@ -7,7 +7,7 @@ from datetime import UTC, datetime
 from enum import StrEnum
 from typing import ClassVar
 
-from sqlalchemy import JSON, DateTime, ForeignKey, Integer, String, Text, UniqueConstraint
+from sqlalchemy import JSON, DateTime, ForeignKey, Integer, String, Text, UniqueConstraint, false
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from workers.job import JobSpec
@@ -47,6 +47,7 @@ JOB_SPEC_COLUMNS = (
     "sampling",
     "rollout_steps",
     "policy_model",
+    "warm_start",
     "region",
     "options",
 )
@@ -66,6 +67,7 @@ class JobRow(Base):
     rollout_steps: Mapped[int] = mapped_column(Integer)
     policy_model: Mapped[str | None] = mapped_column(Text, nullable=True)
     """policy sampling: path of the driving model's directory."""
+    warm_start: Mapped[bool] = mapped_column(default=False, server_default=false())
     region: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     options: Mapped[dict] = mapped_column(JSON, default=dict)
     priority: Mapped[int] = mapped_column(Integer, default=0)
@@ -95,6 +97,7 @@ class JobRow(Base):
             "sampling": spec.sampling,
             "rollout_steps": spec.rollout_steps,
             "policy_model": spec.policy_model,
+            "warm_start": spec.warm_start,
             "region": None if spec.region is None else {"lower": list(spec.region[0]), "upper": list(spec.region[1])},
             "options": dict(spec.solver_options),
         }

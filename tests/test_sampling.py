@@ -57,3 +57,15 @@ def test_policy_sampling_needs_a_model_of_the_same_system(tmp_path):
         JobSpec("wheelbot", 4, 2, sampling="policy", policy_model=str(CARTPOLE_MODEL)).validate()
     with pytest.raises(InvalidInputError, match="only with sampling policy or task"):
         JobSpec("cartpole", 4, 2, policy_model=str(CARTPOLE_MODEL)).validate()
+
+
+def test_warm_started_runs_continue_each_solve_from_the_one_before():
+    spec = JobSpec("cartpole", 6, seed=3, sampling="closed_loop", rollout_steps=3, warm_start=True, check_fraction=1.0)
+    table, summary = run_shard(spec.shard("w", 0))
+    continued = table.column("continued").to_pylist()
+    assert continued[0] is False and continued[3] is False  # a run's first state: the multi-start
+    assert table.column("starts_used").to_pylist()[1] == 1
+    assert summary.extra["continued"] == sum(continued) >= 2
+    assert summary.extra["multistart_checked"] >= 1  # every continued ok sample is checked here
+    cold, _ = run_shard(JobSpec("cartpole", 6, seed=3, sampling="closed_loop", rollout_steps=3).shard("c", 0))
+    assert not any(cold.column("continued").to_pylist())

@@ -14,7 +14,7 @@ from workers.errors import InvalidInputError
 from workers.job import JobSpec
 from workers.model_card import load_model_card
 from workers.policy import AmpcPolicy
-from workers.sample import sample_rng, solve_sample
+from workers.sample import WORSE_OPTIMUM_TOL, sample_rng, solve_sample
 from workers.shard import cached_ocp, run_shard
 from workers.systems import get_system
 from workers.task_sampling import NOMINAL_SHARE, TOLD_TRUE_SHARE
@@ -63,7 +63,7 @@ def test_solves_are_continued_and_checked_against_the_multistart(cartpole_task):
     # a continued label is a converged optimum: the multi-start from the same state finds none
     # that is lower by more than its agreement tolerance, or the row counts as a worse optimum
     cost = table.column("cost").to_pylist()
-    worse = sum(cost[i] - ms[i] > ocp_tol(ms[i]) for i in checked)
+    worse = sum(cost[i] - ms[i] > WORSE_OPTIMUM_TOL * max(1.0, abs(ms[i])) for i in checked)
     assert worse == summary.extra["worse_optimum"]
 
 

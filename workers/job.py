@@ -50,6 +50,11 @@ class JobSpec:
     """closed_loop, policy: samples (control steps) per run before a fresh state is drawn."""
     policy_model: str | None = None
     """policy: the model (directory or model.json) whose π(s, θ_nom) drives the runs."""
+    warm_start: bool = False
+    """closed_loop, policy: solve each later sample of a run from the solution before it, shifted
+    by one interval, and by the multi-start only where that fails (task sampling always does). Much
+    cheaper where solves are dear (the wheelbot); where the OCP has several local optima (the
+    cartpole's swing-up) a run keeps to the branch it is on, which the checks count."""
     solver_options: tuple[tuple[str, float], ...] = ()
     """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs (JSON and
     REST: ``options``, a mapping)."""
@@ -135,7 +140,7 @@ class JobSpec:
 
 
 _DEFAULTS = {f.name: f.default for f in fields(JobSpec)}
-_LATER_FIELDS = ("rollout_steps", "policy_model")
+_LATER_FIELDS = ("rollout_steps", "policy_model", "warm_start")
 
 
 @dataclass(frozen=True)

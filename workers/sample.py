@@ -78,6 +78,16 @@ class SampleResult:
         return self.fd_checked and all(e is not None and e <= FD_TOLERANCE for e in errors)
 
 
+WORSE_OPTIMUM_TOL = 1e-3
+"""A continued solve ended in a worse local optimum when the multi-start from the same state
+reaches a cost lower by more than this × max(1, |cost|): a different optimum, not tolerance."""
+
+
+def worse_optimum(cost: float, multistart_cost: float) -> bool:
+    """Whether a continued solve's cost is a worse optimum than the multi-start's (see WORSE_OPTIMUM_TOL)."""
+    return cost - multistart_cost > WORSE_OPTIMUM_TOL * max(1.0, abs(multistart_cost))
+
+
 def sample_rng(seed: int, sample_index: int) -> np.random.Generator:
     """The generator of one sample (or of the episode starting at it), independent of every other's."""
     return np.random.default_rng(np.random.SeedSequence([seed, sample_index]))

@@ -23,7 +23,7 @@ from workers.job import ShardSpec, closed_loop_noise
 from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
 from workers.policy import AmpcPolicy
-from workers.sample import SampleResult, SampleStatus, sample_rng, solve_sample_continued
+from workers.sample import SampleResult, SampleStatus, sample_rng, solve_sample_continued, worse_optimum
 from workers.systems import get_system
 from workers.task_sampling import task_samples
 
@@ -212,27 +212,27 @@ def run_shard(spec: ShardSpec, should_stop: Callable[[], bool] | None = None) ->
         compute_time_s=time.perf_counter() - t0,
         solve_time_s=sum(r.solve_time_s for r in results),
         starts_used=sum(r.starts_used for r in results),
-        extra=continuation_summary(results, ocp.settings.agree_tol),
+        extra=continuation_summary(results),
     )
     return table, summary
 
 
-def continuation_summary(results: list[SampleResult], agree_tol: float) -> dict[str, object]:
+def continuation_summary(results: list[SampleResult]) -> dict[str, object]:
     """How the continued solves fared: how many samples were continued, how many of those the
-    full multi-start re-solved, and how many of those it found a lower cost for (by more than the
-    multi-start's own agreement tolerance): the continuation's worse optima. Empty without any."""
+    full multi-start re-solved, and how many of those it found a lower cost for
+    (:func:`workers.sample.worse_optimum`): the continuation's worse optima. Empty without any."""
     continued = [r for r in results if r.continued]
     if not continued:
         return {}
     checked = [r for r in continued if r.multistart_cost is not None and r.cost is not None]
-    worse = sum(r.cost - r.multistart_cost > agree_tol * max(1.0, abs(r.multistart_cost)) for r in checked)  # type: ignore[operator]
+    worse = sum(worse_optimum(r.cost, r.multistart_cost) for r in checked)  # type: ignore[arg-type]
     return {"continued": len(continued), "multistart_checked": len(checked), "worse_optimum": int(worse)}
 
 
 def _region_samples(spec: ShardSpec, ocp: ParametricOcp, should_stop: Callable[[], bool] | None) -> list[SampleResult]:
-    """Samples of the region modes (uniform, closed_loop, policy). A run's first state is drawn in
-    the region and solved by multi-start; each later state of a run is solved from the solution
-    before it (:func:`workers.sample.solve_sample_continued`)."""
+    """Samples of the region modes (uniform, closed_loop, policy), by multi-start; with the job's
+    ``warm_start`` each later state of a run is solved from the solution before it
+    (:func:`workers.sample.solve_sample_continued`)."""
     job = spec.job
     sys = ocp.system
     region = job.sampling_region(sys)
@@ -261,7 +261,7 @@ def _region_samples(spec: ShardSpec, ocp: ParametricOcp, should_stop: Callable[[
             if np.all(np.isfinite(wrapped)) and region.contains(wrapped, margin=1.0):
                 x0 = wrapped
                 # a wrapped angle moves the state by 2π: the shifted solution no longer starts near it
-                from_previous = previous if np.allclose(wrapped, x_next) else None
+                from_previous = previous if job.warm_start and np.allclose(wrapped, x_next) else None
         solver_seed = int(rng.integers(0, 2**31 - 1))
         check = bool(rng.random() < job.check_fraction)
         sample, previous = solve_sample_continued(ocp, x0, solver_seed, from_previous, check_fd=check)

@@ -26,6 +26,7 @@ def job_out(job: JobRow, progress: JobProgress, status_counts: dict[str, int] | 
         sampling=job.sampling,
         rollout_steps=job.rollout_steps,
         policy_model=job.policy_model,
+        warm_start=job.warm_start,
         priority=job.priority,
         region=job.region,
         options=job.options or {},
