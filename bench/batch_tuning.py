@@ -7,7 +7,8 @@ instance, then the next ask), paired per instance: episode k carries the same no
 (``bench/simulation_study.py``'s run_study). Prints the mean best-so-far reward after k rounds
 and after k episodes for each Q, the paired difference to the smallest Q with a bootstrap 95 % interval
 over instances (at equal rounds: wall-clock time; at equal episodes: robot time), and the rounds
-each needs to reach ``--target`` (a study that never does counts as rounds + 1).
+each needs to reach ``--target`` (a study that never does counts as rounds + 1); writes the
+summary as JSON and every episode's reward as CSV beside it.
 
     nice -n 10 .venv/bin/python bench/batch_tuning.py --instances 20 --rounds 20 --robots 1,4
 """
@@ -15,6 +16,7 @@ each needs to reach ``--target`` (a study that never does counts as rounds + 1).
 from __future__ import annotations
 
 import argparse
+import csv
 import importlib.util
 import json
 import os
@@ -140,7 +142,13 @@ def main() -> None:
             print(f"     Q={q} - Q={ref} at {label.replace('_', ' ')}: {cells}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({str(k): v for k, v in summary.items()}, indent=2))
-    print(f"wrote {args.out}")
+    episodes_csv = args.out.with_name("rewards.csv")
+    with open(episodes_csv, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["instance", "seed", "robots", "episode", "round", "reward"])
+        for (i, s, q), ys in sorted(rewards.items()):
+            w.writerows([i, s, q, k, k // q, y] for k, y in enumerate(ys))
+    print(f"wrote {args.out} and {episodes_csv}")
 
 
 if __name__ == "__main__":

@@ -243,3 +243,26 @@ def test_trials_from_before_batches_run_on_the_robot_that_asked(database_url):
             assert conn.execute(text("SELECT robot_id FROM trials")).scalar_one() == "old-robot"
     finally:
         store.engine.dispose()
+
+
+def test_the_bench_compares_batches_at_equal_rounds_and_at_equal_episodes():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "batch_tuning", Path(__file__).parents[1] / "bench" / "batch_tuning.py"
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)  # type: ignore[union-attr]
+    rewards = {}
+    for i in range(5):
+        episodes = list(np.linspace(0.5, 0.9, 12) + 0.01 * i)  # the same episode k whatever Q: paired
+        rewards[(i, 0, 1)], rewards[(i, 0, 4)] = episodes[:3], episodes
+    summary = bench.summarise(rewards, target=0.7)
+    four = summary[4]
+    assert all(d["mean"] == pytest.approx(0.0) for d in four["minus_reference"]["equal_episodes"])
+    assert [round(d["mean"], 6) for d in four["minus_reference"]["equal_rounds"]] == pytest.approx(
+        [np.linspace(0.5, 0.9, 12)[k] - np.linspace(0.5, 0.9, 12)[j] for j, k in ((0, 3), (1, 7), (2, 11))]
+    )
+    assert summary[1]["reached_share"] == 0.0 and summary[1]["mean_rounds_to_target"] == 4  # never: rounds + 1
+    assert four["reached_share"] == 1.0 and four["mean_rounds_to_target"] == 2
