@@ -141,29 +141,57 @@ def solve_ocp(
     )
 
 
+def _shift_layout(ocp: ParametricOcp, w: np.ndarray, first_state: np.ndarray | None) -> np.ndarray:
+    """A vector in the variables' layout (a primal point or its bound multipliers) shifted by one
+    interval, its last interval repeated; ``first_state`` replaces the first node's state."""
+    lay = ocp.layout
+    xs, us, ss = lay.split(w)
+    xs = np.vstack([xs[1:], xs[-1:]])
+    if first_state is not None:
+        xs[0] = first_state
+    us = np.vstack([us[1:], us[-1:]])
+    ss = np.vstack([ss[1:], ss[-1:]])
+    cs = lay.stages(w)
+    return lay.join(xs, us, ss, np.concatenate([cs[1:], cs[-1:]]) if lay.n_stages else None)
+
+
 def shifted_start(ocp: ParametricOcp, previous: OcpSolution, x0: np.ndarray) -> np.ndarray:
     """The primal start of the next control step: ``previous``'s trajectory shifted by one
     interval (its last interval repeated) with its first state replaced by x0 (the real-time
     continuation of receding-horizon MPC)."""
-    lay = ocp.layout
-    xs, us, ss = lay.split(previous.w)
-    xs = np.vstack([xs[1:], xs[-1:]])
-    xs[0] = x0
-    us = np.vstack([us[1:], us[-1:]])
-    ss = np.vstack([ss[1:], ss[-1:]])
-    cs = lay.stages(previous.w)
-    return lay.join(xs, us, ss, np.concatenate([cs[1:], cs[-1:]]) if lay.n_stages else None)
+    return _shift_layout(ocp, previous.w, x0)
+
+
+def shifted_multipliers(ocp: ParametricOcp, previous: OcpSolution) -> tuple[np.ndarray, np.ndarray]:
+    """``previous``'s multipliers (lam_g, lam_x) shifted by one interval like its trajectory. The
+    constraints are [initial state | one dynamics block per interval | per soft limit, two rows of
+    one entry per node]; the bounds' multipliers follow the variables' layout."""
+    n, nx = ocp.settings.horizon, ocp.system.nx
+    lam = previous.lam_g
+    block = (ocp.layout.n_stages + 1) * nx
+    dyn = lam[nx : nx + n * block].reshape(n, block)
+    soft = lam[nx + n * block :].reshape(-1, n)
+    lam_g = np.concatenate(
+        [lam[:nx], np.vstack([dyn[1:], dyn[-1:]]).ravel(), np.hstack([soft[:, 1:], soft[:, -1:]]).ravel()]
+    )
+    return lam_g, _shift_layout(ocp, previous.lam_x, None)
 
 
 def solve_continued(ocp: ParametricOcp, x0: np.ndarray, theta: np.ndarray, previous: OcpSolution) -> OcpSolution:
     """Solve at (x0, θ) from ``previous`` (the solution one control step earlier) shifted by one
-    interval; if that start fails, follow the system's homotopy from it. One start, no
+    interval, primal-dual, then primal alone; if that fails, follow the system's homotopy from it. One start, no
     multi-start: the returned solution may not have converged (see :attr:`OcpSolution.converged`),
     and then the caller falls back to :func:`solve_ocp`."""
     x0 = np.asarray(x0, float)
     w0 = shifted_start(ocp, previous, x0)
-    out, stats, elapsed = call_solver(ocp.solver, ocp, ocp.parameter_vector(x0, theta), w0)
+    p = ocp.parameter_vector(x0, theta)
+    # primal-dual first: on a turn of a mismatched plant it takes ~17 IPOPT iterations where the
+    # primal start alone takes ~70 (0.2 against 1.6 s per step on the wheelbot)
+    out, stats, elapsed = call_solver(ocp.warm_solver, ocp, p, w0, *shifted_multipliers(ocp, previous))
     iterations = int(stats.get("iter_count", -1))
+    if stats.get("return_status") not in SUCCESS_STATUSES:
+        out, stats, dt_cold = call_solver(ocp.solver, ocp, p, w0)
+        iterations, elapsed = iterations + int(stats.get("iter_count", -1)), elapsed + dt_cold
     path = ocp.system.homotopy(theta)
     if stats.get("return_status") not in SUCCESS_STATUSES and len(path) > 1:
         out, stats, more, dt_path = solve_along(ocp, x0, path, w0)
