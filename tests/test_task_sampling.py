@@ -124,3 +124,17 @@ def test_policy_model_only_with_policy_or_task_sampling():
     with pytest.raises(InvalidInputError, match="only with sampling policy or task") as err:
         JobSpec("cartpole", 4, sampling="closed_loop", policy_model=str(CARTPOLE_MODEL)).validate()
     assert err.value.field == "policy_model"
+
+
+def test_short_episodes_start_just_before_a_setpoint_change():
+    """rollout_steps shorter than the task: each episode begins 0.1 s before one of the task's
+    setpoint steps (a wheelbot turn), at rest at the setpoint before it."""
+    spec = JobSpec("wheelbot", 20, shard_size=20, seed=4, sampling="task", rollout_steps=10, check_fraction=0.0)
+    table, summary = run_shard(spec.shard("w", 0))
+    assert table.num_rows == 20 and summary.status_counts["ok"] >= 15
+    yaw_error = table.column("x0").combine_chunks().to_numpy_ndarray()[:, 0]
+    lead = round(0.1 / cached_ocp("wheelbot").settings.dt)
+    for first in (0, 10):  # two episodes of 10 samples
+        assert np.all(np.abs(yaw_error[first : first + lead]) < 0.1)  # settled at the old setpoint
+        # the step (the setpoint holds up to the change itself): a 90° yaw error
+        assert abs(abs(yaw_error[first + lead + 1]) - np.pi / 2) < 0.1

@@ -45,9 +45,11 @@ class JobSpec:
     take it to). task: whole episodes of the system's task (start, setpoints, a robot's noise) on
     nominal and random plants, driven by the MPC, or with ``policy_model`` by that policy (DAgger
     along the task), every OCP interval a sample continued from the one before
-    (:mod:`workers.task_sampling`); ``region`` and ``rollout_steps`` do not apply."""
+    (:mod:`workers.task_sampling`); ``region`` does not apply, and ``rollout_steps`` shorter
+    than the task starts each episode just before one of its setpoint changes (the turns)."""
     rollout_steps: int = 40
-    """closed_loop, policy: samples (control steps) per run before a fresh state is drawn."""
+    """closed_loop, policy: samples (control steps) per run before a fresh state is drawn. task:
+    OCP intervals per episode; the whole task when it is at least the task's length."""
     policy_model: str | None = None
     """policy: the model (directory or model.json) whose π(s, θ_nom) drives the runs."""
     warm_start: bool = False

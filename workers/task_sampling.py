@@ -17,12 +17,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from workers.episode import MpcPolicy, Plant, Policy
+from workers.episode import MpcPolicy, Plant, Policy, run_episode
 from workers.job import ShardSpec
 from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
 from workers.policy import AmpcPolicy
 from workers.sample import SampleResult, SampleStatus, compare_with_multistart, label_solution, sample_rng
+from workers.systems.defaults import EpisodeNoise
+from workers.tasks import EpisodeTask
 
 NOMINAL_SHARE = 0.25
 """Share of a task job's episodes on the nominal plant; the others run on a random instance
@@ -84,6 +86,29 @@ class _LabellingPolicy:
         return sample
 
 
+SETPOINT_LEAD_S = 0.1
+"""A short task episode starts this long [s] before one of the task's setpoint changes."""
+
+
+def _run_episode(
+    task: EpisodeTask, plant: Plant, policy: Policy, length_s: float, noise: EpisodeNoise, rng: np.random.Generator
+) -> None:
+    """The whole task when ``length_s`` covers it; else ``length_s`` of it from just before one of
+    its setpoint changes (drawn from ``rng``), at rest at the setpoint before the change with the
+    task's initial spread: short episodes sample what is hard in a task (the turns) densely."""
+    changes = task.setpoint_changes()
+    if length_s >= task.duration_s or not changes:
+        task.run(plant, policy, noise=noise, rng=rng)
+        return
+    t0 = float(changes[rng.integers(len(changes))]) - SETPOINT_LEAD_S
+    reference = task.reference()
+    shifted = None if reference is None else (lambda t: reference(t0 + t))
+    start = task.initial_state() + (0.0 if reference is None else reference(t0))
+    spread = np.asarray(noise.initial_spread or np.zeros_like(start), dtype=float)
+    start = start + rng.uniform(-spread, spread)
+    run_episode(plant, policy, start, length_s, shifted, task.stop(), noise, rng)
+
+
 def task_samples(
     spec: ShardSpec, ocp: ParametricOcp, should_stop: Callable[[], bool] | None = None
 ) -> list[SampleResult]:
@@ -115,8 +140,9 @@ def task_samples(
             np.random.default_rng(rng.integers(0, 2**63 - 1)),
             should_stop,
         )
+        plant = Plant(system, theta_true, control_dt=control_dt)
         with contextlib.suppress(_BudgetSpent):
-            task.run(Plant(system, theta_true, control_dt=control_dt), labeller, noise=system.episode_noise, rng=rng)
+            _run_episode(task, plant, labeller, job.rollout_steps * ocp.settings.dt, system.episode_noise, rng)
         samples += labeller.samples
         if not labeller.samples or (should_stop is not None and should_stop()):
             break

@@ -41,6 +41,10 @@ class EpisodeTask(ABC):
         """Setpoint schedule t → (nx,) subtracted from the state before the policy; None: none."""
         return None
 
+    def setpoint_changes(self) -> tuple[float, ...]:
+        """Times [s] at which the setpoint schedule steps (where the task is hardest); none: ()."""
+        return ()
+
     def stop(self) -> Callable[[np.ndarray], bool] | None:
         """Condition that ends an episode early (a crash); None: none."""
         return None

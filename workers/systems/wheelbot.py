@@ -531,6 +531,9 @@ class WheelbotYawSteps(EpisodeTask):
     def reference(self) -> Callable[[float], np.ndarray]:
         return reference_state
 
+    def setpoint_changes(self) -> tuple[float, ...]:
+        return tuple(SETPOINT_PERIOD * k for k in range(1, len(YAW_SETPOINTS)))
+
     def stop(self) -> Callable[[np.ndarray], bool]:
         return lambda x: bool(np.any(np.abs(x[1:3]) > CRASH_ANGLE))
 
