@@ -36,8 +36,10 @@ def test_robot_sim_concurrent_clients_and_restart(tmp_path):
     try:
         _wait_up(base, proc)
         # a fresh service lists the shipped policy, read-only, with its validation
-        (shipped,) = [m for m in httpx.get(f"{base}/api/v1/models").json()["items"] if m["shipped"]]
-        assert shipped["id"] == "shipped-cartpole" and shipped["training_id"] is None
+        listed = {m["id"]: m for m in httpx.get(f"{base}/api/v1/models").json()["items"] if m["shipped"]}
+        assert set(listed) == {"shipped-cartpole", "shipped-wheelbot"}
+        shipped = listed["shipped-cartpole"]
+        assert shipped["training_id"] is None
         assert shipped["validation"]["nominal_hanging"]["success_rate"] == 1.0
         body = {"system": "cartpole", "seed": 5, "model_id": "shipped-cartpole"}
         study = httpx.post(f"{base}/api/v1/studies", json=body).json()
@@ -51,8 +53,10 @@ def test_robot_sim_concurrent_clients_and_restart(tmp_path):
         other = httpx.post(f"{base}/api/v1/studies", json={"system": "wheelbot", "model_id": "shipped-cartpole"})
         assert other.status_code == 422 and other.json()["errors"][0]["field"] == "model_id"
         wheelbot = httpx.post(f"{base}/api/v1/studies", json={"system": "wheelbot"}).json()
-        none = _robot_sim(wheelbot["id"], base)  # no model named and none shipped for the wheelbot
-        assert none.returncode == 2 and "no wheelbot model is shipped" in none.stderr
+        # no model named: the robot fetches the wheelbot's shipped policy, which stays up on the nominal plant
+        shipped_wheelbot = _robot_sim(wheelbot["id"], base, "--nominal", "--episodes", "1")
+        assert shipped_wheelbot.returncode == 0, shipped_wheelbot.stderr
+        assert not json.loads(shipped_wheelbot.stdout.splitlines()[-1])["crashed"]
         wrong = _robot_sim(wheelbot["id"], base, "--model", str(ROOT / "models" / "cartpole"))
         assert wrong.returncode == 2 and "--model" in wrong.stderr and "cartpole" in wrong.stderr
         with TuningClient(base, sid, "robot-a") as a, TuningClient(base, sid, "robot-b") as b:
