@@ -172,6 +172,8 @@ def plot(summary: dict, system: str, path: Path, noisy: bool) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from workers.systems import get_system
+
     fig, ax = plt.subplots(figsize=(6, 3.6))
     colours = {"turbo": "tab:blue", "sobol": "tab:brown"}
     for st, b in summary["_best"].items():
@@ -182,7 +184,8 @@ def plot(summary: dict, system: str, path: Path, noisy: bool) -> None:
     ax.axhline(summary["initial_mean"], color="gray", ls="--", label="θ_nom episode (mean)")
     ax.set_xlabel("episode")
     ax.set_ylabel("best reward so far")
-    ax.set_ylim(bottom=max(ax.get_ylim()[0], -0.1))
+    # the min band reaches the failure reward: show it, not far below it
+    ax.set_ylim(bottom=max(ax.get_ylim()[0], get_system(system).study.failure_reward - 0.05))
     ax.set_title(
         f"{system}: {summary['instances']} instances × {summary['seeds']} seeds, "
         f"{'noisy' if noisy else 'noise-free'} episodes",
