@@ -18,6 +18,7 @@ from collections.abc import Callable
 import numpy as np
 
 from workers.episode import MpcPolicy, Plant, Policy, run_episode
+from workers.errors import PaampcError
 from workers.job import ShardSpec
 from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
@@ -35,7 +36,7 @@ TOLD_TRUE_SHARE = 0.5
 (the others: θ_nom), so the data cover both what tuning starts from and where it goes."""
 
 
-class _BudgetSpent(Exception):
+class _BudgetSpent(PaampcError):
     """Ends an episode from inside its policy: the shard has all its samples (or must stop)."""
 
 
