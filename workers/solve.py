@@ -196,6 +196,21 @@ def solve_continued(ocp: ParametricOcp, x0: np.ndarray, theta: np.ndarray, previ
     if stats.get("return_status") not in SUCCESS_STATUSES and len(path) > 1:
         out, stats, more, dt_path = solve_along(ocp, x0, path, w0)
         iterations, elapsed = iterations + more, elapsed + dt_path
+    return _one_start(x0, theta, out, stats, iterations, elapsed)
+
+
+def resolve_warm(ocp: ParametricOcp, base: OcpSolution, theta: np.ndarray, x0: np.ndarray | None = None) -> OcpSolution:
+    """Re-solve from a neighbouring solution's primal-dual point at a new θ (and x0)."""
+    x0 = base.x0 if x0 is None else np.asarray(x0, float)
+    p = ocp.parameter_vector(x0, theta)
+    out, stats, elapsed = call_solver(ocp.warm_solver, ocp, p, base.w, base.lam_g, base.lam_x)
+    return _one_start(x0, theta, out, stats, int(stats.get("iter_count", -1)), elapsed)
+
+
+def _one_start(
+    x0: np.ndarray, theta: np.ndarray, out: dict, stats: dict, iterations: int, elapsed: float
+) -> OcpSolution:
+    """The solution of a single IPOPT start (or chain of warm-started solves) from its outputs."""
     status = str(stats.get("return_status", "unknown"))
     rec = StartRecord(-1, status, iterations, float(out["f"]), elapsed)
     return OcpSolution(
@@ -207,28 +222,6 @@ def solve_continued(ocp: ParametricOcp, x0: np.ndarray, theta: np.ndarray, previ
         rec.cost,
         status,
         iterations,
-        elapsed,
-        1,
-        [rec],
-    )
-
-
-def resolve_warm(ocp: ParametricOcp, base: OcpSolution, theta: np.ndarray, x0: np.ndarray | None = None) -> OcpSolution:
-    """Re-solve from a neighbouring solution's primal-dual point at a new θ (and x0)."""
-    x0 = base.x0 if x0 is None else np.asarray(x0, float)
-    p = ocp.parameter_vector(x0, theta)
-    out, stats, elapsed = call_solver(ocp.warm_solver, ocp, p, base.w, base.lam_g, base.lam_x)
-    status = str(stats.get("return_status", "unknown"))
-    rec = StartRecord(-1, status, int(stats.get("iter_count", -1)), float(out["f"]), elapsed)
-    return OcpSolution(
-        x0,
-        np.asarray(theta, float),
-        np.asarray(out["x"]).ravel(),
-        np.asarray(out["lam_g"]).ravel(),
-        np.asarray(out["lam_x"]).ravel(),
-        rec.cost,
-        status,
-        rec.iterations,
         elapsed,
         1,
         [rec],
