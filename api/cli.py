@@ -197,6 +197,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="model directory of the study's system (default: the study's model from the service, else the "
         "service's shipped model of the study's system)",
     )
+    robot.add_argument(
+        "--deterministic",
+        action="store_true",
+        help="noise-free episodes (no start spread, measurement or input noise); default: the system's noise",
+    )
+    robot.add_argument(
+        "--noise-seed", type=int, default=None, help="seed of the episodes' noise (default: the instance seed)"
+    )
     robot.add_argument("--client-id", default=None, help="default: robot-sim-<instance seed>")
     robot.add_argument("--token", default=None)
 
@@ -412,7 +420,12 @@ def _cmd_robot_sim(args: argparse.Namespace) -> int:
         else:
             model_id, policy = client.study_policy()
             source = f"model {model_id}"
-        robot = SimulatedRobot(policy, instance_seed=None if args.nominal else args.instance_seed)
+        robot = SimulatedRobot(
+            policy,
+            instance_seed=None if args.nominal else args.instance_seed,
+            noisy=not args.deterministic,
+            noise_seed=args.noise_seed,
+        )
         for _ in range(args.episodes):
             trial = client.ask()
             if set(trial.theta) != set(policy.parameter_names):

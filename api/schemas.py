@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Annotated, Any, Generic, Literal, TypeVar
+from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
 from pydantic import (
     BaseModel,
@@ -518,7 +518,29 @@ class StudyCreate(Strict):
     failure_tolerance: Bounded(1, 100) | None = Field(
         None, description="non-improvements that halve L; default: the system's, else ceil(max(4, d))"
     )
-    noise_max: float = Field(0.1, gt=0, le=10)
+    noise_min: float = Field(1e-6, gt=0, le=10, description="lower bound of the GP's noise variance")
+    noise_max: float = Field(
+        0.1, gt=0, le=10, description="upper bound of the GP's noise variance (standardised rewards), above noise_min"
+    )
+    n_init: Bounded(0, 64) = Field(
+        4, description="points of a Sobol design in the initial region, right after the initial point, before the GP"
+    )
+    centre: Literal["observed", "mean"] = Field(
+        "observed",
+        description="centre of the region: the best observed reward (TuRBO's rule) or the observed point "
+        "of highest posterior mean (which one lucky noisy episode does not move)",
+    )
+    widen_when_flat: bool = Field(
+        True, description="while every reward is at or below the failure reward, the region is the whole box"
+    )
+    crashes: Literal["reward", "constraint"] = Field(
+        "reward",
+        description="a crash enters the reward GP as the failure reward, or as a constraint (a second GP on "
+        "the crash indicator; candidates sampled feasible first, SCBO)",
+    )
+    restart_on_collapse: bool = Field(
+        False, description="a fresh region at length_init once L falls below L_min (the paper lets it collapse)"
+    )
     failure_reward: float | None = Field(
         None, description="reward recorded for a crashed episode; default: the system's"
     )
@@ -530,19 +552,40 @@ class StudyCreate(Strict):
     def _known_system(cls, value: str) -> str:
         return registered_system(value)
 
+    @field_validator("noise_max")
+    @classmethod
+    def _noise_bounds_ordered(cls, value: float, info: ValidationInfo) -> float:
+        low = info.data.get("noise_min")
+        if low is not None and not low < value:
+            raise ValueError(f"must be above noise_min ({low:g})")
+        return value
+
+    TURBO_FIELDS: ClassVar[tuple[str, ...]] = (
+        "length_init",
+        "success_tolerance",
+        "failure_tolerance",
+        "noise_min",
+        "noise_max",
+        "n_init",
+        "centre",
+        "widen_when_flat",
+        "crashes",
+        "restart_on_collapse",
+    )
+    """The fields that are workers.turbo.TurboSettings (stored as the study's settings)."""
+
     def store_spec(self) -> dict[str, Any]:
         defaults = get_system(self.system).study
-        spec = self.model_dump(exclude={"length_init", "success_tolerance", "failure_tolerance", "noise_max"})
+        spec = self.model_dump(exclude=set(self.TURBO_FIELDS))
         if spec["failure_reward"] is None:
             spec["failure_reward"] = defaults.failure_reward
         spec["parameters"] = None if self.parameters is None else [p.model_dump() for p in self.parameters]
         spec["settings"] = {
+            **{name: getattr(self, name) for name in self.TURBO_FIELDS},
             "length_init": self.length_init if self.length_init is not None else defaults.length_init,
-            "success_tolerance": self.success_tolerance,
             "failure_tolerance": self.failure_tolerance
             if self.failure_tolerance is not None
             else defaults.failure_tolerance,
-            "noise_max": self.noise_max,
         }
         return spec
 
@@ -680,9 +723,19 @@ class StudySettings(BaseModel):
     """The TuRBO settings a study runs with (the request's, else the system's defaults)."""
 
     length_init: float
+    length_min: float
+    length_max: float
     success_tolerance: int
     failure_tolerance: int | None = Field(description="None: ceil(max(4, d))")
+    n_candidates: int | None = Field(description="Sobol candidates per step; None: min(5000, max(2000, 200 d))")
+    noise_min: float
     noise_max: float
+    n_init: int
+    centre: Literal["observed", "mean"]
+    widen_when_flat: bool
+    plateau_reward: float | None = Field(description="rewards at or below it are the plateau: the failure reward")
+    crashes: Literal["reward", "constraint"]
+    restart_on_collapse: bool
 
 
 class TrustRegionOut(BaseModel):

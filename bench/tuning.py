@@ -1,15 +1,18 @@
 """Ask/tell latency of the tuning service and the time of one TuRBO step, in one run.
 
-TuRBO step (GP fit + Thompson sampling on Sobol candidates) for d = 5 and d = 11 with 20, 100
-and 300 observations; over real HTTP (uvicorn on loopback), tell latency and ask latency once
-the background precomputation has caught up (the normal case: a robot takes seconds to run an
-episode) and when it has not (ask right after tell), for d = 5 cartpole and d = 11 Mini Wheelbot studies.
+TuRBO step (GP fit + Thompson sampling on Sobol candidates) for d = 5 and d = 11 with 20 to
+1,000 observations; over real HTTP (uvicorn on loopback), tell latency, GET /studies/{id}, and
+ask latency once the background precomputation has caught up (the normal case: a robot takes
+seconds to run an episode) and when it has not (ask right after tell: one TuRBO step), for
+d = 5 cartpole and d = 11 Mini Wheelbot studies. Targets (issue 13): ask p50 <= 20 ms and
+GET <= 50 ms at 1,000 trials, d = 11.
 
-    .venv/bin/python bench/tuning.py
+    OMP_NUM_THREADS=1 .venv/bin/python bench/tuning.py [--trials 20,100,300,1000]
 """
 
 from __future__ import annotations
 
+import argparse
 import socket
 import tempfile
 import threading
@@ -24,7 +27,7 @@ import uvicorn
 from api.app import create_app
 from services.models import StudyRow, TrialRow, utcnow
 from services.service import ServiceSettings, SynthesisService
-from services.tuning import COMPLETED
+from services.suggestions import COMPLETED, turbo_settings
 from workers.systems import get_system
 from workers.turbo import TurboSettings, replay, turbo_suggest
 
@@ -48,14 +51,17 @@ def turbo_step_time(dim: int, n: int, repeats: int = 3) -> float:
 
 
 def _seed_study(service: SynthesisService, study_id: str, n: int) -> None:
-    """Insert n told trials directly (setting up 300 trials through ask/tell would take minutes)."""
+    """Insert n told trials directly, with the study's counts and TuRBO state as ask/tell would
+    leave them (setting up 1,000 trials through ask/tell would take an hour of TuRBO steps)."""
     rng = np.random.default_rng(1)
     with service.jobs.session() as s:
         study = s.get(StudyRow, study_id)
         params = study.parameters
+        rewards = []
         for k in range(n):
             x = rng.uniform(size=len(params))
             theta = {p["name"]: p["lower"] + xi * (p["upper"] - p["lower"]) for p, xi in zip(params, x, strict=True)}
+            rewards.append(float(_objective(x)))
             s.add(
                 TrialRow(
                     study_id=study_id,
@@ -63,13 +69,18 @@ def _seed_study(service: SynthesisService, study_id: str, n: int) -> None:
                     theta=theta,
                     x=x.tolist(),
                     status=COMPLETED,
-                    reward=float(_objective(x)),
+                    reward=rewards[-1],
                     client_id="seed",
+                    robot_id="seed",
                     told_seq=k + 1,
                     created_at=utcnow(),
                     finished_at=utcnow(),
                 )
             )
+        study.n_trials = study.n_told = n
+        study.best_number = int(np.argmax(rewards))
+        study.best_reward = rewards[study.best_number]
+        study.turbo_state = replay(rewards, len(params), turbo_settings(study)).to_json()
         s.commit()
 
 
@@ -91,18 +102,24 @@ def http_latencies(n: int, system: str = "cartpole", rounds: int = 8) -> dict[st
                     time.sleep(0.05)
             sid = c.post(f"{base}/studies", json={"seed": 0, "system": system}).json()["id"]
             _seed_study(service, sid, n)
-            warm_ask, cold_ask, tells = [], [], []
+            warm_ask, cold_ask, tells, gets = [], [], [], []
+            idle = lambda: service.tuning.wait_idle(timeout=900)  # noqa: E731
             for i in range(rounds):
-                service.tuning.precompute(sid)  # as the background thread would after the last tell
+                idle()  # the robot ran its last episode meanwhile: the next θ is ready
+                t0 = time.perf_counter()
+                c.get(f"{base}/studies/{sid}").raise_for_status()
+                gets.append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 trial = c.post(f"{base}/studies/{sid}/ask", json={"client_id": "r"}).json()
                 warm_ask.append(time.perf_counter() - t0)
+                idle()  # its episode
                 t0 = time.perf_counter()
                 c.post(f"{base}/studies/{sid}/trials/{trial['trial_id']}/tell", json={"reward": -0.1 * i})
                 tells.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
+                t0 = time.perf_counter()  # another robot asks at once: it waits for the step under way
                 trial = c.post(f"{base}/studies/{sid}/ask", json={"client_id": f"other-{i}"}).json()
                 cold_ask.append(time.perf_counter() - t0)
+                idle()
                 c.post(f"{base}/studies/{sid}/trials/{trial['trial_id']}/tell", json={"reward": -0.2 * i})
         server.should_exit = True
         service.close()
@@ -113,28 +130,39 @@ def http_latencies(n: int, system: str = "cartpole", rounds: int = 8) -> dict[st
         "cold_ask_p50": ms(cold_ask, 50),
         "tell_p50": ms(tells, 50),
         "tell_p99": ms(tells, 99),
+        "get_p50": ms(gets, 50),
     }
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", default="20,100,300,1000", help="comma-separated study sizes")
+    sizes = [int(n) for n in ap.parse_args().trials.split(",")]
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # torch.jit notices from gpytorch
     warnings.filterwarnings("ignore", category=UserWarning)
     warnings.filterwarnings("ignore", message="A not p.d., added jitter")  # GP Cholesky jitter notices
     print("== TuRBO step (GP fit + 5000-candidate Thompson sample), median of 3 ==")
+    step_s = {}
     for dim in (5, 11):
-        for n in (20, 100, 300):
-            print(f"d = {dim:2d}, {n:3d} observations: {turbo_step_time(dim, n):.2f} s")
+        for n in sizes:
+            step_s[dim, n] = turbo_step_time(dim, n)
+            print(f"d = {dim:2d}, {n:4d} observations: {step_s[dim, n]:.2f} s", flush=True)
     for system in ("cartpole", "wheelbot"):
         dim = get_system(system).n_theta
         print(f"== HTTP ask/tell, d = {dim} {system} study (8 rounds each) ==")
-        for n in (20, 100, 300):
+        for n in sizes:
             r = http_latencies(n, system)
             print(
-                f"{n:3d} trials: ask p50 {r['ask_p50']:.1f} ms p99 {r['ask_p99']:.1f} ms (precomputed); "
-                f"ask right after a tell p50 {r['cold_ask_p50']:.0f} ms; tell p50 {r['tell_p50']:.1f} ms "
-                f"p99 {r['tell_p99']:.1f} ms"
+                f"{n:4d} trials: ask p50 {r['ask_p50']:.1f} ms p99 {r['ask_p99']:.1f} ms (precomputed); "
+                f"ask right after a tell p50 {r['cold_ask_p50']:.0f} ms "
+                f"({r['cold_ask_p50'] / 1e3 / step_s[dim, n]:.2f} TuRBO steps); tell p50 {r['tell_p50']:.1f} ms "
+                f"p99 {r['tell_p99']:.1f} ms; GET study p50 {r['get_p50']:.1f} ms",
+                flush=True,
             )
-    print("target: ask p50 <= 50 ms for d = 11 with 100 trials")
+    print(
+        f"ratios to the targets at {sizes[-1]} trials, d = {dim}: ask p50 / 20 ms = {r['ask_p50'] / 20:.2f}, "
+        f"GET / 50 ms = {r['get_p50'] / 50:.2f} (targets at 1,000 trials: <= 1)"
+    )
 
 
 if __name__ == "__main__":

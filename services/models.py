@@ -197,6 +197,22 @@ class StudyRow(Base):
     request_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     seq: Mapped[int] = mapped_column(Integer, index=True)
+    # The study's state kept incrementally with its trials, so that an ask or a tell reads
+    # one study row and the few trials it touches, never every trial.
+    version: Mapped[int] = mapped_column(Integer, default=1)
+    """Bumped by every change of the study or its trials; an UPDATE that finds another version
+    (a second serve process changed the study in between) fails, and the change is retried."""
+    n_trials: Mapped[int] = mapped_column(Integer, default=0)
+    """Trials created so far: the next trial's number."""
+    n_told: Mapped[int] = mapped_column(Integer, default=0)
+    """Trials told (a crash counts): the last told_seq."""
+    n_failed: Mapped[int] = mapped_column(Integer, default=0)
+    n_abandoned: Mapped[int] = mapped_column(Integer, default=0)
+    best_number: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """The told trial of highest reward (the first of equals)."""
+    best_reward: Mapped[float | None] = mapped_column(nullable=True)
+
+    __mapper_args__: ClassVar[dict] = {"version_id_col": version}
 
 
 class TrialRow(Base):

@@ -1,10 +1,16 @@
 """Tuning engine: studies and trials in SQL, TuRBO and Sobol suggestions, leases per robot.
 
-All optimiser state derives from the stored trials (the TuRBO state is replayed from the told
-trials in the order they were told and stored with every transition), so a restart restores
-every study exactly. Suggestions are deterministic in (study seed, trial number, data). One ask
-may be for several robots: their trials come from one GP fit (batch Thompson sampling) and each
-records the robot that runs it.
+All optimiser state is stored with the study and its trials: the TuRBO state advances by one
+reward with every tell (in the order trials were told) and is committed with it, so a restart
+restores every study exactly. Suggestions are deterministic in (study seed, trial number, data).
+One ask may be for several robots: their trials come from one GP fit (batch Thompson sampling)
+and each records the robot that runs it.
+
+Ask and tell read the study row and the few trials they touch, never every trial: the study
+keeps its counts and best trial, and the next suggestion is precomputed in the background after
+every change, keyed by the study's version. Every change bumps that version, so a write based on
+a study another serve process changed in between fails (SQLAlchemy's version counter) and is
+run again on the new state.
 """
 
 from __future__ import annotations
@@ -13,24 +19,43 @@ import logging
 import math
 import threading
 import uuid
+from collections.abc import Callable
 from datetime import timedelta
+from typing import TypeVar
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import Row, func, select
 from sqlalchemy.orm import Session
+from sqlalchemy.orm.exc import StaleDataError
 
 from services.idempotency import create_once, request_hash
 from services.job_store import JobStore, as_utc
 from services.models import StudyRow, TrialRow, utcnow
+from services.suggestions import (
+    ABANDONED,
+    COMPLETED,
+    FAILED,
+    PENDING,
+    SuggestionCache,
+    from_unit,
+    suggest,
+    to_unit,
+    turbo_settings,
+)
 from workers.errors import ConflictError, InvalidInputError, NotFoundError
 from workers.systems import get_system
-from workers.turbo import TurboSettings, replay, sobol_batch, turbo_suggest_batch
+from workers.turbo import TurboState, replay, update_state
 
 log = logging.getLogger("paampc.tuning")
 
-PENDING, COMPLETED, FAILED, ABANDONED = "pending", "completed", "failed", "abandoned"
 MAX_BATCH = 64
 """Most robots one ask may be for (api.schemas.AskIn.q)."""
+WRITE_ATTEMPTS = 8
+"""How often a change is run again after another process changed the study in between."""
+SUGGESTION_WAIT_S = 120.0
+"""How long an ask waits for the suggestion being computed for the study as it is, rather
+than computing it a second time (one TuRBO step: seconds at 1,000 trials)."""
+T = TypeVar("T")
 
 
 def default_parameters(system_name: str) -> list[dict]:
@@ -42,47 +67,47 @@ def default_parameters(system_name: str) -> list[dict]:
     ]
 
 
-def _to_unit(params: list[dict], theta: dict[str, float]) -> np.ndarray:
-    return np.array([(theta[p["name"]] - p["lower"]) / (p["upper"] - p["lower"]) for p in params])
-
-
-def _from_unit(params: list[dict], x: np.ndarray) -> dict[str, float]:
-    return {p["name"]: float(p["lower"] + xi * (p["upper"] - p["lower"])) for p, xi in zip(params, x, strict=True)}
-
-
-def turbo_settings(study: StudyRow) -> TurboSettings:
-    """The study's TuRBO settings; its failure reward is the plateau (episodes that did not work)."""
-    return TurboSettings(**{"plateau_reward": study.failure_reward, **(study.settings or {})})
-
-
 class TuningEngine:
     """Ask/tell on durable studies, with the next suggestion precomputed after every change."""
 
     def __init__(self, jobs: JobStore) -> None:
         self.session = jobs.session
         self._locks: dict[str, threading.Lock] = {}
-        self._cache: dict[str, tuple[tuple, np.ndarray]] = {}
-        """study → (data key, (k, d) next suggestions): the first k' ≤ k rows are a batch of k'."""
-        self._batch: dict[str, int] = {}
-        """study → new trials its last ask made: how many the precompute prepares."""
         self._guard = threading.Lock()
-        # no lock around the computation: every suggestion draws from a torch.Generator of its
-        # own (workers.turbo), so the precompute thread and a request may compute at once
-        self._work = threading.Condition()
-        self._dirty: set[str] = set()
-        self._stop = False
-        self._thread = threading.Thread(target=self._precompute_loop, name="paampc-tuning", daemon=True)
-        self._thread.start()
+        self.suggestions = SuggestionCache(self._study_and_trials, jobs.session)
+        self.precompute, self.wait_idle = self.suggestions.precompute, self.suggestions.wait_idle
 
     def close(self) -> None:
-        with self._work:
-            self._stop = True
-            self._work.notify_all()
-        self._thread.join(timeout=10)
+        self.suggestions.close()
 
     def _lock(self, study_id: str) -> threading.Lock:
         with self._guard:
             return self._locks.setdefault(study_id, threading.Lock())
+
+    def _changing(self, study_id: str, change: Callable[[], T]) -> T:
+        """Run ``change`` (a read-modify-write of one study in one transaction, reading the study
+        with ``_study(..., for_change=True)``) until it commits on the version it read. The lock orders
+        this process's changes of the study, the row lock other processes' (PostgreSQL); where
+        there is no row lock (SQLite reads outside the write transaction), the version catches
+        a change in between and the change runs again."""
+        for attempt in range(1, WRITE_ATTEMPTS + 1):
+            try:
+                with self._lock(study_id):
+                    return change()
+            except StaleDataError:
+                log.info("study %s changed in another process; change run again (attempt %d)", study_id, attempt)
+        raise ConflictError("study", study_id, "busy", f"changed by others {WRITE_ATTEMPTS} times in a row; retry")
+
+    @staticmethod
+    def _study(s: Session, study_id: str, for_change: bool = False) -> StudyRow:
+        """The study; ``for_change``: locked until the transaction ends (SELECT … FOR UPDATE)."""
+        study = s.get(StudyRow, study_id, with_for_update=for_change)
+        if study is None:
+            raise NotFoundError("study", study_id)
+        return study
+
+    def _study_and_trials(self, s: Session, study_id: str) -> tuple[StudyRow, list[TrialRow]]:
+        return self._study(s, study_id), self._all_trials(s, study_id)
 
     # -- studies ----------------------------------------------------------------------------
 
@@ -123,6 +148,10 @@ class TuningEngine:
                 request_hash=digest,
                 created_at=utcnow(),
                 seq=(s.scalar(select(func.max(StudyRow.seq))) or 0) + 1,
+                n_trials=0,
+                n_told=0,
+                n_failed=0,
+                n_abandoned=0,
             )
             study.turbo_state = replay([], len(params), turbo_settings(study)).to_json()
             s.add(study)
@@ -130,15 +159,12 @@ class TuningEngine:
 
         study, created = create_once(self.session, StudyRow, "study", key, digest, build)
         if created:
-            self._mark_dirty(study.id)
+            self.suggestions.changed(study.id)
         return study, created
 
     def get_study(self, study_id: str) -> StudyRow:
         with self.session() as s:
-            study = s.get(StudyRow, study_id)
-            if study is None:
-                raise NotFoundError("study", study_id)
-            return study
+            return self._study(s, study_id)
 
     def list_studies(self, limit: int = 50, offset: int = 0) -> tuple[list[StudyRow], int]:
         """Studies, newest first, and how many there are."""
@@ -149,63 +175,59 @@ class TuningEngine:
 
     def trials(self, study_id: str) -> list[TrialRow]:
         with self.session() as s:
-            return list(s.scalars(select(TrialRow).where(TrialRow.study_id == study_id).order_by(TrialRow.number)))
+            return self._all_trials(s, study_id)
+
+    TRIAL_VIEW = (
+        TrialRow.number,
+        TrialRow.theta,
+        TrialRow.status,
+        TrialRow.reward,
+        TrialRow.failure_reason,
+        TrialRow.client_id,
+        TrialRow.robot_id,
+        TrialRow.created_at,
+        TrialRow.finished_at,
+    )
+    """The columns a study's page shows of each trial."""
+
+    def trial_view(self, study_id: str) -> list[Row]:
+        """The study's trials by number as read-only rows of :attr:`TRIAL_VIEW` (attributes named
+        like TrialRow's): half the cost of ORM objects at 1,000 trials."""
+        with self.session() as s:
+            return list(
+                s.execute(select(*self.TRIAL_VIEW).where(TrialRow.study_id == study_id).order_by(TrialRow.number))
+            )
+
+    @staticmethod
+    def _all_trials(s: Session, study_id: str) -> list[TrialRow]:
+        return list(s.scalars(select(TrialRow).where(TrialRow.study_id == study_id).order_by(TrialRow.number)))
 
     def close_study(self, study_id: str) -> StudyRow:
-        with self._lock(study_id), self.session() as s:
-            study = s.get(StudyRow, study_id)
-            if study is None:
-                raise NotFoundError("study", study_id)
-            study.state = "closed"
-            for t in s.scalars(select(TrialRow).where(TrialRow.study_id == study_id, TrialRow.status == PENDING)):
-                t.status, t.finished_at = ABANDONED, utcnow()
-            s.commit()
-            return study
+        def change() -> StudyRow:
+            with self.session() as s:
+                study = self._study(s, study_id, for_change=True)
+                study.state = "closed"
+                for t in s.scalars(select(TrialRow).where(TrialRow.study_id == study_id, TrialRow.status == PENDING)):
+                    t.status, t.finished_at = ABANDONED, utcnow()
+                    study.n_abandoned += 1
+                s.commit()
+                return study
+
+        return self._changing(study_id, change)
 
     # -- ask --------------------------------------------------------------------------------
 
-    def _expire_leases(self, s, study: StudyRow) -> None:
-        now = utcnow()
+    @staticmethod
+    def _expire_leases(s: Session, study: StudyRow) -> int:
+        """Abandon the pending trials whose lease ran out; how many."""
+        now, expired = utcnow(), 0
         for t in s.scalars(select(TrialRow).where(TrialRow.study_id == study.id, TrialRow.status == PENDING)):
             if t.leased_until is not None and as_utc(t.leased_until) < now:
                 t.status, t.finished_at = ABANDONED, now
-
-    def _data_key(self, trials: list[TrialRow]) -> tuple:
-        told = tuple(sorted((t.number, t.reward) for t in trials if t.status in (COMPLETED, FAILED)))
-        pending = tuple(sorted(t.number for t in trials if t.status == PENDING))
-        return (len(trials), told, pending)
-
-    def _suggest(self, study: StudyRow, trials: list[TrialRow], k: int = 1) -> np.ndarray:
-        """The next ``k`` points of the study in the unit cube, shape (k, d), distinct and from
-        one GP fit; deterministic in (seed, trials), and the first k' rows of any larger k."""
-        params = study.parameters
-        dim, number = len(params), len(trials)
-        initial = _to_unit(params, {p["name"]: p["initial"] for p in params})
-        seed = (study.seed * 1_000_003 + number) % (2**31)
-        if study.strategy == "sobol":  # consecutive points; trial 0 is the initial point
-            if number == 0:
-                return np.vstack([initial[None, :], sobol_batch(0, k - 1, dim, study.seed)])
-            return sobol_batch(number - 1, k, dim, study.seed)
-        told = sorted((t for t in trials if t.status in (COMPLETED, FAILED)), key=lambda t: t.told_seq or 0)
-        waiting = [t for t in trials if t.status == PENDING]
-        first = [initial[None, :]] if number == 0 or (not told and not waiting) else []
-        if len(first) == k:
-            return first[0]
-        settings = turbo_settings(study)
-        state = replay([t.reward for t in told], dim, settings)
-        x = np.array([t.x for t in told]).reshape(-1, dim)
-        y = np.array([t.reward for t in told])
-        failed = np.array([t.status == FAILED for t in told], dtype=bool)
-        pending = np.array([t.x for t in waiting]).reshape(-1, dim)
-        if not told:  # only pending points: spread around the initial point
-            x, y, failed = initial[None, :], np.zeros(1), np.zeros(1, dtype=bool)
-            # the initial point stands in as the observation; pending as well, it would count
-            # twice and the design would skip its first point
-            pending = np.array([t.x for t in waiting if t.number != 0]).reshape(-1, dim)
-        rest = turbo_suggest_batch(
-            x, y, pending, state, settings, seed, k - len(first), failed=failed, design_seed=study.seed
-        )
-        return np.vstack([*first, rest])
+                expired += 1
+        if expired:
+            study.n_abandoned += expired
+        return expired
 
     def ask(self, study_id: str, client_id: str) -> TrialRow:
         """The client's pending trial (lease renewed), or a new one: :meth:`ask_batch` for one
@@ -221,13 +243,17 @@ class TuningEngine:
             raise InvalidInputError("robots", f"one ask is for 1 to {MAX_BATCH} robots, not {len(robots)}")
         if len(set(robots)) != len(robots):
             raise InvalidInputError("robots", "a robot is named twice")
-        with self._lock(study_id), self.session() as s:
-            study = s.get(StudyRow, study_id)
-            if study is None:
-                raise NotFoundError("study", study_id)
+        batch, new = self._changing(study_id, lambda: self._ask_once(study_id, client_id, robots))
+        if new:
+            self.suggestions.changed(study_id, batch=len(new))
+        return batch
+
+    def _ask_once(self, study_id: str, client_id: str, robots: list[str]) -> tuple[list[TrialRow], list[str]]:
+        with self.session() as s:
+            study = self._study(s, study_id, for_change=True)
             if study.state != "open":
                 raise ConflictError("study", study_id, study.state, "a closed study takes no more trials")
-            self._expire_leases(s, study)
+            expired = self._expire_leases(s, study)
             lease_until = utcnow() + timedelta(seconds=study.lease_s)
             mine = {
                 t.robot_id: t
@@ -244,20 +270,15 @@ class TuningEngine:
                 t.leased_until = lease_until
             new = [r for r in robots if r not in mine]
             if new:
-                trials = list(
-                    s.scalars(select(TrialRow).where(TrialRow.study_id == study_id).order_by(TrialRow.number))
-                )
-                key = self._data_key(trials)
-                cached = self._cache.get(study_id)
-                if cached is not None and cached[0] == key and len(cached[1]) >= len(new):
-                    xs = cached[1][: len(new)]
-                else:
-                    xs = self._suggest(study, trials, len(new))
+                # an expired lease changed the pending set the cached suggestion was made for
+                xs = None if expired else self.suggestions.get(study, len(new), wait_s=SUGGESTION_WAIT_S)
+                if xs is None:
+                    xs = suggest(study, self._all_trials(s, study_id), len(new))
                 for j, (robot, x) in enumerate(zip(new, np.clip(np.asarray(xs, dtype=float), 0.0, 1.0), strict=True)):
                     mine[robot] = TrialRow(
                         study_id=study_id,
-                        number=len(trials) + j,
-                        theta=_from_unit(study.parameters, x),
+                        number=study.n_trials + j,
+                        theta=from_unit(study.parameters, x),
                         x=x.tolist(),
                         status=PENDING,
                         client_id=client_id,
@@ -266,12 +287,9 @@ class TuningEngine:
                         leased_until=lease_until,
                     )
                     s.add(mine[robot])
-                self._batch[study_id] = len(new)
+                study.n_trials += len(new)
             s.commit()
-            batch = [mine[r] for r in robots]
-        if new:
-            self._mark_dirty(study_id)
-        return batch
+            return [mine[r] for r in robots], new
 
     # -- tell -------------------------------------------------------------------------------
 
@@ -279,10 +297,18 @@ class TuningEngine:
         self, study_id: str, number: int, reward: float | None, failed: bool, reason: str | None, request_id: str | None
     ) -> TrialRow:
         """Record an episode's reward (or a crash, recorded with the study's failure reward)."""
-        with self._lock(study_id), self.session() as s:
-            study = s.get(StudyRow, study_id)
-            if study is None:
-                raise NotFoundError("study", study_id)
+        trial, changed = self._changing(
+            study_id, lambda: self._tell_once(study_id, number, reward, failed, reason, request_id)
+        )
+        if changed:
+            self.suggestions.changed(study_id)
+        return trial
+
+    def _tell_once(
+        self, study_id: str, number: int, reward: float | None, failed: bool, reason: str | None, request_id: str | None
+    ) -> tuple[TrialRow, bool]:
+        with self.session() as s:
+            study = self._study(s, study_id, for_change=True)
             trial = s.scalar(select(TrialRow).where(TrialRow.study_id == study_id, TrialRow.number == number))
             if trial is None:
                 raise NotFoundError("trial", f"{study_id}/{number}")
@@ -293,7 +319,7 @@ class TuningEngine:
                     trial.status == status and math.isclose(trial.reward, value, rel_tol=0, abs_tol=0)
                 )
                 if same:
-                    return trial
+                    return trial, False
                 raise ConflictError(
                     "trial",
                     f"{study_id}/{number}",
@@ -309,72 +335,27 @@ class TuningEngine:
                         trial.status,
                         f"its lease expired more than {study.grace_s:g} s ago",
                     )
+                study.n_abandoned -= 1
             trial.status, trial.reward, trial.failure_reason = status, value, reason if failed else None
             trial.request_id, trial.finished_at, trial.leased_until = request_id, utcnow(), None
-            self._record_told(s, study, trial)
+            self._record_told(study, trial)
             s.commit()
-        self._mark_dirty(study_id)
-        return trial
+            return trial, True
 
     @staticmethod
-    def _record_told(s, study: StudyRow, trial: TrialRow) -> None:
-        """Give a newly told ``trial`` the next place in the told order and replay the study's
-        TuRBO state over every told trial in that order (asked and told, or added by hand)."""
-        trial.told_seq = (s.scalar(select(func.max(TrialRow.told_seq)).where(TrialRow.study_id == study.id)) or 0) + 1
-        s.add(trial)
-        s.flush()
-        told = list(
-            s.scalars(
-                select(TrialRow)
-                .where(TrialRow.study_id == study.id, TrialRow.status.in_([COMPLETED, FAILED]))
-                .order_by(TrialRow.told_seq)
-            )
-        )
-        study.turbo_state = replay([t.reward for t in told], len(study.parameters), turbo_settings(study)).to_json()
-
-    # -- background -------------------------------------------------------------------------
-
-    def _mark_dirty(self, study_id: str) -> None:
-        with self._work:
-            self._dirty.add(study_id)
-            self._work.notify_all()
-
-    def _precompute_loop(self) -> None:
-        while True:
-            with self._work:
-                while not self._dirty and not self._stop:
-                    self._work.wait()
-                if self._stop:
-                    return
-                study_id = self._dirty.pop()
-            try:
-                self.precompute(study_id)
-            except Exception:
-                log.exception("precomputing the next suggestion of study %s failed", study_id)
-
-    def precompute(self, study_id: str) -> None:
-        """Compute and cache the suggestion the next new client will get."""
-        study = self.get_study(study_id)
-        if study.state != "open":
-            return
-        trials = self.trials(study_id)
-        key = self._data_key(trials)
-        cached = self._cache.get(study_id)
-        if cached is not None and cached[0] == key and len(cached[1]) >= self._batch.get(study_id, 1):
-            return
-        self._cache[study_id] = (key, self._suggest(study, trials, self._batch.get(study_id, 1)))
-
-    def wait_idle(self, timeout: float = 30.0) -> bool:
-        """True once no precomputation is queued (tests and benchmarks)."""
-        import time
-
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self._work:
-                if not self._dirty:
-                    return True
-            time.sleep(0.01)
-        return False
+    def _record_told(study: StudyRow, trial: TrialRow) -> None:
+        """Give a newly told ``trial`` the next place in the told order, count it, and advance
+        the study's TuRBO state by its reward (equal to a replay over the told order)."""
+        study.n_told += 1
+        trial.told_seq = study.n_told
+        study.n_failed += trial.status == FAILED
+        value = float(trial.reward)  # type: ignore[arg-type]
+        if study.best_reward is None or value > study.best_reward:
+            study.best_number, study.best_reward = trial.number, value
+        if study.turbo_state is None:  # a study made before the state was stored with it
+            study.turbo_state = replay([], len(study.parameters), turbo_settings(study)).to_json()
+        state = TurboState.from_json(study.turbo_state)
+        study.turbo_state = update_state(state, turbo_settings(study), value).to_json()
 
     # -- trials told by hand ----------------------------------------------------------------
 
@@ -392,10 +373,25 @@ class TuningEngine:
         failure reward), as a told trial that TuRBO's replay counts like an asked one; returns
         (trial, created). A repeat of ``request_id`` returns the first trial. θ names every tuned
         parameter within its bounds (else InvalidInputError); a closed study takes none (ConflictError)."""
-        with self._lock(study_id), self.session() as s:
-            study = s.get(StudyRow, study_id)
-            if study is None:
-                raise NotFoundError("study", study_id)
+        trial, created = self._changing(
+            study_id, lambda: self._add_once(study_id, theta, reward, failed, reason, client_id, request_id)
+        )
+        if created:
+            self.suggestions.changed(study_id)
+        return trial, created
+
+    def _add_once(
+        self,
+        study_id: str,
+        theta: dict[str, float],
+        reward: float | None,
+        failed: bool,
+        reason: str | None,
+        client_id: str,
+        request_id: str | None,
+    ) -> tuple[TrialRow, bool]:
+        with self.session() as s:
+            study = self._study(s, study_id, for_change=True)
             if request_id is not None:
                 first = s.scalar(
                     select(TrialRow).where(TrialRow.study_id == study_id, TrialRow.request_id == request_id)
@@ -419,9 +415,9 @@ class TuningEngine:
             now = utcnow()
             trial = TrialRow(
                 study_id=study_id,
-                number=s.scalar(select(func.count()).select_from(TrialRow).where(TrialRow.study_id == study_id)) or 0,
+                number=study.n_trials,
                 theta={name: float(theta[name]) for name in params},
-                x=_to_unit(study.parameters, theta).tolist(),
+                x=to_unit(study.parameters, theta).tolist(),
                 status=FAILED if failed else COMPLETED,
                 reward=study.failure_reward if failed else float(reward),  # type: ignore[arg-type]
                 failure_reason=reason if failed else None,
@@ -432,7 +428,8 @@ class TuningEngine:
                 finished_at=now,
                 leased_until=None,
             )
-            self._record_told(s, study, trial)
+            study.n_trials += 1
+            s.add(trial)
+            self._record_told(study, trial)
             s.commit()
-        self._mark_dirty(study_id)
-        return trial, True
+            return trial, True

@@ -94,7 +94,6 @@ def test_same_seed_same_rewards_same_suggestions_even_across_a_restart(engine, d
         assert restarted.get_study(a.id).turbo_state == restarted.get_study(b.id).turbo_state
     finally:
         restarted.close()
-        engine._thread = restarted._thread  # the fixture closes the engine it made; this one is closed
 
 
 def test_expired_lease_abandons_the_trial_and_grace_decides_a_late_tell(engine):
@@ -242,3 +241,21 @@ def test_study_defaults_follow_the_paper_per_system(client):
     listed = client.get("/api/v1/studies").json()
     assert {cart["id"], wheel["id"]} <= {s["id"] for s in listed["items"]}
     assert next(s for s in listed["items"] if s["id"] == wheel["id"])["failed"] == 1
+
+
+def test_turbo_settings_of_a_study_are_the_requests_and_steer_its_engine(client):
+    body = {"system": "cartpole", "seed": 2, "n_init": 0, "crashes": "constraint", "widen_when_flat": False}
+    study = client.post("/api/v1/studies", json={**body, "centre": "mean", "noise_min": 1e-4}).json()
+    settings = study["settings"]
+    assert (settings["n_init"], settings["crashes"], settings["centre"]) == (0, "constraint", "mean")
+    assert settings["noise_min"] == 1e-4 and settings["widen_when_flat"] is False
+    assert settings["plateau_reward"] == study["failure_reward"] == 0.0
+    # n_init 0: right after the initial point the GP decides, so the region's counters move at once
+    sid = study["id"]
+    for reward in (0.5, 0.4):
+        t = client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "r"}).json()
+        client.post(f"/api/v1/studies/{sid}/trials/{t['trial_id']}/tell", json={"reward": reward})
+    assert client.get(f"/api/v1/studies/{sid}").json()["trust_region"]["failure_counter"] == 1
+    bad = client.post("/api/v1/studies", json={"system": "cartpole", "noise_min": 0.5, "noise_max": 0.1})
+    assert bad.status_code == 422 and "noise_max" in bad.text and "noise_min" in bad.text
+    assert client.post("/api/v1/studies", json={"system": "cartpole", "crashes": "ignore"}).status_code == 422

@@ -50,6 +50,14 @@ def test_robot_sim_concurrent_clients_and_restart(tmp_path):
         assert res.returncode == 0, res.stderr
         episode = json.loads(res.stdout.splitlines()[-1])
         assert episode["trial_id"] == 0 and not episode["crashed"] and episode["reward"] > 0.6
+        # --deterministic: noise-free episodes, equal on two studies; the noisy one above differs
+        quiet = []
+        for _ in range(2):
+            other_id = httpx.post(f"{base}/api/v1/studies", json=body).json()["id"]
+            res = _robot_sim(other_id, base, "--nominal", "--deterministic")
+            assert res.returncode == 0, res.stderr
+            quiet.append(json.loads(res.stdout.splitlines()[-1])["reward"])
+        assert quiet[0] == quiet[1] != episode["reward"]
         other = httpx.post(f"{base}/api/v1/studies", json={"system": "wheelbot", "model_id": "shipped-cartpole"})
         assert other.status_code == 422 and other.json()["errors"][0]["field"] == "model_id"
         wheelbot = httpx.post(f"{base}/api/v1/studies", json={"system": "wheelbot"}).json()

@@ -100,6 +100,12 @@ class TurboState:
             data["best_value"] = None
         return data
 
+    @classmethod
+    def from_json(cls, data: dict) -> TurboState:
+        """The state :meth:`to_json` wrote."""
+        best = data.get("best_value")
+        return cls(**{**data, "best_value": -math.inf if best is None else best, "history": list(data["history"])})
+
 
 def initial_state(dim: int, settings: TurboSettings) -> TurboState:
     return TurboState(dim=dim, length=settings.length_init)

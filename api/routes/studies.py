@@ -9,6 +9,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import PlainTextResponse
+from sqlalchemy import Row
 
 from api.errors import problems
 from api.routes import Id, IdempotencyKey, Limit, Number, Offset, Service, conditional, link, not_modified, repeated
@@ -31,7 +32,8 @@ from api.schemas import (
 )
 from services.job_store import as_utc
 from services.models import StudyRow, TrialRow
-from services.tuning import COMPLETED, FAILED, TuningEngine, turbo_settings
+from services.suggestions import turbo_settings
+from services.tuning import TuningEngine
 from workers.systems import get_system
 
 router = APIRouter(prefix="/studies", tags=["studies"])
@@ -46,7 +48,8 @@ def engine(request: Request) -> TuningEngine:
 Engine = Annotated[TuningEngine, Depends(engine)]
 
 
-def trial_out(t: TrialRow) -> TrialOut:
+def trial_out(t: TrialRow | Row) -> TrialOut:
+    """A trial (an ORM row, or a row of TuningEngine.TRIAL_VIEW) as the API shows it."""
     return TrialOut(
         trial_id=t.number,
         theta=t.theta,
@@ -60,17 +63,8 @@ def trial_out(t: TrialRow) -> TrialOut:
     )
 
 
-def _told(trials: list[TrialRow]) -> list[TrialRow]:
-    return [t for t in trials if t.status in (COMPLETED, FAILED)]
-
-
-def _best(trials: list[TrialRow]) -> TrialRow | None:
-    return max(_told(trials), key=lambda t: t.reward, default=None)
-
-
-def study_summary(eng: TuningEngine, study: StudyRow) -> StudySummaryOut:
-    trials = eng.trials(study.id)
-    best = _best(trials)
+def study_summary(study: StudyRow) -> StudySummaryOut:
+    """From the counts the study keeps: no trial is read."""
     return StudySummaryOut(
         id=study.id,
         system=study.system,
@@ -78,16 +72,16 @@ def study_summary(eng: TuningEngine, study: StudyRow) -> StudySummaryOut:
         strategy=study.strategy,
         state=study.state,  # type: ignore[arg-type]
         created_at=as_utc(study.created_at),
-        trials=len(trials),
-        told=len(_told(trials)),
-        failed=sum(t.status == FAILED for t in trials),
-        best_reward=None if best is None else best.reward,
+        trials=study.n_trials,
+        told=study.n_told,
+        failed=study.n_failed,
+        best_reward=study.best_reward,
     )
 
 
 def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
-    trials = eng.trials(study.id)
-    best = _best(trials)
+    trials = eng.trial_view(study.id)
+    best = None if study.best_number is None else trials[study.best_number]
     system = get_system(study.system)
     return StudyOut(
         id=study.id,
@@ -144,7 +138,7 @@ def create_study(
 def list_studies(eng: Engine, limit: Limit = 50, offset: Offset = 0) -> Page[StudySummaryOut]:
     """Studies, newest first, with their trial counts and best reward."""
     rows, total = eng.list_studies(limit, offset)
-    return Page(items=[study_summary(eng, r) for r in rows], total=total, limit=limit, offset=offset)
+    return Page(items=[study_summary(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{study_id}", response_model=StudyOut, responses={**not_modified(), **problems(404)})
