@@ -127,3 +127,25 @@ def test_simulated_wheelbot_runs_the_task_and_crash_scores_minus_one(wheelbot):
     paper = report["nominal_upright"]["mean_paper_reward"]  # the unbounded R, reported beside the reward
     assert report["nominal_upright"]["mean_reward"] == pytest.approx(_bounded(paper), rel=1e-12) and paper < 0
     assert report["instances_theta_true"]["episodes"] == 1
+
+
+def test_the_compiled_rk4_plant_agrees_with_tight_cvodes_along_the_task(wheelbot):
+    """The plant every episode runs on (RK4 at 0.5 ms, compiled) against CVODES at rtol 1e-12,
+    one control step at a time from the states of an LQR run through the task on a random
+    instance, turning and not: within 1e-6 per state (the plugin's stated accuracy)."""
+    from workers.episode import Plant, cvodes_step
+    from workers.systems.wheelbot import CONTROL_PERIOD
+
+    theta = wheelbot.random_instance(np.random.default_rng(4))
+    plant = Plant(wheelbot, theta, control_dt=CONTROL_PERIOD)
+    task = wheelbot.task()
+    ep = task.run(
+        plant, wheelbot.deployed_lqr_input, duration_s=6.0, noise=wheelbot.episode_noise, rng=np.random.default_rng(0)
+    )
+    assert not task.outcome(ep).crashed
+    exact = cvodes_step(wheelbot, CONTROL_PERIOD, rtol=1e-12, atol=1e-13)
+    rng = np.random.default_rng(1)
+    for k in rng.choice(len(ep.inputs), size=60, replace=False):
+        u = ep.inputs[k] + rng.uniform(-0.1, 0.1, size=2)  # and torques of a turn
+        want = np.asarray(exact(ep.states[k], u, plant.theta)).ravel()
+        np.testing.assert_allclose(plant.step(ep.states[k], u), want, rtol=0, atol=1e-6)

@@ -3,6 +3,8 @@ as a policy, and the episode runner."""
 
 from __future__ import annotations
 
+import functools
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -16,6 +18,36 @@ from workers.systems.defaults import EpisodeNoise
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """state (nx,) → input (nu,)."""
+
+log = logging.getLogger("paampc.episode")
+
+
+@functools.lru_cache(maxsize=32)
+def _jit_rk4_substep(system: System, h: float) -> ca.Function:
+    """One RK4 step of h seconds compiled once per process (~0.5 s), else CasADi's VM."""
+    step = rk4_step(system, h, 1)
+    try:
+        return ca.Function(
+            f"{system.name}_rk4_jit",
+            step.sx_in(),
+            step.call(step.sx_in()),
+            step.name_in(),
+            step.name_out(),
+            {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}},
+        )
+    except RuntimeError as exc:  # no C compiler here: the same step, interpreted
+        log.warning("compiling the %s plant failed (%s); it runs interpreted", system.name, exc)
+        return step
+
+
+def jit_rk4_step(system: System, dt: float, substeps: int) -> ca.Function:
+    """F(x, u, θ) → x⁺: like :func:`workers.ocp.rk4_step`, each substep a compiled function."""
+    step = _jit_rk4_substep(system, dt / substeps)
+    x, u, th = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu), ca.MX.sym("theta", system.n_theta)
+    xk = x
+    for _ in range(substeps):
+        xk = step(xk, u, th)
+    return ca.Function("F", [x, u, th], [xk], ["x", "u", "theta"], ["x_next"])
 
 
 def cvodes_step(system: System, dt: float, rtol: float = 1e-9, atol: float = 1e-10) -> ca.Function:
@@ -33,9 +65,10 @@ def cvodes_step(system: System, dt: float, rtol: float = 1e-9, atol: float = 1e-
 class Plant:
     """Numerical simulator of a system instance with true parameters θ_true.
 
-    Integrates ẋ = f(x, u; θ_true) under a zero-order-hold input, with RK4 at ``sim_dt`` or, for
-    a system whose ``plant_integrator`` is ``cvodes`` (stiff dynamics), adaptively with CVODES;
-    the parameters are clipped to physical values first (see :meth:`System.physical_theta`).
+    Integrates ẋ = f(x, u; θ_true) under a zero-order-hold input, with RK4 at ``sim_dt``
+    (default the system's ``plant_sim_dt``; compiled where ``plant_jit``) or, for a system whose
+    ``plant_integrator`` is ``cvodes`` (stiff dynamics), adaptively with CVODES; the parameters
+    are clipped to physical values first (see :meth:`System.physical_theta`).
     """
 
     def __init__(
@@ -43,7 +76,7 @@ class Plant:
         system: System,
         theta_true: np.ndarray | None = None,
         control_dt: float | None = None,
-        sim_dt: float = 0.005,
+        sim_dt: float | None = None,
     ) -> None:
         self.system = system
         self.theta = system.physical_theta(system.theta_nominal if theta_true is None else np.asarray(theta_true))
@@ -51,7 +84,9 @@ class Plant:
         if system.plant_integrator == "cvodes":
             self._step: ca.Function = cvodes_step(system, self.control_dt)
         else:
-            self._step = rk4_step(system, self.control_dt, max(1, round(self.control_dt / sim_dt)))
+            substeps = max(1, round(self.control_dt / (sim_dt or system.plant_sim_dt)))
+            rk4 = jit_rk4_step if system.plant_jit else rk4_step
+            self._step = rk4(system, self.control_dt, substeps)
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """State after one control interval from x under input u held constant (all NaN if

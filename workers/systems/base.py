@@ -142,6 +142,11 @@ class System(ABC):
     plant_integrator: str = "rk4"
     """How :class:`workers.episode.Plant` simulates: ``rk4`` (fixed step) or ``cvodes``
     (adaptive BDF, for stiff dynamics)."""
+    plant_sim_dt: float = 0.005
+    """RK4 step of the simulated plant [s] (the control interval is split into steps of at most this)."""
+    plant_jit: bool = False
+    """Compile the plant's RK4 step to machine code (CasADi JIT, a C compiler at run time; falls
+    back to CasADi's virtual machine without one): for plants whose episodes dominate a study."""
     symmetries: tuple[tuple[tuple[float, ...], tuple[float, ...]], ...] = ()
     """Reflections (state signs (nx,), input signs (nu,)) that leave the whole OCP invariant
     (dynamics for every θ, cost, constraints): u*(S s; θ) = S_u u*(s; θ), hence also

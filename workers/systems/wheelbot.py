@@ -266,7 +266,12 @@ class Wheelbot(System):
     # turns it (near upright the expert is that LQR: u*_0 − u_lqr is 0.002 N·m at the 90th percentile)
     policy_structure = DEPLOYED_STRUCTURE
     policy_dt = CONTROL_PERIOD
-    plant_integrator = "cvodes"
+    # RK4 at 0.5 ms, compiled: on the task's states (incl. |ω_R| 77 rad/s) one 6 ms step is within
+    # 4e-7 of CVODES at rtol 1e-12 (CVODES at its former 1e-9: 4e-8; RK4 at 1 ms: 2e-5), and it
+    # costs ~80 µs against CVODES's ~790 µs (tests/test_wheelbot_task.py checks the agreement)
+    plant_integrator = "rk4"
+    plant_sim_dt = 0.0005
+    plant_jit = True
     # The model's three reflections (found by checking all 128 sign patterns of (q, q̇, u) on
     # the dynamics; the diagonal cost, LQR terminal cost and symmetric limits keep them):
     # tilt (φ, θ, q_W, q_R and both torques flip), pitch-yaw (ψ, θ, q_W, τ_W) and roll-yaw
