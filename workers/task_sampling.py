@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from workers.episode import MpcPolicy, Plant, Policy, run_episode
+from workers.episode import MpcPolicy, Plant, Policy
 from workers.errors import PaampcError
 from workers.job import ShardSpec
 from workers.model_card import load_model_card
@@ -102,12 +102,7 @@ def _run_episode(
         task.run(plant, policy, noise=noise, rng=rng)
         return
     t0 = float(changes[rng.integers(len(changes))]) - SETPOINT_LEAD_S
-    reference = task.reference()
-    shifted = None if reference is None else (lambda t: reference(t0 + t))
-    start = task.initial_state() + (0.0 if reference is None else reference(t0))
-    spread = np.asarray(noise.initial_spread or np.zeros_like(start), dtype=float)
-    start = start + rng.uniform(-spread, spread)
-    run_episode(plant, policy, start, length_s, shifted, task.stop(), noise, rng)
+    task.run(plant, policy, duration_s=length_s, noise=noise, rng=rng, start_s=t0)
 
 
 def task_samples(

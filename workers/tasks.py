@@ -69,17 +69,23 @@ class EpisodeTask(ABC):
         duration_s: float | None = None,
         noise: EpisodeNoise | None = None,
         rng: np.random.Generator | None = None,
+        start_s: float = 0.0,
     ) -> Episode:
         """One episode of ``policy`` on ``plant`` (default start and length: the task's).
 
         noise (drawn from ``rng``): the start spread uniformly around x0, measurement and input
-        noise along the run (see :func:`workers.episode.run_episode`); None: deterministic."""
+        noise along the run (see :func:`workers.episode.run_episode`); None: deterministic.
+        start_s [s]: the episode begins at that time of the task, at x0 relative to the setpoint
+        then, and follows the setpoints from there (a piece of the task, e.g. one turn)."""
         start = self.initial_state() if x0 is None else np.asarray(x0, dtype=float)
+        reference = self.reference()
+        if start_s and reference is not None:
+            whole = reference
+            start = start + whole(start_s)
+            reference = lambda t: whole(start_s + t)  # noqa: E731
         if noise is not None and noise.initial_spread:
             if rng is None:
                 raise ValueError("a noisy episode needs its rng")
             spread = np.asarray(noise.initial_spread, dtype=float)
             start = start + rng.uniform(-spread, spread)
-        return run_episode(
-            plant, policy, start, duration_s or self.duration_s, self.reference(), self.stop(), noise, rng
-        )
+        return run_episode(plant, policy, start, duration_s or self.duration_s, reference, self.stop(), noise, rng)
