@@ -102,6 +102,7 @@ def http_latencies(n: int, system: str = "cartpole", rounds: int = 8) -> dict[st
                     time.sleep(0.05)
             sid = c.post(f"{base}/studies", json={"seed": 0, "system": system}).json()["id"]
             _seed_study(service, sid, n)
+            service.tuning.suggestions.changed(sid)  # as after the last of those tells
             warm_ask, cold_ask, tells, gets = [], [], [], []
             idle = lambda: service.tuning.wait_idle(timeout=900)  # noqa: E731
             for i in range(rounds):

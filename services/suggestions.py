@@ -83,8 +83,8 @@ class SuggestionCache:
         self._cache: dict[str, tuple[int, np.ndarray]] = {}
         self._batch: dict[str, int] = {}
         """study → new trials its last ask made: how many the precompute prepares."""
-        self._computing: dict[str, int] = {}
-        """study → the version being computed now."""
+        self._running: set[str] = set()
+        """Studies the background thread is computing for now."""
         # no lock around a computation: every suggestion draws from a torch.Generator of its
         # own (workers.turbo), so the background thread and a request may compute at once
         self._work = threading.Condition()
@@ -117,7 +117,8 @@ class SuggestionCache:
                 cached = self._cache.get(study.id)
                 if cached is not None and cached[0] == study.version and len(cached[1]) >= k:
                     return cached[1][:k]
-                coming = study.id in self._dirty or self._computing.get(study.id) == study.version
+                # queued or under way: the background computes for the newest version it reads
+                coming = study.id in self._dirty or study.id in self._running
                 left = deadline - time.monotonic()
                 if not coming or k > self._batch.get(study.id, 1) or left <= 0:
                     return None
@@ -130,27 +131,20 @@ class SuggestionCache:
             study, trials = self._read(s, study_id)
             if study.state != "open" or self.get(study, k) is not None:
                 return
-            with self._work:
-                self._computing[study_id] = study.version
-            xs = None
-            try:
-                xs = suggest(study, trials, k)
-            finally:
-                with self._work:
-                    # a slower computation for an older version does not replace a newer one
-                    current = self._cache.get(study_id)
-                    if xs is not None and (current is None or current[0] <= study.version):
-                        self._cache[study_id] = (study.version, xs)
-                    if self._computing.get(study_id) == study.version:
-                        del self._computing[study_id]
-                    self._work.notify_all()
+            xs = suggest(study, trials, k)
+        with self._work:
+            # a slower computation for an older version does not replace a newer one
+            current = self._cache.get(study_id)
+            if current is None or current[0] <= study.version:
+                self._cache[study_id] = (study.version, xs)
+            self._work.notify_all()
 
     def wait_idle(self, timeout: float = 30.0) -> bool:
         """True once no precomputation is queued (tests and benchmarks)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self._work:
-                if not self._dirty and not self._computing:
+                if not self._dirty and not self._running:
                     return True
             time.sleep(0.01)
         return False
@@ -163,7 +157,12 @@ class SuggestionCache:
                 if self._stop:
                     return
                 study_id = self._dirty.pop()
+                self._running.add(study_id)
             try:
                 self.precompute(study_id)
             except Exception:
                 log.exception("precomputing the next suggestion of study %s failed", study_id)
+            finally:
+                with self._work:
+                    self._running.discard(study_id)
+                    self._work.notify_all()

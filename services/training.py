@@ -553,16 +553,17 @@ def train(
     nu, nt = data.g0.shape[1], data.g0.shape[2]
     free = system.free_states
 
-    def features_and_labels(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def features_and_labels(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(states, features, action labels, sensitivity labels) of virtual rows ``idx``."""
         # the labels at the (mirrored) states themselves: u_fb depends on the redrawn free states
         x, u, g = samples.rows(idx)
-        return state_features(x, angles), action_labels(structure, x, u, free), g.reshape(len(idx), nu * nt)
+        return x, state_features(x, angles), action_labels(structure, x, u, free), g.reshape(len(idx), nu * nt)
 
     # normalisation and the training labels' spread, in one pass over the virtual rows
     feats, labels_u, labels_g, per_theta, state_spread = _Moments(), _Moments(), _Moments(), _Moments(), _Moments()
     for i in range(0, len(samples), STATS_CHUNK_ROWS):
         chunk = np.arange(i, min(i + STATS_CHUNK_ROWS, len(samples)))
-        f, r, g = features_and_labels(chunk)
+        _, f, r, g = features_and_labels(chunk)
         feats.add(f)
         labels_u.add(r.reshape(-1, 1))
         labels_g.add(g)
@@ -607,14 +608,13 @@ def train(
             return jac_loss(jac / t_j_scale, torch.from_numpy(target))
 
     def action_batch(idx: np.ndarray) -> tuple[np.ndarray, ...]:
-        f, r, g = features_and_labels(idx)
+        x, f, r, g = features_and_labels(idx)
         if not sobolev:
             return inputs(f), targets(r, g)[0]
-        x = samples.rows(idx)[0]
         return inputs(f), targets(r, g)[0], x, jacobian_targets(samples.jacobians(idx))
 
     def sensitivity_batch(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        f, r, g = features_and_labels(idx)
+        _, f, r, g = features_and_labels(idx)
         return inputs(f), targets(r, g)[1]
 
     x_va = data.states[va]
