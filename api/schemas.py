@@ -520,7 +520,11 @@ class StudyCreate(Strict):
     )
     noise_min: float = Field(1e-6, gt=0, le=10, description="lower bound of the GP's noise variance")
     noise_max: float = Field(
-        0.1, gt=0, le=10, description="upper bound of the GP's noise variance (standardised rewards), above noise_min"
+        0.1,
+        gt=0,
+        le=10,
+        validate_default=True,  # the default must lie above a given noise_min too
+        description="upper bound of the GP's noise variance (standardised rewards), above noise_min",
     )
     n_init: Bounded(0, 64) = Field(
         4, description="points of a Sobol design in the initial region, right after the initial point, before the GP"

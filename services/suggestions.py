@@ -118,7 +118,7 @@ class SuggestionCache:
                 if cached is not None and cached[0] == study.version and len(cached[1]) >= k:
                     return cached[1][:k]
                 # queued or under way: the background computes for the newest version it reads
-                coming = study.id in self._dirty or study.id in self._running
+                coming = not self._stop and (study.id in self._dirty or study.id in self._running)
                 left = deadline - time.monotonic()
                 if not coming or k > self._batch.get(study.id, 1) or left <= 0:
                     return None

@@ -243,6 +243,9 @@ class TuningEngine:
             raise InvalidInputError("robots", f"one ask is for 1 to {MAX_BATCH} robots, not {len(robots)}")
         if len(set(robots)) != len(robots):
             raise InvalidInputError("robots", "a robot is named twice")
+        # wait for a suggestion under way before taking any lock or connection (a TuRBO step
+        # takes seconds; tells and asks of other studies go on meanwhile)
+        self.suggestions.get(self.get_study(study_id), len(robots), wait_s=SUGGESTION_WAIT_S)
         batch, new = self._changing(study_id, lambda: self._ask_once(study_id, client_id, robots))
         if new:
             self.suggestions.changed(study_id, batch=len(new))
@@ -271,7 +274,7 @@ class TuningEngine:
             new = [r for r in robots if r not in mine]
             if new:
                 # an expired lease changed the pending set the cached suggestion was made for
-                xs = None if expired else self.suggestions.get(study, len(new), wait_s=SUGGESTION_WAIT_S)
+                xs = None if expired else self.suggestions.get(study, len(new))
                 if xs is None:
                     xs = suggest(study, self._all_trials(s, study_id), len(new))
                 for j, (robot, x) in enumerate(zip(new, np.clip(np.asarray(xs, dtype=float), 0.0, 1.0), strict=True)):
@@ -350,11 +353,10 @@ class TuningEngine:
         trial.told_seq = study.n_told
         study.n_failed += trial.status == FAILED
         value = float(trial.reward)  # type: ignore[arg-type]
-        if study.best_reward is None or value > study.best_reward:
-            study.best_number, study.best_reward = trial.number, value
-        if study.turbo_state is None:  # a study made before the state was stored with it
-            study.turbo_state = replay([], len(study.parameters), turbo_settings(study)).to_json()
-        state = TurboState.from_json(study.turbo_state)
+        best = study.best_reward
+        if best is None or value > best or (value == best and trial.number < study.best_number):
+            study.best_number, study.best_reward = trial.number, value  # the first trial of equals
+        state = TurboState.from_json(study.turbo_state)  # set when the study was made
         study.turbo_state = update_state(state, turbo_settings(study), value).to_json()
 
     # -- trials told by hand ----------------------------------------------------------------

@@ -27,7 +27,7 @@ def _state_from_trials(engine: TuningEngine, study_id: str) -> dict:
     """What the study's stored state must be, recomputed from every trial."""
     study, trials = engine.get_study(study_id), engine.trials(study_id)
     told = sorted((t for t in trials if t.status in (COMPLETED, FAILED)), key=lambda t: t.told_seq)
-    best = max(told, key=lambda t: t.reward, default=None)
+    best = max(sorted(told, key=lambda t: t.number), key=lambda t: t.reward, default=None)  # first of equals
     return {
         "n_trials": len(trials),
         "numbers": [t.number for t in trials],
@@ -87,6 +87,15 @@ def test_stored_state_equals_what_the_trials_say_after_every_kind_of_change(engi
     expected = _state_from_trials(engine, study.id)
     assert _stored(engine, study.id) == expected
     assert expected["best"][1] == 5.0 and expected["n_abandoned"] == 1 and expected["n_failed"] == 2
+
+
+def test_the_best_of_equal_rewards_is_the_first_trial_whichever_is_told_first(engines):
+    engine = engines[0]
+    study, _ = engine.create_study(SPEC)
+    first, second = engine.ask(study.id, "a"), engine.ask(study.id, "b")
+    engine.tell(study.id, second.number, 0.7, False, None, None)
+    engine.tell(study.id, first.number, 0.7, False, None, None)
+    assert _stored(engine, study.id)["best"] == (first.number, 0.7) == _state_from_trials(engine, study.id)["best"]
 
 
 def test_two_engines_on_one_database_lose_no_update(engines):

@@ -259,3 +259,5 @@ def test_turbo_settings_of_a_study_are_the_requests_and_steer_its_engine(client)
     bad = client.post("/api/v1/studies", json={"system": "cartpole", "noise_min": 0.5, "noise_max": 0.1})
     assert bad.status_code == 422 and "noise_max" in bad.text and "noise_min" in bad.text
     assert client.post("/api/v1/studies", json={"system": "cartpole", "crashes": "ignore"}).status_code == 422
+    above_default = client.post("/api/v1/studies", json={"system": "cartpole", "noise_min": 0.5})
+    assert above_default.status_code == 422 and "noise_max" in above_default.text

@@ -133,8 +133,15 @@ def test_the_compiled_rk4_plant_agrees_with_tight_cvodes_along_the_task(wheelbot
     """The plant every episode runs on (RK4 at 0.5 ms, compiled) against CVODES at rtol 1e-12,
     one control step at a time from the states of an LQR run through the task on a random
     instance, turning and not: within 1e-6 per state (the plugin's stated accuracy)."""
-    from workers.episode import Plant, cvodes_step
+    from workers.episode import Plant, _jit_rk4_substep, cvodes_step
     from workers.systems.wheelbot import CONTROL_PERIOD
+
+    # compiled (not the interpreted fallback), once per process whichever instance asks
+    compiled = _jit_rk4_substep(wheelbot, CONTROL_PERIOD / 12)
+    assert (
+        compiled.name() == "wheelbot_rk4_jit"
+        and _jit_rk4_substep(get_system("wheelbot"), CONTROL_PERIOD / 12) is compiled
+    )
 
     theta = wheelbot.random_instance(np.random.default_rng(4))
     plant = Plant(wheelbot, theta, control_dt=CONTROL_PERIOD)

@@ -3,8 +3,12 @@ as a policy, and the episode runner."""
 
 from __future__ import annotations
 
+import atexit
 import functools
 import logging
+import shutil
+import tempfile
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -22,22 +26,40 @@ Policy = Callable[[np.ndarray], np.ndarray]
 log = logging.getLogger("paampc.episode")
 
 
-@functools.lru_cache(maxsize=32)
+_JIT_STEPS: dict[tuple[type, float], ca.Function] = {}
+_JIT_LOCK = threading.Lock()
+
+
+@functools.cache
+def _jit_directory() -> str:
+    """This process's folder of compiled plant steps (CasADi writes .c/.so there), removed at exit."""
+    path = tempfile.mkdtemp(prefix="paampc-jit-")
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path + "/"
+
+
 def _jit_rk4_substep(system: System, h: float) -> ca.Function:
-    """One RK4 step of h seconds compiled once per process (~0.5 s), else CasADi's VM."""
-    step = rk4_step(system, h, 1)
-    try:
-        return ca.Function(
-            f"{system.name}_rk4_jit",
-            step.sx_in(),
-            step.call(step.sx_in()),
-            step.name_in(),
-            step.name_out(),
-            {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}},
-        )
-    except RuntimeError as exc:  # no C compiler here: the same step, interpreted
-        log.warning("compiling the %s plant failed (%s); it runs interpreted", system.name, exc)
-        return step
+    """One RK4 step of h seconds, compiled once per process and system type (~0.5 s), else
+    interpreted by CasADi's VM (no C compiler)."""
+    key = (type(system), h)
+    with _JIT_LOCK:
+        if key not in _JIT_STEPS:
+            step = rk4_step(system, h, 1)
+            # the folder goes at exit; CasADi's own clean-up would run after that and warn
+            options = {"flags": ["-O2"], "directory": _jit_directory(), "cleanup": False}
+            try:
+                _JIT_STEPS[key] = ca.Function(
+                    f"{system.name}_rk4_jit",
+                    step.sx_in(),
+                    step.call(step.sx_in()),
+                    step.name_in(),
+                    step.name_out(),
+                    {"jit": True, "compiler": "shell", "jit_name": "plant", "jit_cleanup": False, "jit_options": options},
+                )
+            except RuntimeError as exc:  # no C compiler here: the same step, interpreted
+                log.warning("compiling the %s plant failed (%s); it runs interpreted", system.name, exc)
+                _JIT_STEPS[key] = step
+        return _JIT_STEPS[key]
 
 
 def jit_rk4_step(system: System, dt: float, substeps: int) -> ca.Function:
