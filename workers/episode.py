@@ -54,7 +54,13 @@ def _jit_rk4_substep(system: System, h: float) -> ca.Function:
                     step.call(step.sx_in()),
                     step.name_in(),
                     step.name_out(),
-                    {"jit": True, "compiler": "shell", "jit_name": "plant", "jit_cleanup": False, "jit_options": options},
+                    {
+                        "jit": True,
+                        "compiler": "shell",
+                        "jit_name": "plant",
+                        "jit_cleanup": False,
+                        "jit_options": options,
+                    },
                 )
             except RuntimeError as exc:  # no C compiler here: the same step, interpreted
                 log.warning("compiling the %s plant failed (%s); it runs interpreted", system.name, exc)
