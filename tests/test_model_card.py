@@ -83,10 +83,11 @@ def test_shipped_version_1_model_loads_with_its_fields(shipped):
 
 @pytest.mark.parametrize(("state", "theta", "u", "u_nominal", "g"), REFERENCE)
 def test_shipped_model_evaluates_as_before_the_card(shipped, state, theta, u, u_nominal, g):
+    # equal up to rounding: the BLAS kernel numpy picks depends on the CPU, so last bits may differ
     policy = AmpcPolicy(shipped)
-    assert policy(state, theta).tolist() == [u]
-    assert policy.nominal_action(np.array(state)).tolist() == [u_nominal]
-    assert policy.sensitivity(np.array(state)).ravel().tolist() == g
+    assert policy(state, theta).tolist() == pytest.approx([u], rel=1e-12, abs=1e-12)
+    assert policy.nominal_action(np.array(state)).tolist() == pytest.approx([u_nominal], rel=1e-12, abs=1e-12)
+    assert policy.sensitivity(np.array(state)).ravel().tolist() == pytest.approx(g, rel=1e-12, abs=1e-12)
 
 
 def test_shipped_c_source_is_what_the_card_exports(shipped):
