@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import logging
 import math
+import random
 import threading
+import time
 import uuid
 from collections.abc import Callable
 from datetime import timedelta
@@ -52,6 +54,10 @@ MAX_BATCH = 64
 """Most robots one ask may be for (api.schemas.AskIn.q)."""
 WRITE_ATTEMPTS = 8
 """How often a change is run again after another process changed the study in between."""
+RETRY_BACKOFF_S = 0.005
+"""First pause before a change runs again; doubled per attempt and jittered, so that two
+processes that keep colliding on one study fall out of step (without it, 8 attempts ran out
+in CI with six robots on two engines)."""
 SUGGESTION_WAIT_S = 120.0
 """How long an ask waits for the suggestion being computed for the study as it is, rather
 than computing it a second time (one TuRBO step: seconds at 1,000 trials)."""
@@ -96,6 +102,7 @@ class TuningEngine:
                     return change()
             except StaleDataError:
                 log.info("study %s changed in another process; change run again (attempt %d)", study_id, attempt)
+                time.sleep(RETRY_BACKOFF_S * 2 ** (attempt - 1) * random.random())
         raise ConflictError("study", study_id, "busy", f"changed by others {WRITE_ATTEMPTS} times in a row; retry")
 
     @staticmethod
