@@ -143,6 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
     synth.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    view = sub.add_parser(
+        "training-view", help="a compact float32 copy of a dataset's ok rows, only what training reads (to commit)"
+    )
+    view.add_argument("--dataset", type=Path, required=True, help="dataset directory (its committed shards)")
+    view.add_argument("--out", type=Path, required=True, help="the view's directory (new); train on it with --dataset")
+
     tr = sub.add_parser("train", help="train the two networks on a dataset and validate them in closed loop")
     tr.add_argument(
         "--dataset",
@@ -370,6 +376,18 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         f"dataset {out.resolve()}: {progress.samples_done} samples, {progress.accepted} accepted (ok), "
         f"{progress.shards_done} shards"
     )
+    return 0
+
+
+def _cmd_training_view(args: argparse.Namespace) -> int:
+    from services.dataset_store import write_training_view
+
+    if not args.dataset.is_dir():
+        raise InvalidInputError(
+            "--dataset", f"{args.dataset} is not a dataset directory ({_missing_or_file(args.dataset)})"
+        )
+    entry = write_training_view(args.dataset, args.out)
+    print(f"training view {args.out.resolve()}: {entry.n_rows} ok rows, {entry.size_bytes / 1e6:.1f} MB")
     return 0
 
 
@@ -670,6 +688,7 @@ def _exit_status(exc: PaampcError) -> int:
 COMMANDS = {
     "solve": _cmd_solve,
     "synth": _cmd_synth,
+    "training-view": _cmd_training_view,
     "train": _cmd_train,
     "robot-sim": _cmd_robot_sim,
     "token": _cmd_token,

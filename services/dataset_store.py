@@ -84,6 +84,8 @@ class Dataset:
 
     def create_or_verify(self, job_id: str, spec: JobSpec) -> None:
         """Write the dataset's spec, or check that an existing dataset is of the same job."""
+        if self.view_path.exists():
+            raise DatasetError(str(self.root), "is a training view (read-only); synthesise into another directory")
         self.shard_dir.mkdir(parents=True, exist_ok=True)
         self.manifest_dir.mkdir(parents=True, exist_ok=True)
         data = json.dumps({"job_id": job_id, **spec.to_json()}, sort_keys=True, indent=2).encode()
@@ -106,6 +108,10 @@ class Dataset:
         if not self.spec_path.exists():
             raise DatasetError(str(self.root), "is not a paampc dataset (no dataset.json)")
         return json.loads(self.spec_path.read_text())
+
+    @property
+    def view_path(self) -> Path:
+        return self.root / "view.json"
 
     @property
     def cancel_path(self) -> Path:
@@ -199,3 +205,51 @@ def column_matrix(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
     if isinstance(column, pa.ExtensionArray):
         column = column.storage
     return np.asarray(column.flatten(), dtype=float).reshape(len(column), column.type.list_size)
+
+
+TRAINING_COLUMNS = ("x0", "u0", "du0_dtheta", "du0_dx0")
+"""What training reads of a row (besides its status): the state, u*_0, ∂u*_0/∂θ and ∂u*_0/∂x0."""
+
+
+def write_training_view(source: Path, out: Path) -> ManifestEntry:
+    """A compact copy of ``source`` that training reads as it reads the dataset: its committed ok
+    rows, only :data:`TRAINING_COLUMNS`, in float32 (~0.2 kB a wheelbot row against ~40 kB with
+    the trajectories and multipliers), one shard, the source's schema metadata and job spec kept
+    in ``view.json``. Small enough to commit, so that data outlives the machine that made it; the
+    job spec is the command that rebuilds the source. float32 keeps 7 digits, beyond what the
+    labels' solver tolerance (1e-8 on the KKT residual) and the networks resolve."""
+    src, view = Dataset(source), Dataset(out)
+    entries = src.manifest()
+    arrow = src.arrow_dataset(entries)
+    missing = [c for c in TRAINING_COLUMNS if c not in arrow.schema.names]
+    if missing:
+        raise DatasetError(str(source), f"has no {', '.join(missing)} columns (written before schema 2)")
+    if view.root.exists() and any(view.root.iterdir()):
+        raise DatasetError(str(out), "exists and is not empty; a view is written once")
+    meta = json.loads(arrow.schema.metadata[b"paampc"])
+    nx, nu, nt = (len(meta[k]) for k in ("state_names", "input_names", "parameter_names"))
+    shapes = {"x0": [nx], "u0": [nu], "du0_dtheta": [nu, nt], "du0_dx0": [nu, nx]}
+    table = arrow.to_table(columns=["status", *TRAINING_COLUMNS], filter=pads.field("status") == "ok")
+    fields = [table.schema.field("status")] + [
+        pa.field(n, pa.list_(pa.float32(), int(np.prod(shapes[n]))), metadata={"shape": json.dumps(shapes[n])})
+        for n in TRAINING_COLUMNS
+    ]
+    columns = [table.column("status")] + [
+        pa.FixedSizeListArray.from_arrays(
+            pa.array(column_matrix(table.column(n)).ravel(), pa.float32()), f.type.list_size
+        )
+        for n, f in zip(TRAINING_COLUMNS, fields[1:], strict=True)
+    ]
+    compact = pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=arrow.schema.metadata))
+    view.root.mkdir(parents=True, exist_ok=True)
+    summary = {
+        "source": str(source),
+        "source_shards": len(entries),
+        "source_rows": sum(e.n_rows for e in entries.values()),
+        "ok_rows": compact.num_rows,
+        "dtype": "float32",
+        "columns": ["status", *TRAINING_COLUMNS],
+    }
+    spec = src.spec() if src.spec_path.exists() else None
+    _write_exclusive(view.view_path, json.dumps({**summary, "job": spec}, indent=2, sort_keys=True).encode())
+    return view.commit_shard(0, compact, summary)

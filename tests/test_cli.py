@@ -109,6 +109,8 @@ def test_existing_dataset_with_other_arguments_is_refused(tmp_path):
         (["train", "--dataset", "{file}", "--out", "m"], "--dataset: {file} is not a dataset directory (a file)"),
         (["train", "--dataset", "{tmp}", "--out", "{file}"], "--out: {file} is a file, not a directory"),
         (["train", "--dataset", "{tmp}", "--out", "m"], "has no finished shard to train on"),
+        (["training-view", "--dataset", "/nowhere", "--out", "v"], "--dataset: /nowhere is not a dataset directory"),
+        (["training-view", "--dataset", "{tmp}", "--out", "v"], "has no committed shards"),
         (["robot-sim", "--study", "s", "--model", "/nowhere"], "cannot read a model at /nowhere"),
         (["token", "create", "--scope", "admin", "--data-dir", "{file}"], "--data-dir: {file} is a file"),
         (["token", "list", "--data-dir", "{file}"], "--data-dir: {file} is a file"),

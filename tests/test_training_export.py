@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import json
 import subprocess
 from dataclasses import replace
 
@@ -161,6 +162,28 @@ def test_relu_tanh_puts_relu_first_and_tanh_last():
     with pytest.raises(InvalidInputError, match="unknown activation") as err:
         layer_activations("sigmoid", 2)
     assert err.value.field == "activation"
+
+
+def test_a_training_view_trains_as_its_dataset_does_in_float32_and_is_read_only(dataset_dir, tmp_path):
+    """The committed view holds the ok rows' training columns in float32, in shard order, with the
+    source's job spec; loading it gives the dataset's arrays to float32 precision, and it refuses
+    to be written twice or synthesised into."""
+    from services.dataset_store import write_training_view
+
+    data = load_training_data(dataset_dir)
+    entry = write_training_view(dataset_dir, tmp_path / "view")
+    view = load_training_data(tmp_path / "view")
+    assert entry.n_rows == len(data.states) == len(view.states) <= data.n_rows_total
+    for name in ("states", "u0", "g0", "dx0"):
+        ours, theirs = getattr(view, name), getattr(data, name)
+        np.testing.assert_array_equal(ours, theirs.astype(np.float32).astype(float))
+        assert ours.dtype == np.float64
+    stored = json.loads((tmp_path / "view" / "view.json").read_text())
+    assert stored["job"] == Dataset(dataset_dir).spec() and stored["ok_rows"] == entry.n_rows
+    with pytest.raises(DatasetError, match="written once"):
+        write_training_view(dataset_dir, tmp_path / "view")
+    with pytest.raises(DatasetError, match="training view"):
+        Dataset(tmp_path / "view").create_or_verify("again", JobSpec("cartpole", 80, shard_size=40))
 
 
 def test_bad_training_inputs(tmp_path):
