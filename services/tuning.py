@@ -26,7 +26,7 @@ from datetime import timedelta
 from typing import TypeVar
 
 import numpy as np
-from sqlalchemy import Row, func, select
+from sqlalchemy import Row, func, select, update
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.exc import StaleDataError
 
@@ -277,7 +277,11 @@ class TuningEngine:
                 )
             }
             for t in mine.values():
-                t.leased_until = lease_until
+                # guarded: the renewal alone leaves the study row (its version) untouched, so a
+                # trial another process abandoned meanwhile must not be renewed back to life
+                renewal = update(TrialRow).where(TrialRow.id == t.id, TrialRow.status == PENDING)
+                if s.execute(renewal.values(leased_until=lease_until)).rowcount != 1:
+                    raise StaleDataError(f"trial {t.number} of study {study_id} left pending in another process")
             new = [r for r in robots if r not in mine]
             if new:
                 # an expired lease changed the pending set the cached suggestion was made for
