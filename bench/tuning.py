@@ -103,13 +103,16 @@ def http_latencies(n: int, system: str = "cartpole", rounds: int = 8) -> dict[st
             sid = c.post(f"{base}/studies", json={"seed": 0, "system": system}).json()["id"]
             _seed_study(service, sid, n)
             service.tuning.suggestions.changed(sid)  # as after the last of those tells
-            warm_ask, cold_ask, tells, gets = [], [], [], []
+            warm_ask, cold_ask, tells, gets, pages = [], [], [], [], []
             idle = lambda: service.tuning.wait_idle(timeout=900)  # noqa: E731
             for i in range(rounds):
                 idle()  # the robot ran its last episode meanwhile: the next θ is ready
                 t0 = time.perf_counter()
                 c.get(f"{base}/studies/{sid}").raise_for_status()
                 gets.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                c.get(f"{base}/studies/{sid}/trials", params={"limit": 50}).raise_for_status()
+                pages.append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 trial = c.post(f"{base}/studies/{sid}/ask", json={"client_id": "r"}).json()
                 warm_ask.append(time.perf_counter() - t0)
@@ -132,6 +135,7 @@ def http_latencies(n: int, system: str = "cartpole", rounds: int = 8) -> dict[st
         "tell_p50": ms(tells, 50),
         "tell_p99": ms(tells, 99),
         "get_p50": ms(gets, 50),
+        "page_p50": ms(pages, 50),
     }
 
 
@@ -157,7 +161,8 @@ def main() -> None:
                 f"{n:4d} trials: ask p50 {r['ask_p50']:.1f} ms p99 {r['ask_p99']:.1f} ms (precomputed); "
                 f"ask right after a tell p50 {r['cold_ask_p50']:.0f} ms "
                 f"({r['cold_ask_p50'] / 1e3 / step_s[dim, n]:.2f} TuRBO steps); tell p50 {r['tell_p50']:.1f} ms "
-                f"p99 {r['tell_p99']:.1f} ms; GET study p50 {r['get_p50']:.1f} ms",
+                f"p99 {r['tell_p99']:.1f} ms; GET study p50 {r['get_p50']:.1f} ms, "
+                f"a page of 50 trials {r['page_p50']:.1f} ms",
                 flush=True,
             )
     print(

@@ -205,6 +205,14 @@ class TuningEngine:
                 s.execute(select(*self.TRIAL_VIEW).where(TrialRow.study_id == study_id).order_by(TrialRow.number))
             )
 
+    def trial_page(self, study_id: str, limit: int, offset: int) -> tuple[list[Row], int]:
+        """``limit`` trials of the study, newest first, after skipping ``offset``, as rows of
+        :attr:`TRIAL_VIEW`, and how many trials it has (its counter: nothing else is read)."""
+        with self.session() as s:
+            total = self._study(s, study_id).n_trials
+            page = select(*self.TRIAL_VIEW).where(TrialRow.study_id == study_id).order_by(TrialRow.number.desc())
+            return list(s.execute(page.limit(limit).offset(offset))), total
+
     @staticmethod
     def _all_trials(s: Session, study_id: str) -> list[TrialRow]:
         return list(s.scalars(select(TrialRow).where(TrialRow.study_id == study_id).order_by(TrialRow.number)))

@@ -215,6 +215,13 @@ def test_http_ask_tell_and_errors(client):
     assert res.status_code == 422 and res.json()["errors"][0]["field"] == "parameters.mass"
     got = client.get(f"/api/v1/studies/{sid}").json()
     assert got["best"]["reward"] == 0.7 and got["trials"][0]["status"] == "completed"
+    second = client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "other"}).json()
+    page = client.get(f"/api/v1/studies/{sid}/trials", params={"limit": 1}).json()
+    assert (page["total"], [t["trial_id"] for t in page["items"]]) == (2, [second["trial_id"]])  # newest first
+    older = client.get(f"/api/v1/studies/{sid}/trials", params={"limit": 1, "offset": 1}).json()["items"]
+    assert older == [got["trials"][0]]
+    assert client.get("/api/v1/studies/nope/trials").status_code == 404
+    assert client.get(f"/api/v1/studies/{sid}/trials", params={"limit": 0}).status_code == 422
     csv_text = client.get(f"/api/v1/studies/{sid}/trials.csv").text
     assert csv_text.splitlines()[0].startswith("trial_id,status,reward,client_id,m_add")
     assert client.post(f"/api/v1/studies/{sid}/close").json()["state"] == "closed"

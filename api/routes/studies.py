@@ -213,6 +213,14 @@ def close_study(study_id: Id, eng: Engine) -> StudyOut:
     return study_out(eng, eng.close_study(study_id))
 
 
+@router.get("/{study_id}/trials", response_model=Page[TrialOut], responses=problems(404))
+def list_trials(study_id: Id, eng: Engine, limit: Limit = 50, offset: Offset = 0) -> Page[TrialOut]:
+    """The study's trials, newest first, a page at a time: an answer of bounded size, where
+    ``GET /studies/{id}`` carries every trial (562 kB at 1,000 trials of a wheelbot study)."""
+    rows, total = eng.trial_page(study_id, limit, offset)
+    return Page(items=[trial_out(t) for t in rows], total=total, limit=limit, offset=offset)
+
+
 @router.get(
     "/{study_id}/trials.csv",
     response_class=PlainTextResponse,
