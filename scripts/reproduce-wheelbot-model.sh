@@ -1,17 +1,22 @@
 #!/usr/bin/env bash
-# Rebuilds models/wheelbot from nothing: the expert (the receding-horizon MPC, told θ_nom) run
-# through the wheelbot's whole 22 s task on nominal and random plants with the robot's noise,
-# every 20 ms a sample continued from the one before, then the training (Sobolev weight 0.1) and
-# the closed-loop validation on 100 random instances. Every sample depends only on (seed, sample
-# index, shard size), so these commands reproduce the same rows. Measured on a 2-core machine:
-# 22 minutes of synthesis (0.48 core-hours of shard tasks), 3 minutes of training and about
-# 5 of validation (models/wheelbot/README.md).
+# Rebuilds models/wheelbot from nothing. Two datasets of the expert (the receding-horizon MPC,
+# told θ_nom) through the wheelbot's task with the robot's noise, every 20 ms a sample continued
+# from the one before: three whole 22 s episodes (seed 21), and short episodes of 2.4 s from
+# just before one of the task's yaw steps, each on its own plant (a random instance, or the
+# nominal one with probability 1/4; seed 22). Then the training and the closed-loop validation
+# on 100 random instances. Every sample depends only on (seed, sample index, shard size), so these
+# commands reproduce the same rows as the training views in data/wheelbot/ (which
+# scripts/train-wheelbot-from-views.sh trains on in minutes). Measured on a 2-core machine:
+# models/wheelbot/README.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-venv.sh
 export OMP_NUM_THREADS=1 # one BLAS thread per process: the workers already use every core
 D=${PAAMPC_DATA:-./paampc-data}/datasets
+TURN_SAMPLES=${TURN_SAMPLES:-5280}
 .venv/bin/paampc synth --system wheelbot --sampling task --rollout-steps 1100 --shard-size 1100 \
     --workers 2 --check-fraction 0.02 --no-progress --samples 3300 --seed 21 --out "$D/wheelbot-task"
-.venv/bin/paampc train --dataset "$D/wheelbot-task" --out "${OUT:-models/wheelbot}" --sobolev-weight 0.1 \
-    --epochs 200 --patience 30 --batch-size 128 --instances 100
+.venv/bin/paampc synth --system wheelbot --sampling task --rollout-steps 120 --shard-size 480 \
+    --workers 2 --check-fraction 0.02 --no-progress --samples "$TURN_SAMPLES" --seed 22 --out "$D/wheelbot-turns"
+.venv/bin/paampc train --dataset "$D/wheelbot-task" --dataset "$D/wheelbot-turns" --out "${OUT:-models/wheelbot}" \
+    --seed 1 --sobolev-weight 0.1 --epochs 200 --patience 30 --batch-size 128 --instances 100
