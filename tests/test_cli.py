@@ -187,18 +187,23 @@ def test_a_refusal_of_the_service_shows_its_error_body(service_url, tmp_path):
 
 
 def test_ctrl_c_exits_130_without_a_traceback(tmp_path):
-    # robot-sim retries a refused connection for seconds: Ctrl-C lands in that wait
-    url = f"http://127.0.0.1:{closed_port()}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "api.cli", "robot-sim", "--study", "s", "--url", url],
-        cwd=tmp_path,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    time.sleep(4)
-    assert proc.poll() is None, "robot-sim ended before Ctrl-C"
-    proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=60)
+    # a service that takes the connection and never answers: robot-sim waits for its answer (30 s
+    # timeout, then retries), so Ctrl-C lands in that wait however slowly it started (a refused
+    # connection's retries end after a random 1-13 s: the test raced them)
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(8)
+        url = f"http://127.0.0.1:{silent.getsockname()[1]}"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "api.cli", "robot-sim", "--study", "s", "--url", url],
+            cwd=tmp_path,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        time.sleep(4)
+        assert proc.poll() is None, "robot-sim ended before Ctrl-C"
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
     assert_fails_with(subprocess.CompletedProcess(proc.args, proc.returncode, "", stderr), 130, "interrupted")
 
 
