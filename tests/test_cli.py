@@ -187,9 +187,9 @@ def test_a_refusal_of_the_service_shows_its_error_body(service_url, tmp_path):
 
 
 def test_ctrl_c_exits_130_without_a_traceback(tmp_path):
-    # a service that takes the connection and never answers: robot-sim waits for its answer (30 s
-    # timeout, then retries), so Ctrl-C lands in that wait however slowly it started (a refused
-    # connection's retries end after a random 1-13 s: the test raced them)
+    # a service that takes the connection and never answers: once robot-sim has connected it waits
+    # for the answer (30 s timeout), so Ctrl-C lands in that wait however slowly it started (a
+    # refused connection's retries end after a random 1-13 s, and a fixed sleep raced them)
     with socket.socket() as silent:
         silent.bind(("127.0.0.1", 0))
         silent.listen(8)
@@ -200,10 +200,12 @@ def test_ctrl_c_exits_130_without_a_traceback(tmp_path):
             stderr=subprocess.PIPE,
             text=True,
         )
-        time.sleep(4)
-        assert proc.poll() is None, "robot-sim ended before Ctrl-C"
-        proc.send_signal(signal.SIGINT)
-        _, stderr = proc.communicate(timeout=60)
+        silent.settimeout(120)
+        connection, _ = silent.accept()  # robot-sim is past its start-up, waiting for an answer
+        with connection:
+            assert proc.poll() is None, "robot-sim ended before Ctrl-C"
+            proc.send_signal(signal.SIGINT)
+            _, stderr = proc.communicate(timeout=60)
     assert_fails_with(subprocess.CompletedProcess(proc.args, proc.returncode, "", stderr), 130, "interrupted")
 
 
