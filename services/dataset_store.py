@@ -213,7 +213,7 @@ TRAINING_COLUMNS = ("x0", "u0", "du0_dtheta", "du0_dx0")
 
 def write_training_view(source: Path, out: Path) -> ManifestEntry:
     """A compact copy of ``source`` that training reads as it reads the dataset: its committed ok
-    rows, only :data:`TRAINING_COLUMNS`, in float32 (~0.2 kB a wheelbot row against ~40 kB with
+    rows, only :data:`TRAINING_COLUMNS`, in float32 (~0.3 kB a wheelbot row against ~40 kB with
     the trajectories and multipliers), one shard, the source's schema metadata and job spec kept
     in ``view.json``. Small enough to commit, so that data outlives the machine that made it; the
     job spec is the command that rebuilds the source. float32 keeps 7 digits, beyond what the

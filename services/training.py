@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pyarrow.dataset as pads
 
-from services.dataset_store import Dataset, column_matrix
+from services.dataset_store import TRAINING_COLUMNS, Dataset, column_matrix
 from workers.errors import DatasetError, InvalidInputError
 from workers.model_card import (
     ACTIVATIONS,
@@ -167,7 +167,7 @@ def _load_one(dataset_dir: Path) -> TrainingData:
     # version-1 datasets have no flat first-step columns: the first step leads each row of the
     # trajectories (row-major (N, nu) and (N, nu, n_theta)), so its first nu and nu·n_theta values
     flat = "u0" in arrow.schema.names
-    columns = ["x0", "u0", "du0_dtheta", "du0_dx0"] if flat else ["x0", "u_opt", "du_dtheta"]
+    columns = list(TRAINING_COLUMNS) if flat else ["x0", "u_opt", "du_dtheta"]
     ok = pads.field("status") == "ok"
     n_ok = arrow.count_rows(filter=ok)
     states, u, g = np.empty((n_ok, nx)), np.empty((n_ok, nu)), np.empty((n_ok, nu * nt))
