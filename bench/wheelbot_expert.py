@@ -3,22 +3,26 @@
 nominal plant and on random plant instances; every figure is read against the expert's.
 
 Controllers: the MPC (workers.episode.MpcPolicy at IPOPT tol 1e-6, every OCP interval of 20 ms)
-told θ_nom; the deployed LQR (reference §5.2 gains) every 6 ms; each --model at its card's
-period and structure, told θ_nom and the instance's true θ. Per episode: the bounded reward
+told θ_nom (with --expert-told nom,true also the instance's true θ: the expert's own adaptation,
+the most a G̃ that imitates it can bring); the deployed LQR (reference §5.2 gains) every 6 ms;
+each --model at its card's period and structure, told θ_nom and θ_nom + f (θ_true − θ_nom) for
+each --fractions f (1: the true θ). Per episode: the bounded reward
 (−1 on a crash), the paper's R, crash, time upright [s], max |ω_R| [rad/s], max |roll|, |pitch|
 [rad], settled yaw error [rad]; then the means over the instances and the ratios to the expert
-on the plants it ran. The MPC costs ~70 ms per step on the nominal plant and up to ~340 ms on a
+on the plants it ran, and each told θ's gain over θ_nom paired per instance with a bootstrap
+interval. The MPC costs ~70 ms per step on the nominal plant and up to ~340 ms on a
 random instance whose turn spins the reaction wheel up (measured on 2 shared cores), so ~1.5 min
 for a nominal and ~6 min for a random 22 s episode: size --expert-instances to the time at hand
 (the defaults, 10 instances and the expert on 2 of them, take ~15–20 min).
 
     nice -n 10 .venv/bin/python bench/wheelbot_expert.py [--instances 10] [--expert-instances 2]
-        [--model DIR ...] [--seed 0] [--duration 22]
+        [--model DIR ...] [--seed 0] [--duration 22] [--expert-told nom,true] [--fractions 0.25,0.5,1]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
 import time
 import warnings
@@ -34,6 +38,10 @@ from workers.ocp import ParametricOcp
 from workers.policy import AmpcPolicy
 from workers.systems import get_system
 from workers.systems.wheelbot import CONTROL_PERIOD
+
+_spec = importlib.util.spec_from_file_location("simulation_study", Path(__file__).with_name("simulation_study.py"))
+study = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(study)  # type: ignore[union-attr]
 
 EXPERT_TOL = 1e-6
 """IPOPT tol of the expert in closed loop: the sensitivities' 1e-10 buys nothing for u*_0 here."""
@@ -115,6 +123,10 @@ def _summary(rows: list[Row]) -> str:
     )
 
 
+def _told_label(fraction: float) -> str:
+    return "true" if fraction == 1 else f"f={fraction:g}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--instances", type=int, default=10, help="random plant instances for the LQR and the models")
@@ -122,7 +134,21 @@ def main() -> None:
     ap.add_argument("--model", type=Path, action="append", default=[], help="a wheelbot model directory (repeatable)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random instances")
     ap.add_argument("--duration", type=float, default=None, help="episode length [s]; default the task's 22 s")
+    ap.add_argument(
+        "--expert-told",
+        default="nom",
+        choices=("nom", "nom,true"),
+        help="θ the MPC is told on the random instances: nom, or both (its own adaptation, the ceiling of G̃'s)",
+    )
+    ap.add_argument(
+        "--fractions",
+        default="1",
+        help="comma-separated f: the models are also told θ_nom + f (θ_true − θ_nom) (1 = the true θ)",
+    )
     args = ap.parse_args()
+    fractions = [float(f) for f in args.fractions.split(",")]
+    if any(not 0 < f <= 1 for f in fractions):
+        ap.error("--fractions: each f must be in (0, 1]")
     warnings.filterwarnings("ignore")
     system = get_system("wheelbot")
     duration = args.duration or system.task().duration_s
@@ -140,11 +166,13 @@ def main() -> None:
     ocp = ParametricOcp(system, replace(system.ocp_settings, ipopt_tol=EXPERT_TOL))
     results: dict[str, list[Row]] = {}
     fallbacks = []
-    for name, theta in plants[:n_expert]:
-        mpc = MpcPolicy(ocp)
-        row = _episode("expert (MPC, 20 ms)", name, "nom", Plant(system, theta, ocp.settings.dt), mpc, duration)
-        results.setdefault("expert", []).append(row)
-        fallbacks.append(mpc.fallbacks)
+    expert_told = args.expert_told.split(",")
+    for told in expert_told:
+        for name, theta in plants[:n_expert]:
+            mpc = MpcPolicy(ocp, theta if told == "true" else None)
+            row = _episode("expert (MPC, 20 ms)", name, told, Plant(system, theta, ocp.settings.dt), mpc, duration)
+            results.setdefault("expert" if told == "nom" else "expert|true", []).append(row)
+            fallbacks.append(mpc.fallbacks)
     for name, theta in plants:
         plant = Plant(system, theta, CONTROL_PERIOD)
         results.setdefault("lqr", []).append(
@@ -155,7 +183,10 @@ def main() -> None:
         label = f"{Path(path).name} ({card.structure.kind})"
         for name, theta in plants:
             plant = Plant(system, theta, card.control_dt)
-            for told, th in (("nom", None), ("true", plant.theta)):
+            told_as = [("nom", None)] + [
+                (_told_label(f), system.theta_nominal + f * (plant.theta - system.theta_nominal)) for f in fractions
+            ]
+            for told, th in told_as:
                 row = _episode(label, name, told, plant, lambda s, th=th, pol=policy: pol(s, th), duration)
                 results.setdefault(f"{path}|{told}", []).append(row)
 
@@ -165,6 +196,21 @@ def main() -> None:
     print("\n-- summaries (nominal plant + instances) --")
     for key, rows in results.items():
         print(f"{key:<40} {_summary(rows)}")
+    print("\n-- adaptation: told θ minus told θ_nom, paired per random instance (mean, bootstrap 95 %) --")
+    for key, rows in results.items():
+        base_key = "expert" if key == "expert|true" else key.rsplit("|", 1)[0] + "|nom"
+        if key == base_key or base_key not in results or "|" not in key:
+            continue
+        base = results[base_key]
+        n = min(len(rows), len(base))
+        # the nominal plant (row 0) is told θ_nom either way
+        gain = np.array([rows[i].reward - base[i].reward for i in range(1, n)])
+        if len(gain):
+            lo, hi = study.paired_bootstrap(gain, rng)
+            print(
+                f"{key:<40} {gain.mean():+7.3f} [{lo:+.3f}, {hi:+.3f}] over {len(gain)} instances, "
+                f"ahead on {int(np.sum(gain > 0))}, behind on {int(np.sum(gain < 0))}"
+            )
     print("\n-- ratios to the expert on the plants it ran (reward: expert / controller, 1 = as good; upright) --")
     expert = results["expert"]
     e_reward = np.mean([r.reward for r in expert])
