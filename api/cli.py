@@ -138,6 +138,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="closed_loop, policy: solve each later sample of a run from the one before (task always does)",
     )
+    synth.add_argument(
+        "--bound-residual",
+        action="store_true",
+        help="plan every input within the robot's clip around its feedback (OcpSettings.bound_residual; wheelbot)",
+    )
     synth.add_argument("--region-lower", type=_floats, help="lower corner of the sampling box")
     synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
     synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
@@ -352,6 +357,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         rollout_steps=args.rollout_steps,
         warm_start=args.warm_start,
         policy_model=None if args.policy_model is None else str(Path(args.policy_model).resolve()),
+        solver_options=(("bound_residual", True),) if args.bound_residual else (),
     )
     spec.validate()
     job_id = out.resolve().name

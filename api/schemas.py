@@ -96,8 +96,13 @@ class SolverOptions(Strict):
     starts: Bounded(1, 32) | None = Field(None, description="maximum starts of the multi-start")
     max_iter: Bounded(5, 5000) | None = Field(None, description="IPOPT iterations per start")
     ipopt_tol: float | None = Field(None, ge=1e-14, le=1e-6, description="IPOPT tol")
+    bound_residual: bool | None = Field(
+        None,
+        description="plan every input within the robot's clip around its feedback, |u_k + K x_k| ≤ residual limit "
+        "(systems with an lqr_residual policy structure; else 422)",
+    )
 
-    def overrides(self) -> dict[str, float]:
+    def overrides(self) -> dict[str, float | bool]:
         return {k: v for k, v in self.model_dump().items() if v is not None}
 
 
@@ -235,7 +240,9 @@ class JobOut(BaseModel):
     warm_start: bool
     priority: int
     region: Region | None = Field(description="the sampling box; None: the system's")
-    options: dict[str, float] = Field(description="the solver overrides the job runs with (SolverOptions' names)")
+    options: dict[str, bool | float] = Field(
+        description="the solver overrides the job runs with (SolverOptions' names)"
+    )
     error: str | None = Field(description="why the job failed")
     cancel_requested: bool
     created_at: datetime

@@ -81,6 +81,7 @@ def test_idempotent_submission(client):
         ({**SMALL, "region": {"lower": [0, 0], "upper": [1, 1]}}, "", "region needs 4 values"),
         ({**SMALL, "options": {"warp_drive": 1}}, "options.warp_drive", "Extra inputs"),
         ({**SMALL, "options": {"max_iter": 1}}, "options.max_iter", "greater than or equal"),
+        ({**SMALL, "options": {"bound_residual": True}}, "options.bound_residual", "lqr_residual"),
         ({**SMALL, "check_fraction": 2}, "check_fraction", "less than or equal"),
         ({**SMALL, "colour": "red"}, "colour", "Extra inputs"),
     ],

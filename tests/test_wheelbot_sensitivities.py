@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from workers.errors import InvalidInputError
 from workers.ocp import ParametricOcp
 from workers.sample import FD_TOLERANCE, SampleStatus, solve_sample
 from workers.sensitivity import compute_sensitivities, finite_difference_check, finite_difference_check_x0
@@ -85,3 +88,29 @@ def test_mirror_images_solve_to_mirrored_inputs_and_sensitivities(wheelbot, ocp)
     moved = x.copy()
     moved[wheelbot.free_states[0]] += 2.0
     np.testing.assert_allclose(solve_sample(ocp, moved, seed=0).u_opt[0], base.u_opt[0], atol=1e-7)
+
+
+def test_the_residual_band_ocp_plans_within_the_robots_clip_and_its_sensitivities_hold(wheelbot, ocp):
+    """``bound_residual``: every predicted u_k lies within ±0.1 N·m of the deployed LQR's −K x_k,
+    where the unbounded expert asks for more (the start of a turn), and ∂u*/∂θ, ∂u*/∂x0 of the
+    banded optimum still match re-solves."""
+    x = np.array([-1.2, 0.1, -0.08, 0.3, 0.2, -0.4, 0.5, 0.0, 3.0, -40.0])
+    gain = wheelbot.policy_structure.gain_matrix(wheelbot.nx)
+    free = solve_sample(ocp, x, seed=0)
+    assert free.status is SampleStatus.OK
+    assert np.max(np.abs(free.u_opt + free.x_opt[:-1] @ gain.T)) > 0.15  # measured: 0.17
+    banded_ocp = ParametricOcp(wheelbot, replace(wheelbot.ocp_settings, bound_residual=True))
+    banded = solve_sample(banded_ocp, x, seed=0, check_fd=True)
+    assert banded.status is SampleStatus.OK, banded.ipopt_status
+    residual = banded.u_opt + banded.x_opt[:-1] @ gain.T
+    assert np.max(np.abs(residual)) <= 0.1 + 1e-6
+    assert banded.cost > free.cost  # the band binds: a smaller feasible set
+    assert banded.fd_checked and banded.fd_max_rel_error <= FD_TOLERANCE  # measured: 5e-5
+    assert banded.fd_x0_max_rel_error <= FD_TOLERANCE  # measured: 2e-6
+
+
+def test_the_residual_band_needs_an_lqr_residual_structure():
+    cartpole = get_system("cartpole")
+    with pytest.raises(InvalidInputError) as err:
+        ParametricOcp(cartpole, replace(cartpole.ocp_settings, bound_residual=True))
+    assert err.value.field == "options.bound_residual"

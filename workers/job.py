@@ -12,6 +12,7 @@ import numpy as np
 
 from workers.errors import InvalidInputError
 from workers.model_card import load_model_card
+from workers.ocp import residual_band
 from workers.systems import get_system
 from workers.systems.base import SamplingRegion, System
 
@@ -57,7 +58,7 @@ class JobSpec:
     by one interval, and by the multi-start only where that fails (task sampling always does). Much
     cheaper where solves are dear (the wheelbot); where the OCP has several local optima (the
     cartpole's swing-up) a run keeps to the branch it is on, which the checks count."""
-    solver_options: tuple[tuple[str, float], ...] = ()
+    solver_options: tuple[tuple[str, float | bool], ...] = ()
     """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs (JSON and
     REST: ``options``, a mapping)."""
 
@@ -88,6 +89,8 @@ class JobSpec:
         unknown = sorted(set(dict(self.solver_options)) - set(system.ocp_settings.as_dict()))
         if unknown:
             raise InvalidInputError("options", f"unknown solver options: {', '.join(unknown)}")
+        if dict(self.solver_options).get("bound_residual"):
+            residual_band(system)
         if self.policy_model is not None:
             load_model_card(self.policy_model, self.system, field="policy_model")
 

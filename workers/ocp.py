@@ -17,6 +17,7 @@ import casadi as ca
 import numpy as np
 
 from workers.errors import InvalidInputError
+from workers.model_card import LqrResidualStructure
 from workers.systems.base import OcpSettings, System
 
 INTEGRATORS = ("rk4", "collocation")
@@ -153,6 +154,15 @@ class VariableLayout:
         return np.concatenate(blocks if c is None else [*blocks, np.ravel(c)])
 
 
+def residual_band(system: System) -> tuple[np.ndarray, np.ndarray]:
+    """(K (nu, nx), residual limit (nu,)) of the system's ``lqr_residual`` policy structure: the
+    band |u − (−K x)| ≤ limit of :attr:`OcpSettings.bound_residual`."""
+    structure = system.policy_structure
+    if not isinstance(structure, LqrResidualStructure):
+        raise InvalidInputError("options.bound_residual", "needs a system whose policy structure is lqr_residual")
+    return structure.gain_matrix(system.nx), np.asarray(structure.residual_limit, dtype=float)
+
+
 class ParametricOcp:
     """The NLP  min_w f(w, p)  s.t.  lbg ≤ g(w, p) ≤ ubg,  lbw ≤ w ≤ ubw  for one system.
 
@@ -221,6 +231,13 @@ class ParametricOcp:
                 limits[-1] = lim.terminal_limit
             ubg += [limits] * 2
             cost += st.slack_l1 * ca.sum1(sj) + st.slack_l2 * ca.sumsqr(sj)
+
+        if st.bound_residual:
+            # linear rows u_k + K x_k = r_k, one per node 0..N−1 (node 0: x_0 = p fixes u_fb)
+            gain, limit = residual_band(sys)
+            g.append(ca.vec(u + ca.mtimes(gain, x[:, :n])))
+            lbg.append(np.tile(-limit, n))
+            ubg.append(np.tile(limit, n))
 
         self.w_sym, self.p_sym = w, p
         self.f_expr, self.g_expr = cost, ca.vertcat(*g)

@@ -80,6 +80,7 @@ def create_job(
     """Queue a synthesis job. With an ``Idempotency-Key`` a repeat returns the first job (200), the
     key with another body 409; an unknown policy_model_id 404."""
     spec = body.to_spec(service.policy_model_path(body.policy_model_id, body.system))
+    spec.validate()  # what only the system can tell (e.g. a solver option it does not support): 422 before queueing
     job, created = service.jobs.create_job(spec, str(service.store_root), idempotency_key, body.priority)
     if not created:
         response.status_code = 200

@@ -105,6 +105,11 @@ class OcpSettings:
     once ``min_agreeing`` starts agree on the best cost, the remaining starts are skipped."""
     min_agreeing: int = 2
     """Number of starts that must find the best cost before multi-start stops early."""
+    bound_residual: bool = False
+    """Constrain every predicted input to the band the robot can apply around its feedback:
+    |u_k − u_fb(x_k)| ≤ residual_limit for the system's ``lqr_residual`` policy structure (the OCP
+    over r_k = u_k − u_fb(x_k), the LQR inside the prediction), so that u*_0 − u_fb(x_0) and its
+    sensitivities are exactly what the structure's clipped correction can reproduce."""
 
     def as_dict(self) -> dict[str, float | int]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
