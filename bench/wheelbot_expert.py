@@ -4,7 +4,8 @@ nominal plant and on random plant instances; every figure is read against the ex
 
 Controllers: the MPC (workers.episode.MpcPolicy at IPOPT tol 1e-6, every OCP interval of 20 ms)
 told θ_nom (with --expert-told nom,true also the instance's true θ: the expert's own adaptation,
-the most a G̃ that imitates it can bring); the deployed LQR (reference §5.2 gains) every 6 ms;
+the most a G̃ that imitates it can bring; with --experts banded the expert whose OCP keeps
+every input within the robot's ±0.1 N·m clip around its LQR); the deployed LQR (reference §5.2 gains) every 6 ms;
 each --model at its card's period and structure, told θ_nom and θ_nom + f (θ_true − θ_nom) for
 each --fractions f (1: the true θ). Per episode: the bounded reward
 (−1 on a crash), the paper's R, crash, time upright [s], max |ω_R| [rad/s], max |roll|, |pitch|
@@ -17,6 +18,7 @@ for a nominal and ~6 min for a random 22 s episode: size --expert-instances to t
 
     nice -n 10 .venv/bin/python bench/wheelbot_expert.py [--instances 10] [--expert-instances 2]
         [--model DIR ...] [--seed 0] [--duration 22] [--expert-told nom,true] [--fractions 0.25,0.5,1]
+        [--experts plain,banded]
 """
 
 from __future__ import annotations
@@ -145,6 +147,12 @@ def main() -> None:
         default="1",
         help="comma-separated f: the models are also told θ_nom + f (θ_true − θ_nom) (1 = the true θ)",
     )
+    ap.add_argument(
+        "--experts",
+        default="plain",
+        choices=("plain", "banded", "plain,banded"),
+        help="banded: the expert whose OCP plans within the robot's clip around its LQR (OcpSettings.bound_residual)",
+    )
     args = ap.parse_args()
     fractions = [float(f) for f in args.fractions.split(",")]
     if any(not 0 < f <= 1 for f in fractions):
@@ -163,16 +171,18 @@ def main() -> None:
         f"the expert on the nominal plant + {n_expert - 1} =="
     )
 
-    ocp = ParametricOcp(system, replace(system.ocp_settings, ipopt_tol=EXPERT_TOL))
     results: dict[str, list[Row]] = {}
     fallbacks = []
-    expert_told = args.expert_told.split(",")
-    for told in expert_told:
-        for name, theta in plants[:n_expert]:
-            mpc = MpcPolicy(ocp, theta if told == "true" else None)
-            row = _episode("expert (MPC, 20 ms)", name, told, Plant(system, theta, ocp.settings.dt), mpc, duration)
-            results.setdefault("expert" if told == "nom" else "expert|true", []).append(row)
-            fallbacks.append(mpc.fallbacks)
+    experts = {"plain": ("expert", "expert (MPC, 20 ms)", False)}
+    experts["banded"] = ("banded expert", "banded expert (MPC, 20 ms)", True)
+    for key, label, banded in (experts[e] for e in args.experts.split(",")):
+        ocp = ParametricOcp(system, replace(system.ocp_settings, ipopt_tol=EXPERT_TOL, bound_residual=banded))
+        for told in args.expert_told.split(","):
+            for name, theta in plants[:n_expert]:
+                mpc = MpcPolicy(ocp, theta if told == "true" else None)
+                row = _episode(label, name, told, Plant(system, theta, ocp.settings.dt), mpc, duration)
+                results.setdefault(key if told == "nom" else f"{key}|true", []).append(row)
+                fallbacks.append(mpc.fallbacks)
     for name, theta in plants:
         plant = Plant(system, theta, CONTROL_PERIOD)
         results.setdefault("lqr", []).append(
@@ -198,9 +208,10 @@ def main() -> None:
         print(f"{key:<40} {_summary(rows)}")
     print("\n-- adaptation: told θ minus told θ_nom, paired per random instance (mean, bootstrap 95 %) --")
     for key, rows in results.items():
-        base_key = "expert" if key == "expert|true" else key.rsplit("|", 1)[0] + "|nom"
-        if key == base_key or base_key not in results or "|" not in key:
+        if "|" not in key or key.endswith("|nom"):
             continue
+        head = key.rsplit("|", 1)[0]
+        base_key = head if head in results else f"{head}|nom"
         base = results[base_key]
         n = min(len(rows), len(base))
         # the nominal plant (row 0) is told θ_nom either way
@@ -212,11 +223,12 @@ def main() -> None:
                 f"ahead on {int(np.sum(gain > 0))}, behind on {int(np.sum(gain < 0))}"
             )
     print("\n-- ratios to the expert on the plants it ran (reward: expert / controller, 1 = as good; upright) --")
-    expert = results["expert"]
+    # the first expert run, told θ_nom, is the yardstick
+    expert = results[experts[args.experts.split(",")[0]][0]]
     e_reward = np.mean([r.reward for r in expert])
     e_up = np.mean([r.upright_s for r in expert])
     for key, rows in results.items():
-        same = rows[:n_expert] if key != "expert" else rows
+        same = rows[:n_expert]
         reward = np.mean([r.reward for r in same])
         ratio = e_reward / reward if reward != 0 else float("inf")
         print(
