@@ -178,7 +178,8 @@ def main() -> None:
     for key, label, banded in (experts[e] for e in args.experts.split(",")):
         ocp = ParametricOcp(system, replace(system.ocp_settings, ipopt_tol=EXPERT_TOL, bound_residual=banded))
         for told in args.expert_told.split(","):
-            for name, theta in plants[:n_expert]:
+            # on the nominal plant the true θ is θ_nom: told it once
+            for name, theta in plants[:n_expert] if told == "nom" else plants[1:n_expert]:
                 mpc = MpcPolicy(ocp, theta if told == "true" else None)
                 row = _episode(label, name, told, Plant(system, theta, ocp.settings.dt), mpc, duration)
                 results.setdefault(key if told == "nom" else f"{key}|true", []).append(row)
@@ -212,29 +213,25 @@ def main() -> None:
             continue
         head = key.rsplit("|", 1)[0]
         base_key = head if head in results else f"{head}|nom"
-        base = results[base_key]
-        n = min(len(rows), len(base))
-        # the nominal plant (row 0) is told θ_nom either way
-        gain = np.array([rows[i].reward - base[i].reward for i in range(1, n)])
+        base = {r.plant: r.reward for r in results[base_key]}
+        # the nominal plant is told θ_nom either way
+        gain = np.array([r.reward - base[r.plant] for r in rows if r.plant != "nominal" and r.plant in base])
         if len(gain):
             lo, hi = study.paired_bootstrap(gain, rng)
             print(
                 f"{key:<40} {gain.mean():+7.3f} [{lo:+.3f}, {hi:+.3f}] over {len(gain)} instances, "
                 f"ahead on {int(np.sum(gain > 0))}, behind on {int(np.sum(gain < 0))}"
             )
-    print("\n-- ratios to the expert on the plants it ran (reward: expert / controller, 1 = as good; upright) --")
+    print("\n-- ratios to the expert on the plants both ran (reward: expert / controller, 1 = as good; upright) --")
     # the first expert run, told θ_nom, is the yardstick
-    expert = results[experts[args.experts.split(",")[0]][0]]
-    e_reward = np.mean([r.reward for r in expert])
-    e_up = np.mean([r.upright_s for r in expert])
+    expert = {r.plant: r for r in results[experts[args.experts.split(",")[0]][0]]}
     for key, rows in results.items():
-        same = rows[:n_expert]
+        same = [r for r in rows if r.plant in expert]
         reward = np.mean([r.reward for r in same])
+        e_reward = np.mean([expert[r.plant].reward for r in same])
         ratio = e_reward / reward if reward != 0 else float("inf")
-        print(
-            f"{key:<40} reward {reward:7.3f} vs {e_reward:7.3f}: ratio {ratio:5.2f}; "
-            f"upright {np.mean([r.upright_s for r in same]) / e_up:5.2f}"
-        )
+        upright = np.mean([r.upright_s for r in same]) / np.mean([expert[r.plant].upright_s for r in same])
+        print(f"{key:<40} reward {reward:7.3f} vs {e_reward:7.3f}: ratio {ratio:5.2f}; upright {upright:5.2f}")
     print(f"\nwall {time.perf_counter() - t_start:.0f} s")
 
 
