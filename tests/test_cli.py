@@ -82,6 +82,7 @@ def test_solve_json_reports_inputs_sensitivities_and_check(tmp_path):
             "cannot read a model at /nowhere",
         ),
         (["synth", "--samples", "2", "--out", "x", "--rollout-steps", "0"], "positive integer"),
+        (["synth", "--samples", "2", "--out", "x", "--bound-residual"], "options.bound_residual: needs a system"),
         (["train", "--dataset", "d", "--out", "m", "--action-hidden", "64,0"], "layer widths must be positive"),
         (["train", "--dataset", "d", "--out", "m", "--activation", "sigmoid"], "invalid choice"),
     ],
