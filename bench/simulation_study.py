@@ -25,6 +25,7 @@ import argparse
 import csv
 import json
 import os
+import sys
 import time
 import warnings
 from multiprocessing import Pool
@@ -232,8 +233,10 @@ def main() -> None:
     rewards: dict[tuple[int, int, str], list[float]] = {}
     crashes: dict[tuple[int, int, str], list[bool]] = {}
     with Pool(args.workers, initializer=_single_threaded) as pool:
-        for key, ys, crashed in pool.imap_unordered(_run, tasks):
+        for done, (key, ys, crashed) in enumerate(pool.imap_unordered(_run, tasks), start=1):
             rewards[key], crashes[key] = ys, crashed
+            # progress on stderr: a wheelbot study of 100 instances takes an hour
+            print(f"{done}/{len(tasks)} studies done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     wall = time.perf_counter() - t0
     with open(args.out / "rewards.csv", "w", newline="") as fh:
         w = csv.writer(fh)
