@@ -195,8 +195,13 @@ def test_ctrl_c_exits_130_without_a_traceback(tmp_path):
         silent.bind(("127.0.0.1", 0))
         silent.listen(8)
         url = f"http://127.0.0.1:{silent.getsockname()[1]}"
+        # a terminal's Ctrl-C reaches a foreground process whose SIGINT is Python's: started from a
+        # non-interactive shell's background job (CI under nohup … &) the child inherits SIGINT
+        # ignored, and Python keeps it so; the CLI's own main runs after the handler is put back
+        start = "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        start += "from api.cli import main; sys.exit(main())"
         proc = subprocess.Popen(
-            [sys.executable, "-m", "api.cli", "robot-sim", "--study", "s", "--url", url],
+            [sys.executable, "-c", start, "robot-sim", "--study", "s", "--url", url],
             cwd=tmp_path,
             stderr=subprocess.PIPE,
             text=True,
