@@ -193,6 +193,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="also fit Ũ's Jacobian ∂Ũ/∂x to the stored ∂u*_0/∂x0 with this weight (default 0: off)",
     )
+    tr.add_argument(
+        "--sensitivity-smoothness",
+        type=float,
+        default=0.0,
+        help="penalise the slope of G̃'s correction in the state, ∂(G̃Δθ)/∂s for Δθ in the bounds, with this "
+        "weight (default 0: off)",
+    )
     tr.add_argument("--instances", type=int, default=20, help="random plant instances for validation (0: none)")
 
     robot = sub.add_parser("robot-sim", help="a simulated robot (the model's system) that runs episodes for a study")
@@ -413,6 +420,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         "linear_skip": args.linear_skip,
         "structure": args.structure,
         "sobolev_weight": args.sobolev_weight,
+        "sensitivity_smoothness": args.sensitivity_smoothness,
         "epochs": args.epochs,
         "batch_size": args.batch_size,
         "patience": args.patience,

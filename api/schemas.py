@@ -409,6 +409,13 @@ class TrainingCreate(Strict):
         le=1e3,
         description="weight of fitting Ũ's Jacobian ∂Ũ/∂x to the stored ∂u*_0/∂x0 (Sobolev training); 0: off",
     )
+    sensitivity_smoothness: float = Field(
+        TrainingSettings.sensitivity_smoothness,
+        ge=0.0,
+        le=1e3,
+        description="weight of a penalty on ∂(G̃Δθ)/∂s, the slope of G̃'s correction in the state for Δθ in the "
+        "parameter bounds; 0: off",
+    )
     structure: Literal["system", "ampc"] = Field(
         "system",
         description="around the networks: the system's own controller (wheelbot: its deployed LQR plus the networks' "

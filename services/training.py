@@ -75,6 +75,11 @@ class TrainingSettings:
     is also fitted to the stored ∂u*_0/∂x0 (plus the feedback's K around an ``lqr_residual``), in
     Ũ's output scale per training spread of each state (the value loss's units). 0: off; needs
     datasets with du0_dx0 (schema 2 and later)."""
+    sensitivity_smoothness: float = 0.0
+    """Weight of a penalty on the slope of G̃'s correction in the state, ∂(G̃(s)Δθ)/∂s for a
+    Δθ drawn uniformly in the parameter bounds per batch (in Ũ's units, like the Sobolev term),
+    towards 0. Told a θ far from θ_nom, that slope adds to the feedback gain; no label constrains
+    it (the data hold ∂u*/∂θ at θ_nom only). 0: off."""
     augment: bool = True
     """Add the mirror images of the training samples under the system's symmetries
     (:attr:`System.symmetries`; exact labels, free states redrawn). No effect without any."""
@@ -96,6 +101,8 @@ class TrainingSettings:
             raise InvalidInputError("loss", "must be l1.5 or mse")
         if not 0.0 <= self.sobolev_weight <= 1e3:
             raise InvalidInputError("sobolev_weight", "must lie in [0, 1000]")
+        if not 0.0 <= self.sensitivity_smoothness <= 1e3:
+            raise InvalidInputError("sensitivity_smoothness", "must lie in [0, 1000]")
         if self.structure not in STRUCTURE_OPTIONS:
             raise InvalidInputError("structure", f"must be one of {', '.join(STRUCTURE_OPTIONS)}")
 
@@ -128,7 +135,16 @@ def settings_from_options(options: dict) -> TrainingSettings:
         ),
         **{
             k: options.get(k, getattr(base, k))
-            for k in ("epochs", "batch_size", "patience", "loss", "structure", "sobolev_weight", "seed")
+            for k in (
+                "epochs",
+                "batch_size",
+                "patience",
+                "loss",
+                "structure",
+                "sobolev_weight",
+                "sensitivity_smoothness",
+                "seed",
+            )
         },
     )
 
@@ -360,11 +376,12 @@ def _fit(
     on_epoch: Callable[[dict], None] | None,
     sobolev: Callable[..., Any] | None = None,
     sobolev_va: tuple[np.ndarray, ...] = (),
+    sobolev_weight: float = 0.0,
 ):
     """AdamW with a cosine schedule and early stopping over ``n_train`` rows whose (inputs,
     targets, *extra) ``batch`` builds from row indices; returns (best model, history).
-    ``sobolev(model, *extra)``: a loss term added with weight ``st.sobolev_weight`` (and on the
-    validation rows, with ``sobolev_va``), so that early stopping sees it too."""
+    ``sobolev(model, *extra)``: a loss term on the network's slope added with ``sobolev_weight``
+    (and on the validation rows, with ``sobolev_va``), so that early stopping sees it too."""
     import torch
 
     model = _mlp(x_va.shape[1], y_va.shape[1], net_settings)
@@ -384,7 +401,7 @@ def _fit(
             opt.zero_grad()
             loss = loss_fn(model(torch.from_numpy(x)), torch.from_numpy(y))
             if sobolev is not None:
-                loss = loss + st.sobolev_weight * sobolev(model, *extra)
+                loss = loss + sobolev_weight * sobolev(model, *extra)
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
@@ -393,7 +410,7 @@ def _fit(
         with torch.no_grad():
             val = float(loss_fn(model(xv), yv))
         if sobolev is not None:  # needs autograd through the inputs, so outside no_grad
-            val += st.sobolev_weight * float(sobolev(model, *sobolev_va).detach())
+            val += sobolev_weight * float(sobolev(model, *sobolev_va).detach())
         record = {"network": name, "epoch": epoch, "train_loss": total / n_train, "val_loss": val}
         history.append(record)
         if on_epoch:
@@ -586,26 +603,46 @@ def train(
         yg = np.clip((g_flat - g_mean) / g_scale, -st.sensitivity_clip, st.sensitivity_clip)
         return (r - u_mean) / u_scale, yg
 
+    # slopes in the units the networks see: output per Ũ's scale, state per its spread (the
+    # slope's share of Ũ's range across one spread of the state), the value loss's units
+    j_scale = np.asarray(u_scale, float)[:, None] / state_spread.std[None, :]
+    t_mean, t_scale = torch.from_numpy(in_mean), torch.from_numpy(in_scale)
+    t_u_scale, t_j_scale = torch.from_numpy(np.asarray(u_scale, float)), torch.from_numpy(j_scale)
+    jac_loss = _loss(st.loss)
+
+    def input_jacobian(y, xs):
+        """∂y/∂x (B, nu, nx) of outputs y (B, nu) built from states xs, kept differentiable."""
+        rows = [torch.autograd.grad(y[:, j].sum(), xs, create_graph=True)[0] for j in range(nu)]
+        return torch.stack(rows, dim=1)
+
     sobolev_term = None
     if sobolev:
-        import torch
-
-        # ∂r*/∂x in the units the networks see: output per its scale, state per its spread (the
-        # slope's share of Ũ's range across one spread of the state), the value loss's units
-        j_scale = np.asarray(u_scale, float)[:, None] / state_spread.std[None, :]
-        t_mean, t_scale = torch.from_numpy(in_mean), torch.from_numpy(in_scale)
-        t_u_scale, t_j_scale = torch.from_numpy(np.asarray(u_scale, float)), torch.from_numpy(j_scale)
-        jac_loss = _loss(st.loss)
 
         def jacobian_targets(jac: np.ndarray) -> np.ndarray:
             return action_label_jacobian(structure, jac, free) / j_scale
 
         def sobolev_term(model, states: np.ndarray, target: np.ndarray):
             xs = torch.from_numpy(states).requires_grad_(True)
-            y = model(_torch_inputs(xs, angles, t_mean, t_scale))
-            rows = [torch.autograd.grad(y[:, j].sum(), xs, create_graph=True)[0] for j in range(nu)]
-            jac = torch.stack(rows, dim=1) * t_u_scale[None, :, None]
+            jac = input_jacobian(model(_torch_inputs(xs, angles, t_mean, t_scale)), xs) * t_u_scale[None, :, None]
             return jac_loss(jac / t_j_scale, torch.from_numpy(target))
+
+    smoothness_term = None
+    smooth = st.sensitivity_smoothness > 0
+    theta_rng = np.random.default_rng([st.seed, 1])
+    bound = system.theta_bound
+
+    def draw_dtheta(n: int) -> np.ndarray:
+        return theta_rng.uniform(-bound, bound, size=(n, nt))
+
+    if smooth:
+        t_g_scale = torch.from_numpy(np.asarray(g_scale, float))
+
+        def smoothness_term(model, states: np.ndarray, dtheta: np.ndarray):
+            xs = torch.from_numpy(states).requires_grad_(True)
+            g = (model(_torch_inputs(xs, angles, t_mean, t_scale)) * t_g_scale).reshape(-1, nu, nt)
+            correction = (g * torch.from_numpy(dtheta)[:, None, :]).sum(dim=2)  # G̃Δθ, input units
+            jac = input_jacobian(correction, xs)
+            return jac_loss(jac / t_j_scale, torch.zeros_like(jac))
 
     def action_batch(idx: np.ndarray) -> tuple[np.ndarray, ...]:
         x, f, r, g = features_and_labels(idx)
@@ -613,9 +650,11 @@ def train(
             return inputs(f), targets(r, g)[0]
         return inputs(f), targets(r, g)[0], x, jacobian_targets(samples.jacobians(idx))
 
-    def sensitivity_batch(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        _, f, r, g = features_and_labels(idx)
-        return inputs(f), targets(r, g)[1]
+    def sensitivity_batch(idx: np.ndarray) -> tuple[np.ndarray, ...]:
+        x, f, r, g = features_and_labels(idx)
+        if not smooth:
+            return inputs(f), targets(r, g)[1]
+        return inputs(f), targets(r, g)[1], x, draw_dtheta(len(idx))
 
     x_va = data.states[va]
     z_va = inputs(state_features(x_va, angles))
@@ -624,9 +663,32 @@ def train(
     t0 = time.perf_counter()
     sobolev_va = (x_va, jacobian_targets(data.dx0[va])) if sobolev else ()  # type: ignore[index]
     action, hist_u = _fit(
-        st.action, len(samples), action_batch, z_va, yu_va, st, "action", on_epoch, sobolev_term, sobolev_va
+        st.action,
+        len(samples),
+        action_batch,
+        z_va,
+        yu_va,
+        st,
+        "action",
+        on_epoch,
+        sobolev_term,
+        sobolev_va,
+        st.sobolev_weight,
     )
-    sens, hist_g = _fit(st.sensitivity, len(samples), sensitivity_batch, z_va, yg_va, st, "sensitivity", on_epoch)
+    smooth_va = (x_va, draw_dtheta(len(va))) if smooth else ()
+    sens, hist_g = _fit(
+        st.sensitivity,
+        len(samples),
+        sensitivity_batch,
+        z_va,
+        yg_va,
+        st,
+        "sensitivity",
+        on_epoch,
+        smoothness_term,
+        smooth_va,
+        st.sensitivity_smoothness,
+    )
     train_time = time.perf_counter() - t0
 
     card = system_card(

@@ -323,6 +323,36 @@ def test_sobolev_training_fits_the_jacobian_it_is_given():
         train(TrainingData(states, u0, data.g0, data.metadata, 300), TrainingSettings(**nets, sobolev_weight=1.0))
 
 
+def test_sensitivity_smoothness_flattens_the_correction_in_the_state():
+    """The penalty on ∂(G̃Δθ)/∂s: on sensitivity labels that swing with the state, G̃'s
+    correction for Δθ in the bounds has a smaller slope in the state than the same run without."""
+    from services.training import TrainingData
+    from workers.policy import AmpcPolicy
+    from workers.systems import get_system
+
+    wheelbot = get_system("wheelbot")
+    rng = np.random.default_rng(2)
+    lo, hi = np.array(wheelbot.default_region.lower), np.array(wheelbot.default_region.upper)
+    states = rng.uniform(lo / 4, hi / 4, size=(300, 10))
+    u0 = np.array([wheelbot.lqr_input(x) for x in states])
+    swing = np.sin(40.0 * states[:, 1])[:, None, None] / wheelbot.theta_bound[None, None, :]
+    g0 = 0.01 * swing * np.ones((300, 2, 11))
+    data = TrainingData(states, u0, g0, {"system": "wheelbot", "dt": 0.02}, 300)
+    nets = {"action": NetworkSettings((8,)), "sensitivity": NetworkSettings((32, 32), "tanh")}
+
+    def slope(weight: float) -> float:
+        card = train(
+            data, TrainingSettings(**nets, epochs=60, patience=60, batch_size=32, sensitivity_smoothness=weight)
+        ).card
+        policy, dtheta, e = AmpcPolicy(card), wheelbot.theta_bound, 1e-5 * np.eye(10)[1]
+        probe = states[:50]
+        return float(np.mean(np.abs((policy.sensitivity(probe + e) - policy.sensitivity(probe - e)) @ dtheta) / 2e-5))
+
+    assert slope(100.0) < 0.5 * slope(0.0)
+    with pytest.raises(InvalidInputError, match="sensitivity_smoothness"):
+        TrainingSettings(sensitivity_smoothness=-1.0).validate()
+
+
 def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, model):
     from services.training import held_out_metrics
 

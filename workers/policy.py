@@ -77,13 +77,19 @@ class AmpcPolicy:
 
     def nominal_action(self, states: np.ndarray) -> np.ndarray:
         """Ũ(s): (..., nu), input units."""
-        norm = self.card.normalisation
-        return mlp(self.card.action_net, self._z(states)) * norm.u_scale + norm.u_mean
+        return self._action(self._z(states))
 
     def sensitivity(self, states: np.ndarray) -> np.ndarray:
         """G̃(s) ≈ ∂u*/∂θ at θ_nom: (..., nu, n_theta), input units per unit of θ."""
+        return self._sensitivity(self._z(states))
+
+    def _action(self, z: np.ndarray) -> np.ndarray:
         norm = self.card.normalisation
-        g = mlp(self.card.sensitivity_net, self._z(states)) * norm.g_scale + norm.g_mean
+        return mlp(self.card.action_net, z) * norm.u_scale + norm.u_mean
+
+    def _sensitivity(self, z: np.ndarray) -> np.ndarray:
+        norm = self.card.normalisation
+        g = mlp(self.card.sensitivity_net, z) * norm.g_scale + norm.g_mean
         return g.reshape(*g.shape[:-1], self.nu, self.n_theta)
 
     def theta_vector(self, theta: Mapping[str, float] | np.ndarray | None) -> np.ndarray:
@@ -107,7 +113,8 @@ class AmpcPolicy:
         """u for one state (nx,) or a batch (..., nx) at parameters θ (default θ_nom)."""
         state = np.asarray(state, dtype=float)
         dtheta = self.theta_vector(theta) - self.theta_nominal
-        u = self.nominal_action(state) + np.einsum("...ij,j->...i", self.sensitivity(state), dtheta)
+        z = self._z(state)  # both networks see the same features
+        u = self._action(z) + np.einsum("...ij,j->...i", self._sensitivity(z), dtheta)
         structure = self.card.structure
         if not isinstance(structure, LqrResidualStructure):
             return np.clip(u, self.card.u_min, self.card.u_max)
