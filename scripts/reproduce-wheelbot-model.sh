@@ -18,5 +18,9 @@ TURN_SAMPLES=${TURN_SAMPLES:-5280}
     --workers 2 --check-fraction 0.02 --no-progress --samples 3300 --seed 21 --out "$D/wheelbot-task"
 .venv/bin/paampc synth --system wheelbot --sampling task --rollout-steps 120 --shard-size 480 \
     --workers 2 --check-fraction 0.02 --no-progress --samples "$TURN_SAMPLES" --seed 22 --out "$D/wheelbot-turns"
-.venv/bin/paampc train --dataset "$D/wheelbot-task" --dataset "$D/wheelbot-turns" --out "${OUT:-models/wheelbot}" \
-    --seed 1 --sobolev-weight 0.1 --epochs 200 --patience 30 --batch-size 128 --instances 100
+# the model is trained on the float32 training views of the two datasets, as the committed
+# ones in data/wheelbot/ are, so that both routes train on float32 inputs alike
+rm -rf "$D/wheelbot-task-view" "$D/wheelbot-turns-view"
+.venv/bin/paampc training-view --dataset "$D/wheelbot-task" --out "$D/wheelbot-task-view"
+.venv/bin/paampc training-view --dataset "$D/wheelbot-turns" --out "$D/wheelbot-turns-view"
+DATA="$D" OUT="${OUT:-models/wheelbot}" bash scripts/train-wheelbot-from-views.sh
