@@ -19,6 +19,7 @@ from workers.systems.wheelbot import CONTROL_PERIOD, DEPLOYED_STRUCTURE
 MODEL = Path(__file__).resolve().parents[1] / "models" / "wheelbot"
 EXPERT_REWARD = -0.209
 """R_b of the receding-horizon MPC on the nominal plant through the task (README's table)."""
+INSTANCE = 18
 
 
 @pytest.fixture(scope="module")
@@ -46,6 +47,23 @@ def test_the_stored_validation_covers_100_random_instances(policy):
     validation = policy.card.validation
     assert validation["instances_theta_nominal"]["episodes"] == 100
     assert validation["nominal_upright"]["crash_rate"] == 0.0
+    # the adaptation: told the true θ it does better than told θ_nom, and crashes no more often
+    told_true, told_nominal = validation["instances_theta_true"], validation["instances_theta_nominal"]
+    assert told_true["mean_reward"] > told_nominal["mean_reward"]
+    assert told_true["crash_rate"] <= told_nominal["crash_rate"] <= 0.05
+    assert policy.card.settings["sensitivity_smoothness"] > 0  # what the whole step needs (README)
+
+
+def test_told_the_true_theta_it_stays_up_where_told_theta_nominal_it_crashes(policy):
+    """Closed loop, the whole task: a random instance (bench seed 0, #18) on which the policy
+    crashes told θ_nom (6.9 s in) and stays up told the plant's true θ."""
+    system = get_system("wheelbot")
+    rng = np.random.default_rng(0)
+    theta_true = [system.random_instance(rng) for _ in range(INSTANCE + 1)][INSTANCE]
+    plant, task = Plant(system, theta_true, control_dt=policy.card.control_dt), system.task()
+    nominal = task.outcome(task.run(plant, lambda s: policy(s, None)))
+    adapted = task.outcome(task.run(plant, lambda s: policy(s, plant.theta)))
+    assert nominal.crashed and not adapted.crashed
 
 
 def test_onnx_and_c_agree_with_numpy(policy, tmp_path):
