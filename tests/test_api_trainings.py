@@ -49,7 +49,7 @@ def wait_training(client, tid: str, states: set[str], timeout: float = 300.0) ->
 
 
 def test_training_produces_a_model_with_artifacts(client, dataset_id):
-    res = client.post("/api/v1/trainings", json={"dataset_id": dataset_id, **TINY})
+    res = client.post("/api/v1/trainings", json={"dataset_id": dataset_id, **TINY, "sensitivity_smoothness": 0.5})
     assert res.status_code == 201
     row = wait_training(client, res.json()["id"], {"succeeded", "failed"})
     assert row["state"] == "succeeded", row["error"]
@@ -64,6 +64,7 @@ def test_training_produces_a_model_with_artifacts(client, dataset_id):
     assert model["provenance"]["seed"] == 0
     desc = client.get(model["artifacts"]["json"]).json()
     assert AmpcPolicy(card_from_json(desc))([0.0, 3.1, 0.0, 0.0]).shape == (1,)
+    assert desc["settings"]["sensitivity_smoothness"] == 0.5  # the option reaches the training
     assert b"paampc_policy" in client.get(model["artifacts"]["c-source"]).content
     unknown = client.get(f"/api/v1/models/{row['model_id']}/artifacts/tflite")  # formats are an enum
     assert unknown.status_code == 422 and unknown.json()["errors"][0]["field"] == "path.fmt"
@@ -76,6 +77,7 @@ def test_bad_training_requests(client, dataset_id):
         ({"action_hidden": [0]}, "action_hidden.0"),
         ({"activation": "sigmoid"}, "activation"),
         ({"epochs": 0}, "epochs"),
+        ({"sensitivity_smoothness": -1.0}, "sensitivity_smoothness"),
         ({"colour": 1}, "colour"),
     ]:
         res = client.post("/api/v1/trainings", json={"dataset_id": dataset_id, **bad})
