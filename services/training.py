@@ -374,14 +374,15 @@ def _fit(
     st: TrainingSettings,
     name: str,
     on_epoch: Callable[[dict], None] | None,
-    sobolev: Callable[..., Any] | None = None,
-    sobolev_va: tuple[np.ndarray, ...] = (),
-    sobolev_weight: float = 0.0,
+    slope: Callable[..., Any] | None = None,
+    slope_va: tuple[np.ndarray, ...] = (),
+    slope_weight: float = 0.0,
 ):
     """AdamW with a cosine schedule and early stopping over ``n_train`` rows whose (inputs,
     targets, *extra) ``batch`` builds from row indices; returns (best model, history).
-    ``sobolev(model, *extra)``: a loss term on the network's slope added with ``sobolev_weight``
-    (and on the validation rows, with ``sobolev_va``), so that early stopping sees it too."""
+    ``slope(model, *extra)``: a loss term on the network's slope in the state (Ũ's Sobolev term,
+    G̃'s smoothness) added with ``slope_weight`` (and on the validation rows, with ``slope_va``),
+    so that early stopping sees it too."""
     import torch
 
     model = _mlp(x_va.shape[1], y_va.shape[1], net_settings)
@@ -400,8 +401,8 @@ def _fit(
             x, y, *extra = batch(idx)
             opt.zero_grad()
             loss = loss_fn(model(torch.from_numpy(x)), torch.from_numpy(y))
-            if sobolev is not None:
-                loss = loss + sobolev_weight * sobolev(model, *extra)
+            if slope is not None:
+                loss = loss + slope_weight * slope(model, *extra)
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
@@ -409,8 +410,8 @@ def _fit(
         model.eval()
         with torch.no_grad():
             val = float(loss_fn(model(xv), yv))
-        if sobolev is not None:  # needs autograd through the inputs, so outside no_grad
-            val += sobolev_weight * float(sobolev(model, *sobolev_va).detach())
+        if slope is not None:  # needs autograd through the inputs, so outside no_grad
+            val += slope_weight * float(slope(model, *slope_va).detach())
         record = {"network": name, "epoch": epoch, "train_loss": total / n_train, "val_loss": val}
         history.append(record)
         if on_epoch:
@@ -629,10 +630,10 @@ def train(
     smoothness_term = None
     smooth = st.sensitivity_smoothness > 0
     theta_rng = np.random.default_rng([st.seed, 1])
-    bound = system.theta_bound
 
     def draw_dtheta(n: int) -> np.ndarray:
-        return theta_rng.uniform(-bound, bound, size=(n, nt))
+        """Δθ (n, n_theta) uniform in the parameter bounds, for the smoothness term."""
+        return theta_rng.uniform(-system.theta_bound, system.theta_bound, size=(n, nt))
 
     if smooth:
         t_g_scale = torch.from_numpy(np.asarray(g_scale, float))

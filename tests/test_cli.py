@@ -110,6 +110,10 @@ def test_existing_dataset_with_other_arguments_is_refused(tmp_path):
         (["train", "--dataset", "{file}", "--out", "m"], "--dataset: {file} is not a dataset directory (a file)"),
         (["train", "--dataset", "{tmp}", "--out", "{file}"], "--out: {file} is a file, not a directory"),
         (["train", "--dataset", "{tmp}", "--out", "m"], "has no finished shard to train on"),
+        (
+            ["train", "--dataset", "{view}", "--out", "m", "--sensitivity-smoothness", "-1"],
+            "sensitivity_smoothness: must lie in [0, 1000]",
+        ),
         (["training-view", "--dataset", "/nowhere", "--out", "v"], "--dataset: /nowhere is not a dataset directory"),
         (["training-view", "--dataset", "{tmp}", "--out", "v"], "has no committed shards"),
         (["robot-sim", "--study", "s", "--model", "/nowhere"], "cannot read a model at /nowhere"),
@@ -126,7 +130,8 @@ def test_a_missing_or_wrong_file_exits_2(args, message, tmp_path):
     file.write_text("not a directory")
 
     def fill(text: str) -> str:
-        return text.format(file=file, tmp=tmp_path)
+        view = Path(__file__).resolve().parents[1] / "data" / "wheelbot" / "task-view"
+        return text.format(file=file, tmp=tmp_path, view=view)
 
     res = paampc(*map(fill, args), cwd=tmp_path)
     assert_fails_with(res, 2, fill(message))
