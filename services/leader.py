@@ -16,7 +16,6 @@ import fcntl
 import logging
 import os
 import socket
-import threading
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -25,6 +24,7 @@ from sqlalchemy import Connection, Engine, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import SQLAlchemyError
 
+from services.background import BackgroundLoop
 from workers.errors import InvalidInputError
 
 log = logging.getLogger("paampc.leader")
@@ -128,21 +128,19 @@ class LeaderElection:
         self.role = role
         self.id = owner or instance_id()
         """This process in logs and in the shards it dispatches."""
-        self.on_elected, self.on_deposed, self.poll_s = on_elected, on_deposed, poll_s
+        self.on_elected, self.on_deposed = on_elected, on_deposed
         self.is_leader = False
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="paampc-leader", daemon=True)
+        # a step that raises ends the thread, so that readiness reports it (``alive``)
+        self._loop = BackgroundLoop("leader", self._step, log, interval_s=poll_s, retry_after_s=None)
 
     def start(self) -> None:
         """Try once now (so a lone service leads from its first request), then keep trying."""
         self._step()
-        self._thread.start()
+        self._loop.start()
 
     def stop(self) -> None:
         """Step down (running ``on_deposed``) and release the lease."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=30)
+        self._loop.stop()
         if self.is_leader:
             self._depose()
         self._lease.release()
@@ -150,11 +148,7 @@ class LeaderElection:
     @property
     def alive(self) -> bool:
         """Whether the election thread runs (it tries for, or checks, the lease)."""
-        return self._thread.is_alive()
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.poll_s):
-            self._step()
+        return self._loop.alive
 
     def _step(self) -> None:
         if self.is_leader:

@@ -8,13 +8,13 @@ tasks it has in flight, so killing it loses nothing but those attempts, which it
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from pathlib import Path
 
 import ray
 from ray.exceptions import RayError, RayTaskError
 
+from services.background import BackgroundLoop
 from services.dataset_store import Dataset
 from services.job_store import JobStore
 from services.models import JobRow, ShardRow
@@ -50,26 +50,21 @@ class Scheduler:
         self._in_flight: dict[ray.ObjectRef, tuple[str, int]] = {}
         self._started: dict[ray.ObjectRef, float] = {}
         """When each attempt in flight was dispatched (monotonic s), for the deadline."""
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._loop = BackgroundLoop("scheduler", self.step, log)
         self._prepared: set[str] = set()
 
     # -- life cycle -------------------------------------------------------------------------
 
     def start(self) -> None:
         """Start dispatching (again, after a :meth:`stop`): what was running has no task any more."""
-        self._stop.clear()
         requeued = self.store.requeue_running()
         if requeued:
             log.info("resuming: %d shards that were running are queued again", requeued)
-        self._thread = threading.Thread(target=self._run, name="paampc-scheduler", daemon=True)
-        self._thread.start()
+        self._loop.start()
 
     def stop(self) -> None:
         """Stop dispatching, cancel the tasks in flight and queue their shards again."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=30)
+        self._loop.stop()
         for ref in list(self._in_flight):
             ray.cancel(ref, force=True)
         self._in_flight.clear()
@@ -79,15 +74,7 @@ class Scheduler:
     @property
     def running(self) -> bool:
         """Whether the dispatch thread runs."""
-        return self._thread is not None and self._thread.is_alive()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.step()
-            except Exception:  # keep scheduling; the failure is logged and retried next tick
-                log.exception("scheduler step failed")
-                time.sleep(1.0)
+        return self._loop.alive
 
     # -- one tick ---------------------------------------------------------------------------
 
@@ -103,7 +90,7 @@ class Scheduler:
             self._dispatch(job, shard)
         self._enforce_deadline()
         if not self._in_flight:
-            self._stop.wait(self.poll_s)
+            self._loop.wait(self.poll_s)
             return
         refs = list(self._in_flight)
         first, _ = ray.wait(refs, num_returns=1, timeout=self.poll_s)

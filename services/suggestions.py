@@ -16,6 +16,7 @@ from collections.abc import Callable
 import numpy as np
 from sqlalchemy.orm import Session
 
+from services.background import BackgroundLoop
 from services.models import StudyRow, TrialRow
 from workers.turbo import TurboSettings, replay, sobol_batch, turbo_suggest_batch
 
@@ -89,15 +90,15 @@ class SuggestionCache:
         # own (workers.turbo), so the background thread and a request may compute at once
         self._work = threading.Condition()
         self._dirty: set[str] = set()
-        self._stop = False
-        self._thread = threading.Thread(target=self._loop, name="paampc-tuning", daemon=True)
-        self._thread.start()
+        self._loop = BackgroundLoop("tuning", self._precompute_next, log, join_timeout_s=10)
+        self._loop.start()
 
     def close(self) -> None:
+        self._loop.stop(wake=self._wake)
+
+    def _wake(self) -> None:
         with self._work:
-            self._stop = True
             self._work.notify_all()
-        self._thread.join(timeout=10)
 
     def changed(self, study_id: str, batch: int | None = None) -> None:
         """The study changed (its version moved on): prepare its next suggestions, ``batch`` of them
@@ -118,7 +119,7 @@ class SuggestionCache:
                 if cached is not None and cached[0] == study.version and len(cached[1]) >= k:
                     return cached[1][:k]
                 # queued or under way: the background computes for the newest version it reads
-                coming = not self._stop and (study.id in self._dirty or study.id in self._running)
+                coming = not self._loop.stopping and (study.id in self._dirty or study.id in self._running)
                 left = deadline - time.monotonic()
                 if not coming or k > self._batch.get(study.id, 1) or left <= 0:
                     return None
@@ -149,20 +150,21 @@ class SuggestionCache:
             time.sleep(0.01)
         return False
 
-    def _loop(self) -> None:
-        while True:
+    def _precompute_next(self) -> None:
+        """Wait for a changed study (or :meth:`close`) and precompute its suggestions."""
+        with self._work:
+            # the stop flag is read under the lock that close's wake takes: no lost wake-up
+            while not self._dirty and not self._loop.stopping:
+                self._work.wait()
+            if self._loop.stopping:
+                return
+            study_id = self._dirty.pop()
+            self._running.add(study_id)
+        try:
+            self.precompute(study_id)
+        except Exception:
+            log.exception("precomputing the next suggestion of study %s failed", study_id)
+        finally:
             with self._work:
-                while not self._dirty and not self._stop:
-                    self._work.wait()
-                if self._stop:
-                    return
-                study_id = self._dirty.pop()
-                self._running.add(study_id)
-            try:
-                self.precompute(study_id)
-            except Exception:
-                log.exception("precomputing the next suggestion of study %s failed", study_id)
-            finally:
-                with self._work:
-                    self._running.discard(study_id)
-                    self._work.notify_all()
+                self._running.discard(study_id)
+                self._work.notify_all()
