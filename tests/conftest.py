@@ -1,16 +1,19 @@
-"""Shared fixtures: one local Ray instance per test session, one cartpole OCP per module."""
+"""Shared fixtures: one local Ray instance and one `paampc serve` on PostgreSQL per test session, one
+cartpole OCP per module, a database URL per backend."""
 
 from __future__ import annotations
 
 import os
+import signal
 import sys
-from pathlib import Path
+from collections.abc import Iterator
 
 import pytest
 
+from tests.helpers import ROOT, free_port, fresh_postgres_database, serve, wait_up
+
 os.environ.setdefault("RAY_DEDUP_LOGS", "0")
 
-ROOT = Path(__file__).resolve().parents[1]
 PLUGINS = ROOT / "tests" / "plugins"
 # The test-only system (tests/plugins/paampc_pointmass) is registered through the entry points of
 # its own distribution, as an installed outside package would be. The path reaches this process
@@ -43,33 +46,27 @@ def cartpole_ocp(cartpole):
     return ParametricOcp(cartpole)
 
 
-POSTGRES_ADMIN_URL = os.environ.get("PAAMPC_TEST_POSTGRES", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
-
-
-def _fresh_postgres_database(name: str) -> str:
-    """Create (or recreate) database ``name`` on the loopback PostgreSQL; returns its URL.
-
-    Skips the calling test, with the reason, when that server cannot be reached: a machine
-    without PostgreSQL still runs every SQLite variant."""
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.exc import OperationalError
-
-    admin = create_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    try:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-            conn.execute(text(f'CREATE DATABASE "{name}"'))
-    except OperationalError as exc:
-        reason = str(exc.orig).splitlines()[0]
-        pytest.skip(f"PostgreSQL at {admin.url.render_as_string(hide_password=True)} unreachable: {reason}")
-    finally:
-        admin.dispose()
-    return POSTGRES_ADMIN_URL.rsplit("/", 1)[0] + "/" + name
-
-
 @pytest.fixture(params=["sqlite", "postgresql"])
 def database_url(request, tmp_path):
     """One URL per backend; every test that takes it runs against both."""
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'paampc.db'}"
-    return _fresh_postgres_database(f"paampc_test_{os.getpid()}")
+    return fresh_postgres_database(f"paampc_test_{os.getpid()}")
+
+
+@pytest.fixture(scope="session")
+def served(tmp_path_factory) -> Iterator[str]:
+    """The base URL of one `paampc serve` on PostgreSQL (no training runner, one shard at a time),
+    started once for the run: the tests that take it (tests/test_client.py, tests/test_batch_ask.py)
+    each work on studies of their own."""
+    data_dir = tmp_path_factory.mktemp("client-serve")
+    url = fresh_postgres_database(f"paampc_client_{os.getpid()}")
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    proc = serve(data_dir, port, url, "--no-training", "--max-in-flight", "1")
+    try:
+        wait_up(base, proc)
+        yield base
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()

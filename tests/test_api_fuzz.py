@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_serve_restart import ROOT, _free_port, _wait_up
+from tests.helpers import ROOT, free_port, wait_up
 
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
 CONFIG = Path(__file__).with_name("schemathesis.toml")
@@ -38,7 +38,7 @@ def served(request, tmp_path):
     if auth:
         token = _paampc("token", "create", "--scope", "admin", "--data-dir", str(tmp_path)).stdout
         headers = ["-H", f"Authorization: Bearer {token.strip()}"]
-    port = _free_port()
+    port = free_port()
     args = ["serve", "--data-dir", str(tmp_path), "--port", str(port), "--num-cpus", "1", "--max-in-flight", "1"]
     args += ["--no-training", *(["--auth"] if auth else [])]
     log = open(tmp_path / "serve.log", "w")  # noqa: SIM115 - lives with the process
@@ -52,7 +52,7 @@ def served(request, tmp_path):
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        _wait_up(base, proc)
+        wait_up(base, proc)
         yield base, headers
     finally:
         os.killpg(proc.pid, signal.SIGKILL)

@@ -14,18 +14,9 @@ from fastapi.testclient import TestClient
 
 from api.app import create_app
 from services.service import ServiceSettings, SynthesisService
+from tests.helpers import wait_for
 
 SMALL = {"system": "cartpole", "samples": 4, "shard_size": 2, "seed": 1, "check_fraction": 0.0}
-
-
-def wait_for(client: TestClient, job_id: str, states: set[str], timeout: float = 240.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job = client.get(f"/api/v1/jobs/{job_id}").json()
-        if job["state"] in states:
-            return job
-        time.sleep(0.2)
-    raise AssertionError(f"job {job_id} did not reach {states}: {job}")
 
 
 @pytest.fixture(scope="module")

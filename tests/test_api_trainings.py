@@ -9,7 +9,7 @@ from fastapi.testclient import TestClient
 
 from api.app import create_app
 from services.service import ServiceSettings, SynthesisService
-from tests.test_api_jobs import wait_for
+from tests.helpers import wait_for, wait_training
 from workers.model_card import card_from_json
 from workers.policy import AmpcPolicy
 
@@ -36,16 +36,6 @@ def dataset_id(client):
     body = {"system": "cartpole", "samples": 24, "shard_size": 12, "seed": 8, "check_fraction": 0.0}
     job = client.post("/api/v1/jobs", json=body).json()
     return wait_for(client, job["id"], {"succeeded"})["id"]
-
-
-def wait_training(client, tid: str, states: set[str], timeout: float = 300.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        row = client.get(f"/api/v1/trainings/{tid}").json()
-        if row["state"] in states:
-            return row
-        time.sleep(0.2)
-    raise AssertionError(row)
 
 
 def test_training_produces_a_model_with_artifacts(client, dataset_id):

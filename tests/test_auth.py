@@ -15,7 +15,7 @@ import uvicorn
 
 from api.app import create_app
 from services.service import ServiceSettings, SynthesisService
-from tests.test_cli import ROOT
+from tests.helpers import ROOT
 
 
 @pytest.fixture(scope="module")

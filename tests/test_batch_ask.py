@@ -15,7 +15,6 @@ from fastapi.testclient import TestClient
 from api.app import create_app
 from api.client import TuningClient
 from services.service import ServiceSettings, SynthesisService
-from tests.test_client import served  # noqa: F401 - the fixture: a `paampc serve` on PostgreSQL
 from workers.turbo import TurboSettings, replay, sobol_batch, turbo_suggest, turbo_suggest_batch
 
 PARAMETERS = [
@@ -108,7 +107,7 @@ def test_a_robot_that_told_gets_a_new_trial_the_others_keep_theirs(client):
     assert [t["robot_id"] for t in named] == ["rig#1", "rig#2"]
 
 
-def test_the_client_asks_for_its_robots_and_tells_each(served):  # noqa: F811 - the fixture
+def test_the_client_asks_for_its_robots_and_tells_each(served):
     with TuningClient.create_study(served, "cartpole", "lab", seed=6, parameters=PARAMETERS) as client:
         batch = client.ask_batch(ROBOTS[:3])
         assert list(batch) == ROBOTS[:3] and len({tuple(t.theta.values()) for t in batch.values()}) == 3
@@ -206,6 +205,7 @@ def test_suggestions_draw_from_their_own_generator_not_the_global_rng():
         t.start()
     for t in threads:
         t.join()
+    assert len(results) == 3  # every thread suggested (one that raised appends nothing)
     for r in results:
         np.testing.assert_array_equal(r, expected)
 
@@ -260,7 +260,9 @@ def test_the_bench_compares_batches_at_equal_rounds_and_at_equal_episodes():
         rewards[(i, 0, 1)], rewards[(i, 0, 4)] = episodes[:3], episodes
     summary = bench.summarise(rewards, target=0.7)
     four = summary[4]
-    assert all(d["mean"] == pytest.approx(0.0) for d in four["minus_reference"]["equal_episodes"])
+    equal_episodes = four["minus_reference"]["equal_episodes"]
+    assert len(equal_episodes) == 3  # as many as Q = 1 ran: the comparison covers each of them
+    assert all(d["mean"] == pytest.approx(0.0) for d in equal_episodes)
     assert [round(d["mean"], 6) for d in four["minus_reference"]["equal_rounds"]] == pytest.approx(
         [np.linspace(0.5, 0.9, 12)[k] - np.linspace(0.5, 0.9, 12)[j] for j, k in ((0, 3), (1, 7), (2, 11))]
     )

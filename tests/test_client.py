@@ -12,7 +12,6 @@ import importlib
 import json
 import logging
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -25,30 +24,12 @@ import httpx
 import pytest
 
 from api.client import RetryPolicy, TuningClient, TuningError, retry_after_s
-from tests.conftest import _fresh_postgres_database
-from tests.test_serve_restart import _free_port, _serve, _wait_up
 from workers.errors import InvalidInputError
 
 PARAMETERS = [{"name": "M", "lower": 0.3, "upper": 0.7, "initial": 0.5}, {"name": "m_add", "lower": 0.0, "upper": 0.02}]
 GENERATOR = Path(sys.executable).with_name("openapi-python-client")
 OPTIONS = ["--meta", "none", "--config", "config.yaml"]
 """A bare package (no pyproject of its own) and the generator's settings (see the test)."""
-
-
-@pytest.fixture(scope="module")
-def served(tmp_path_factory) -> Iterator[str]:
-    """The base URL of a fresh `paampc serve` on PostgreSQL (no training runner, one shard at a time)."""
-    data_dir = tmp_path_factory.mktemp("client-serve")
-    url = _fresh_postgres_database(f"paampc_client_{os.getpid()}")
-    port = _free_port()
-    base = f"http://127.0.0.1:{port}"
-    proc = _serve(data_dir, port, url, "--no-training", "--max-in-flight", "1")
-    try:
-        _wait_up(base, proc)
-        yield base
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
 
 
 # -- the client against the service -------------------------------------------------------------

@@ -14,7 +14,7 @@ from services.job_store import JobStore
 from services.models import JobRow, StudyRow, TrainingRow
 from services.training_service import TrainingStore
 from services.tuning import TuningEngine
-from tests.test_job_store_contract import entry, spec
+from tests.helpers import job_spec, shard_entry
 from workers.errors import ConflictError
 
 CALLERS = 8
@@ -62,14 +62,14 @@ def assert_one_record(store: JobStore, table: type, results: list[tuple[object, 
 
 def finished_job(store: JobStore) -> JobRow:
     """A dataset with one committed shard: what a training needs to be accepted."""
-    job, _ = store.create_job(spec(), "/data")
+    job, _ = store.create_job(job_spec(), "/data")
     store.claim_shards(1, "leader")
-    store.mark_succeeded(job.id, 0, entry(2, ok=2))
+    store.mark_succeeded(job.id, 0, shard_entry(2, ok=2))
     return job
 
 
 def test_concurrent_job_creates_with_one_key(store):
-    results = all_at_once(lambda: store.create_job(spec(), "/data", idempotency_key="job-key"))
+    results = all_at_once(lambda: store.create_job(job_spec(), "/data", idempotency_key="job-key"))
     assert_one_record(store, JobRow, results, "job-key")
     assert len(store.shards(results[0][0].id)) == 3  # the winner's shards only
 
@@ -99,7 +99,7 @@ def test_concurrent_creates_with_one_key_and_different_bodies_conflict(store):
         with lock:
             seed = next(seeds)
         try:
-            return store.create_job(spec(seed=seed), "/data", idempotency_key="shared")
+            return store.create_job(job_spec(seed=seed), "/data", idempotency_key="shared")
         except ConflictError as exc:
             return exc, False
 

@@ -6,12 +6,8 @@ import pytest
 
 from services.job_store import JobStore
 from services.models import JobState, ShardState
+from tests.helpers import job_spec, shard_entry
 from workers.errors import ConflictError, NotFoundError
-from workers.job import JobSpec
-
-
-def spec(**over) -> JobSpec:
-    return JobSpec(**{"system": "cartpole", "samples": 5, "shard_size": 2, "seed": 0, "check_fraction": 0.0, **over})
 
 
 @pytest.fixture
@@ -21,18 +17,8 @@ def store(database_url):
     st.engine.dispose()
 
 
-def entry(n_rows: int, ok: int, failed: int = 0) -> dict:
-    counts = {"ok": ok, "failed": failed, "infeasible": 0, "degenerate": n_rows - ok - failed}
-    return {
-        "n_rows": n_rows,
-        "file": "f.parquet",
-        "size_bytes": 10,
-        "summary": {"status_counts": counts, "node_id": "n1"},
-    }
-
-
 def test_job_has_shards_and_derived_progress(store):
-    job, created = store.create_job(spec(), "/data")
+    job, created = store.create_job(job_spec(), "/data")
     assert created and job.state == "queued" and job.dataset_uri.endswith(job.id)
     shards = store.shards(job.id)
     assert [(s.index, s.first_sample, s.n_samples) for s in shards] == [(0, 0, 2), (1, 2, 2), (2, 4, 1)]
@@ -40,7 +26,7 @@ def test_job_has_shards_and_derived_progress(store):
         ((_, claimed),) = store.claim_shards(1, "leader-a")
         assert (claimed.index, claimed.owner, claimed.attempts) == (sh.index, "leader-a", 1)
         assert store.get_job(job.id).state == "running"
-        store.mark_succeeded(job.id, sh.index, entry(sh.n_samples, ok=sh.n_samples - (sh.index == 0), failed=0))
+        store.mark_succeeded(job.id, sh.index, shard_entry(sh.n_samples, ok=sh.n_samples - (sh.index == 0), failed=0))
     job = store.get_job(job.id)
     assert job.state == JobState.SUCCEEDED and job.finished_at is not None
     p = store.progress(job)
@@ -49,23 +35,23 @@ def test_job_has_shards_and_derived_progress(store):
 
 
 def test_reopening_an_existing_database_migrates_nothing_away(store, database_url):
-    job, _ = store.create_job(spec(), "/data")
+    job, _ = store.create_job(job_spec(), "/data")
     again = JobStore(database_url)
     assert again.get_job(job.id).samples == 5
     again.engine.dispose()
 
 
 def test_idempotency_key_returns_first_job_or_conflicts(store):
-    first, created = store.create_job(spec(), "/data", idempotency_key="k")
-    second, created2 = store.create_job(spec(), "/data", idempotency_key="k")
+    first, created = store.create_job(job_spec(), "/data", idempotency_key="k")
+    second, created2 = store.create_job(job_spec(), "/data", idempotency_key="k")
     assert created and not created2 and second.id == first.id
     with pytest.raises(ConflictError, match="different body"):
-        store.create_job(spec(samples=6), "/data", idempotency_key="k")
+        store.create_job(job_spec(samples=6), "/data", idempotency_key="k")
     assert store.list_jobs()[1] == 1
 
 
 def test_list_filter_and_pagination(store):
-    ids = [store.create_job(spec(seed=i), "/data")[0].id for i in range(5)]
+    ids = [store.create_job(job_spec(seed=i), "/data")[0].id for i in range(5)]
     rows, total = store.list_jobs(limit=2, offset=1)
     assert total == 5 and [r.id for r in rows] == [ids[3], ids[2]]  # newest first
     store.request_cancel(ids[0])
@@ -74,15 +60,15 @@ def test_list_filter_and_pagination(store):
 
 
 def test_fcfs_within_priority(store):
-    a = store.create_job(spec(samples=2), "/data")[0]
-    b = store.create_job(spec(samples=2), "/data", priority=5)[0]
-    c = store.create_job(spec(samples=2), "/data")[0]
+    a = store.create_job(job_spec(samples=2), "/data")[0]
+    b = store.create_job(job_spec(samples=2), "/data", priority=5)[0]
+    c = store.create_job(job_spec(samples=2), "/data")[0]
     order = [(j.id, s.index) for j, s in store.claim_shards(10, "leader-a")]
     assert [jid for jid, _ in order] == [b.id, a.id, c.id]
 
 
 def test_cancel_queued_and_finished(store):
-    job = store.create_job(spec(), "/data")[0]
+    job = store.create_job(job_spec(), "/data")[0]
     store.claim_shards(1, "leader-a")
     cancelled = store.request_cancel(job.id)
     assert cancelled.cancel_requested and cancelled.state == "running"  # shard 0 still stops on its own
@@ -96,7 +82,7 @@ def test_cancel_queued_and_finished(store):
 
 
 def test_lost_attempts_retry_then_fail_the_job(store):
-    job = store.create_job(spec(), "/data")[0]
+    job = store.create_job(job_spec(), "/data")[0]
     store.claim_shards(1, "leader-a")
     assert store.mark_attempt_failed(job.id, 0, "worker died", max_attempts=2) is ShardState.QUEUED
     store.claim_shards(1, "leader-a")  # the retried shard is first again
@@ -107,7 +93,7 @@ def test_lost_attempts_retry_then_fail_the_job(store):
 
 
 def test_requeue_running_after_restart(store):
-    job = store.create_job(spec(), "/data")[0]
+    job = store.create_job(job_spec(), "/data")[0]
     store.claim_shards(2, "leader-a")
     assert store.requeue_running() == 2
     sh = store.shards(job.id)[1]
@@ -118,7 +104,7 @@ def test_concurrent_claimers_never_take_the_same_shard(store):
     """What SKIP LOCKED guarantees on PostgreSQL (and SQLite's one writer does on SQLite)."""
     import threading
 
-    job = store.create_job(spec(samples=40, shard_size=1), "/data")[0]
+    job = store.create_job(job_spec(samples=40, shard_size=1), "/data")[0]
     barrier, taken, errors = threading.Barrier(4), [], []
 
     def claim(owner: str) -> None:

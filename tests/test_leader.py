@@ -14,9 +14,7 @@ import pytest
 from services.dataset_store import Dataset
 from services.job_store import JobStore
 from services.leader import LeaderElection
-from tests.conftest import _fresh_postgres_database
-from tests.test_api_jobs import wait_for
-from tests.test_serve_restart import _free_port, _serve, _wait_up
+from tests.helpers import free_port, fresh_postgres_database, serve, wait_for, wait_up
 
 
 def _wait(condition, timeout: float = 30.0) -> None:
@@ -59,10 +57,10 @@ def _serve_up(data_dir, url: str, *extra: str):
     process (a Ray worker of the other service binds ephemeral ports too) before serve binds it:
     then serve exits saying so, and another port is tried."""
     for _ in range(3):
-        port = _free_port()
-        proc = _serve(data_dir, port, url, *extra)
+        port = free_port()
+        proc = serve(data_dir, port, url, *extra)
         try:
-            _wait_up(f"http://127.0.0.1:{port}", proc)
+            wait_up(f"http://127.0.0.1:{port}", proc)
             return proc, f"http://127.0.0.1:{port}"
         except AssertionError:
             logs = "".join(p.read_text() for p in data_dir.glob("serve-*.log"))
@@ -75,7 +73,7 @@ def _serve_up(data_dir, url: str, *extra: str):
 
 @pytest.mark.slow
 def test_two_services_one_leader_kill_9_and_the_follower_finishes_the_job(tmp_path):
-    url = _fresh_postgres_database(f"paampc_leader_{os.getpid()}")
+    url = fresh_postgres_database(f"paampc_leader_{os.getpid()}")
     store = tmp_path / "datasets"  # one dataset store, as every node of a deployment mounts it
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()

@@ -20,8 +20,7 @@ import pyarrow.compute as pc
 import pytest
 
 from services.dataset_store import Dataset
-from tests.conftest import _fresh_postgres_database
-from tests.test_serve_restart import ROOT, _free_port, _wait_up
+from tests.helpers import ROOT, free_port, fresh_postgres_database, wait_up
 
 RAY = str(Path(sys.executable).parent / "ray")
 ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
@@ -65,7 +64,7 @@ def _wait_nodes(address: str, count: int, timeout: float = 90) -> list[str]:
 @pytest.mark.slow
 def test_shards_run_on_both_nodes_and_losing_one_loses_nothing(tmp_path):
     ray_tmp = Path(tempfile.mkdtemp(prefix="pr-", dir="/tmp"))  # Ray's socket paths must stay short
-    port = _free_port()
+    port = free_port()
     address = f"127.0.0.1:{port}"
     node = ["--node-ip-address=127.0.0.1", "--num-cpus=1", "--block", "--disable-usage-stats"]
     head = _start(
@@ -79,8 +78,8 @@ def test_shards_run_on_both_nodes_and_losing_one_loses_nothing(tmp_path):
         procs.append(worker)
         (worker_id,) = set(_wait_nodes(address, 2)) - {head_id}
 
-        url = _fresh_postgres_database("paampc_multinode")
-        api_port = _free_port()
+        url = fresh_postgres_database("paampc_multinode")
+        api_port = free_port()
         base = f"http://127.0.0.1:{api_port}/api/v1"
         serve = _start(
             [
@@ -94,7 +93,7 @@ def test_shards_run_on_both_nodes_and_losing_one_loses_nothing(tmp_path):
             tmp_path / "serve.log",
         )  # fmt: skip
         procs.append(serve)
-        _wait_up(base.removesuffix("/api/v1"), serve)
+        wait_up(base.removesuffix("/api/v1"), serve)
         body = {"system": "cartpole", "samples": 40, "shard_size": 2, "seed": 21, "check_fraction": 0.0}
         job_id = httpx.post(f"{base}/jobs", json=body).json()["id"]
 

@@ -12,7 +12,7 @@ from sqlalchemy import create_engine, text
 from api.app import create_app
 from api.settings import EnvSettings, redacted
 from services.service import SynthesisService
-from tests.conftest import POSTGRES_ADMIN_URL, _fresh_postgres_database
+from tests.helpers import POSTGRES_ADMIN_URL, fresh_postgres_database
 
 
 def test_settings_come_from_the_environment_and_flags_override(monkeypatch, tmp_path):
@@ -62,7 +62,7 @@ def test_live_and_ready_and_metrics_from_a_real_app(tmp_path):
 
 
 def test_ready_is_503_with_the_reason_when_the_database_is_gone(tmp_path):
-    url = _fresh_postgres_database("paampc_test_ready")
+    url = fresh_postgres_database("paampc_test_ready")
     service = SynthesisService(EnvSettings(data_dir=tmp_path, database_url=url).service(), start_scheduler=False)
     try:
         with TestClient(create_app(service=service)) as client:

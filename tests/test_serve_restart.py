@@ -5,67 +5,18 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import httpx
 import pyarrow.compute as pc
 import pytest
 
 from services.dataset_store import Dataset
-from tests.conftest import _fresh_postgres_database
+from tests.helpers import ROOT, free_port, fresh_postgres_database, serve, wait_up
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _serve(data_dir: Path, port: int, database_url: str, *extra: str) -> subprocess.Popen:
-    """``paampc serve`` on ``port`` as its own process group, logging to a file in ``data_dir``."""
-    args = [
-        sys.executable,
-        "-m",
-        "api.cli",
-        "serve",
-        "--data-dir",
-        str(data_dir),
-        "--port",
-        str(port),
-        "--num-cpus",
-        "2",
-        "--database-url",
-        database_url,
-        *extra,
-    ]
-    log = open(data_dir / f"serve-{time.monotonic_ns()}.log", "w")  # noqa: SIM115 - lives with the process
-    return subprocess.Popen(
-        args,
-        cwd=ROOT,
-        env=dict(os.environ),
-        start_new_session=True,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-
-
-def _wait_up(base: str, proc: subprocess.Popen, timeout: float = 120) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, "serve exited"
-        try:
-            if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise AssertionError("serve did not come up")
+# tests/test_system_plugins.py still imports ROOT and these three from here, under these names
+__all__ = ["ROOT", "_free_port", "_serve", "_wait_up"]
+_free_port, _serve, _wait_up = free_port, serve, wait_up
 
 
 @pytest.mark.slow
@@ -74,13 +25,13 @@ def test_kill_9_and_restart_resumes_the_job(tmp_path, backend):
     url = (
         f"sqlite:///{tmp_path / 'jobs.db'}"
         if backend == "sqlite"
-        else _fresh_postgres_database(f"paampc_restart_{os.getpid()}")
+        else fresh_postgres_database(f"paampc_restart_{os.getpid()}")
     )
-    port = _free_port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
-    proc = _serve(tmp_path, port, url)
+    proc = serve(tmp_path, port, url)
     try:
-        _wait_up(base, proc)
+        wait_up(base, proc)
         body = {"system": "cartpole", "samples": 20, "shard_size": 2, "seed": 2, "check_fraction": 0.0}
         job_id = httpx.post(f"{base}/api/v1/jobs", json=body).json()["id"]
         deadline = time.monotonic() + 180
@@ -94,9 +45,9 @@ def test_kill_9_and_restart_resumes_the_job(tmp_path, backend):
     before = {i: e.file for i, e in Dataset(dataset_dir).manifest().items()}
     assert 2 <= len(before) < 10
 
-    proc = _serve(tmp_path, port, url)
+    proc = serve(tmp_path, port, url)
     try:
-        _wait_up(base, proc)
+        wait_up(base, proc)
         deadline = time.monotonic() + 300
         while (job := httpx.get(f"{base}/api/v1/jobs/{job_id}").json())["state"] not in ("succeeded", "failed"):
             assert time.monotonic() < deadline
@@ -117,11 +68,11 @@ def test_ctrl_c_stops_cleanly_and_requeues_running_shards(tmp_path):
     from services.job_store import JobStore
 
     url = f"sqlite:///{tmp_path / 'jobs.db'}"
-    port = _free_port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
-    proc = _serve(tmp_path, port, url)
+    proc = serve(tmp_path, port, url)
     try:
-        _wait_up(base, proc)
+        wait_up(base, proc)
         body = {"system": "cartpole", "samples": 40, "shard_size": 4, "seed": 6, "check_fraction": 0.0}
         job_id = httpx.post(f"{base}/api/v1/jobs", json=body).json()["id"]
         deadline = time.monotonic() + 180

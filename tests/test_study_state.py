@@ -19,7 +19,7 @@ from services.job_store import JobStore
 from services.service import ServiceSettings, SynthesisService
 from services.suggestions import COMPLETED, FAILED, turbo_settings
 from services.tuning import TuningEngine
-from tests.test_tuning import SPEC, reward_of
+from tests.helpers import STUDY_SPEC, reward_of
 from workers.turbo import replay
 
 
@@ -67,7 +67,7 @@ def engines(database_url):
 
 def test_stored_state_equals_what_the_trials_say_after_every_kind_of_change(engines):
     engine = engines[0]
-    study, _ = engine.create_study({**SPEC, "lease_s": 0.05, "grace_s": 60.0})
+    study, _ = engine.create_study({**STUDY_SPEC, "lease_s": 0.05, "grace_s": 60.0})
     assert _stored(engine, study.id) == _state_from_trials(engine, study.id)
     for i in range(8):
         t = engine.ask(study.id, f"robot-{i % 3}")
@@ -91,7 +91,7 @@ def test_stored_state_equals_what_the_trials_say_after_every_kind_of_change(engi
 
 def test_the_best_of_equal_rewards_is_the_first_trial_whichever_is_told_first(engines):
     engine = engines[0]
-    study, _ = engine.create_study(SPEC)
+    study, _ = engine.create_study(STUDY_SPEC)
     first, second = engine.ask(study.id, "a"), engine.ask(study.id, "b")
     engine.tell(study.id, second.number, 0.7, False, None, None)
     engine.tell(study.id, first.number, 0.7, False, None, None)
@@ -101,7 +101,7 @@ def test_the_best_of_equal_rewards_is_the_first_trial_whichever_is_told_first(en
 def test_two_engines_on_one_database_lose_no_update(engines):
     """Robots asking and telling through two engines at once: every trial number once, every
     tell counted, the state equal to its trials' (a lost update would leave a count behind)."""
-    study, _ = engines[0].create_study(SPEC)
+    study, _ = engines[0].create_study(STUDY_SPEC)
     for eng in engines:  # the suggestion cache of each is kept warm, as the background thread does
         eng.precompute(study.id)
 

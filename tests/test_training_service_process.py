@@ -13,8 +13,7 @@ import time
 import httpx
 import pytest
 
-from tests.conftest import _fresh_postgres_database
-from tests.test_serve_restart import ROOT, _free_port, _wait_up
+from tests.helpers import ROOT, free_port, fresh_postgres_database, wait_up
 
 TINY = {
     "action_hidden": [16],
@@ -45,14 +44,14 @@ def _get(base: str, path: str) -> dict:
 
 @pytest.mark.slow
 def test_trainings_run_in_the_separate_training_service(tmp_path):
-    url = _fresh_postgres_database(f"paampc_trainer_{os.getpid()}")
-    port = _free_port()
+    url = fresh_postgres_database(f"paampc_trainer_{os.getpid()}")
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
     common = ["--data-dir", str(tmp_path), "--database-url", url, "--num-cpus", "1"]
     api = _start(["serve", "--port", str(port), "--no-training", *common], tmp_path / "serve.log")
     trainer = None
     try:
-        _wait_up(base, api)
+        wait_up(base, api)
         body = {"system": "cartpole", "samples": 24, "shard_size": 12, "seed": 4, "check_fraction": 0.0}
         job_id = httpx.post(f"{base}/api/v1/jobs", json=body).json()["id"]
         deadline = time.monotonic() + 240

@@ -12,26 +12,10 @@ from api.app import create_app
 from services.job_store import JobStore
 from services.service import ServiceSettings, SynthesisService
 from services.tuning import TuningEngine
+from tests.helpers import STUDY_SPEC, reward_of
 from workers.errors import ConflictError, NotFoundError
 from workers.systems import get_system
 from workers.turbo import TurboSettings, initial_state, replay, sobol_suggest, turbo_suggest, update_state
-
-SPEC = {
-    "system": "cartpole",
-    "strategy": "turbo",
-    "seed": 3,
-    "failure_reward": -1.0,
-    "lease_s": 600.0,
-    "grace_s": 300.0,
-    "settings": {"length_init": 0.4},
-    "parameters": None,
-    "model_id": None,
-}
-
-
-def reward_of(theta: dict[str, float]) -> float:
-    """A smooth stand-in for an episode: best at M = 0.9, C2 = 1.4."""
-    return -((theta["M"] - 0.9) ** 2) / 0.1 - ((theta["C2"] - 1.4) ** 2) / 0.1
 
 
 @pytest.fixture
@@ -44,7 +28,7 @@ def engine(database_url):
 
 
 def test_first_trial_is_the_initial_point_and_leases_are_per_client(engine):
-    study, _ = engine.create_study(dict(SPEC))
+    study, _ = engine.create_study(dict(STUDY_SPEC))
     nominal = get_system("cartpole").theta_nominal
     a = engine.ask(study.id, "robot-a")
     np.testing.assert_allclose(list(a.theta.values()), nominal, atol=1e-12)
@@ -54,7 +38,7 @@ def test_first_trial_is_the_initial_point_and_leases_are_per_client(engine):
 
 
 def test_tell_is_idempotent_and_conflicts_are_refused(engine):
-    study, _ = engine.create_study(dict(SPEC))
+    study, _ = engine.create_study(dict(STUDY_SPEC))
     t = engine.ask(study.id, "r")
     told = engine.tell(study.id, t.number, 0.5, False, None, "req-1")
     assert told.status == "completed" and told.reward == 0.5
@@ -81,8 +65,8 @@ def _run(engine: TuningEngine, study_id: str, n: int) -> list[dict]:
 
 
 def test_same_seed_same_rewards_same_suggestions_even_across_a_restart(engine, database_url):
-    a, _ = engine.create_study(dict(SPEC))
-    b, _ = engine.create_study(dict(SPEC))
+    a, _ = engine.create_study(dict(STUDY_SPEC))
+    b, _ = engine.create_study(dict(STUDY_SPEC))
     first = _run(engine, a.id, 4)
     engine.close()
     restarted = TuningEngine(JobStore(database_url))  # a new process on the same database
@@ -97,14 +81,14 @@ def test_same_seed_same_rewards_same_suggestions_even_across_a_restart(engine, d
 
 
 def test_expired_lease_abandons_the_trial_and_grace_decides_a_late_tell(engine):
-    study, _ = engine.create_study({**SPEC, "lease_s": 0.05, "grace_s": 60.0})
+    study, _ = engine.create_study({**STUDY_SPEC, "lease_s": 0.05, "grace_s": 60.0})
     t = engine.ask(study.id, "slow")
     time.sleep(0.1)
     other = engine.ask(study.id, "fast")  # expires the slow robot's lease
     assert other.number != t.number
     assert next(x for x in engine.trials(study.id) if x.number == t.number).status == "abandoned"
     assert engine.tell(study.id, t.number, 0.1, False, None, None).status == "completed"  # within grace
-    strict, _ = engine.create_study({**SPEC, "lease_s": 0.05, "grace_s": 0.0})
+    strict, _ = engine.create_study({**STUDY_SPEC, "lease_s": 0.05, "grace_s": 0.0})
     late = engine.ask(strict.id, "slow")
     time.sleep(0.1)
     engine.ask(strict.id, "fast")

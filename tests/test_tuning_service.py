@@ -13,7 +13,7 @@ import httpx
 import pytest
 
 from api.client import TuningClient
-from tests.test_serve_restart import ROOT, _free_port, _serve, _wait_up
+from tests.helpers import ROOT, free_port, serve, wait_up
 
 
 def _robot_sim(study: str, base: str, *extra: str) -> subprocess.CompletedProcess:
@@ -30,11 +30,11 @@ def _robot_sim(study: str, base: str, *extra: str) -> subprocess.CompletedProces
 @pytest.mark.slow
 def test_robot_sim_concurrent_clients_and_restart(tmp_path):
     url = f"sqlite:///{tmp_path / 'jobs.db'}"
-    port = _free_port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
-    proc = _serve(tmp_path, port, url)
+    proc = serve(tmp_path, port, url)
     try:
-        _wait_up(base, proc)
+        wait_up(base, proc)
         # a fresh service lists the shipped policy, read-only, with its validation
         listed = {m["id"]: m for m in httpx.get(f"{base}/api/v1/models").json()["items"] if m["shipped"]}
         assert set(listed) == {"shipped-cartpole", "shipped-wheelbot"}
@@ -76,9 +76,9 @@ def test_robot_sim_concurrent_clients_and_restart(tmp_path):
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    proc = _serve(tmp_path, port, url)
+    proc = serve(tmp_path, port, url)
     try:
-        _wait_up(base, proc)
+        wait_up(base, proc)
         after = httpx.get(f"{base}/api/v1/studies/{sid}").json()
         assert after["trials"] == before["trials"] and after["trust_region"] == before["trust_region"]
         with TuningClient(base, sid, "robot-b") as b:

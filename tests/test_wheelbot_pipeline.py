@@ -11,8 +11,7 @@ from fastapi.testclient import TestClient
 
 from api.app import create_app
 from services.service import ServiceSettings, SynthesisService
-from tests.test_api_jobs import wait_for
-from tests.test_api_trainings import wait_training
+from tests.helpers import wait_for, wait_training
 
 JOB = {"system": "wheelbot", "samples": 2, "shard_size": 1, "seed": 7, "check_fraction": 0.0}
 
