@@ -45,6 +45,7 @@ def test_every_paged_list_is_documented_as_the_one_envelope(openapi):
 
 def test_every_study_operation_has_a_typed_response(openapi):
     studies = {path: ops for path, ops in openapi["paths"].items() if path.startswith("/api/v1/studies")}
+    checked = set()
     for path, ops in studies.items():
         for method, operation in ops.items():
             if path.endswith(".csv"):
@@ -52,6 +53,9 @@ def test_every_study_operation_has_a_typed_response(openapi):
             schema = _success_schema(operation)
             assert "$ref" in schema, f"{method.upper()} {path} answers an untyped body"
             assert _component(openapi, schema)["properties"], f"{method.upper()} {path}"
+            checked.add(operation["operationId"])
+    # the loop saw every study operation a robot or a person calls (the CSV export aside)
+    assert {"createStudy", "listStudies", "getStudy", "addTrial", "listTrials", "closeStudy", "ask", "tell"} <= checked
 
 
 @pytest.fixture(scope="module")
@@ -76,11 +80,14 @@ PROBLEM_KEYS = {"type", "title", "status", "detail", "errors"}
 
 
 def test_every_error_response_is_documented_as_a_problem(openapi):
+    checked = set()
     for path, ops in openapi["paths"].items():
         for method, operation in ops.items():
             for status, response in operation["responses"].items():
                 if status[0] in "45":
                     assert set(response["content"]) == {"application/problem+json"}, (method, path, status)
+                    checked.add((operation["operationId"], status))
+    assert {("createJob", "422"), ("getJob", "404"), ("tell", "409")} <= checked  # the loop saw the errors
     assert "HTTPValidationError" not in openapi["components"]["schemas"]
 
 
@@ -132,6 +139,7 @@ def test_operation_ids_are_the_clients_method_names(openapi):
 
 
 def test_every_json_answer_is_typed(openapi):
+    checked = set()
     for path, ops in openapi["paths"].items():
         for method, operation in ops.items():
             for status, response in operation["responses"].items():
@@ -141,6 +149,9 @@ def test_every_json_answer_is_typed(openapi):
                 typed = schema.get("$ref") or schema.get("items", {}).get("$ref")
                 assert typed, f"{method.upper()} {path} {status} answers an untyped body"
                 assert _component(openapi, {"$ref": typed})["properties"], (path, typed)
+                checked.add(operation["operationId"])
+    # the loop saw the JSON answers, not only the ones it skips
+    assert {"createJob", "listJobs", "getJob", "getDataset", "getModel", "createStudy", "ask", "tell"} <= checked
 
 
 def test_integer_inputs_are_bounded_within_64_bits(openapi):
@@ -183,12 +194,17 @@ def test_with_auth_on_every_operation_but_health_declares_its_token_scope(guarde
     doc = client.app.openapi()
     scheme = doc["components"]["securitySchemes"]["bearer"]
     assert (scheme["type"], scheme["scheme"]) == ("http", "bearer")
+    scopes = {}
     for path, ops in doc["paths"].items():
         for operation in ops.values():
             robot = operation["operationId"] in ("ask", "tell")
             health = path.rsplit("/", 2)[-2:] in (["v1", "health"], ["health", "live"], ["health", "ready"])
             expected = None if health else [{"bearer": ["robot" if robot else "admin"]}]
             assert operation.get("security") == expected, path
+            scopes[operation["operationId"]] = "open" if health else "robot" if robot else "admin"
+    # the loop saw all three kinds: the open health checks, the robot's two operations, the admin's
+    assert sorted(k for k, v in scopes.items() if v == "robot") == ["ask", "tell"]
+    assert sum(v == "open" for v in scopes.values()) == 3 and "createJob" in scopes
 
 
 def test_a_robot_token_works_behind_a_proxy_prefix(guarded):

@@ -56,14 +56,20 @@ def test_images_volumes_and_dependencies_are_consistent():
 
 
 def test_no_password_is_on_a_command_line():
-    for svc in _compose()["services"].values():
+    services = _compose()["services"]
+    assert {"api", "training", "postgres"} <= set(services)  # the loop below reads the real file
+    for svc in services.values():
         assert not any(
             "POSTGRES_PASSWORD" in str(arg) or "--database-url" in str(arg) for arg in svc.get("command", [])
         )
+    containers = []
     for doc in _kube_docs():
         for pod in _pod_specs(doc):
             for c in pod["containers"]:
                 assert "--database-url" not in c.get("command", []), c["name"]
+                containers.append(c["name"])
+    # every pod spec's containers were read: the Ray head and workers, the API and the training service
+    assert {"ray-head", "ray-worker", "api", "training"} <= set(containers), containers
 
 
 def test_no_secret_has_a_default():
@@ -104,7 +110,7 @@ def test_kuberay_manifests_are_consistent_and_run_real_commands():
     assert {"RayCluster", "Deployment", "Service", "PersistentVolumeClaim"} <= kinds
     claims = {d["metadata"]["name"] for d in docs if d["kind"] == "PersistentVolumeClaim"}
     cluster = next(d for d in docs if d["kind"] == "RayCluster")["metadata"]["name"]
-    images, commands = set(), []
+    images, commands, mounted = set(), [], set()
     for doc in docs:
         for pod in _pod_specs(doc):
             volumes = {v["name"]: v for v in pod.get("volumes", [])}
@@ -113,6 +119,7 @@ def test_kuberay_manifests_are_consistent_and_run_real_commands():
                 for m in c.get("volumeMounts", []):
                     assert volumes[m["name"]]["persistentVolumeClaim"]["claimName"] in claims
                     assert m["mountPath"] == "/data"
+                    mounted.add(c["name"])
                 env = {e["name"] for e in c.get("env", [])}
                 if c.get("command", [""])[0] == "paampc":
                     for ref in re.findall(r"\$\(([A-Z_]+)\)", " ".join(c["command"])):
@@ -123,6 +130,7 @@ def test_kuberay_manifests_are_consistent_and_run_real_commands():
                 if c.get("command", [""])[0] == "paampc":
                     assert "PAAMPC_DATABASE_URL" in env, c["name"]
     assert len(images) == 1, images  # one image for every role
+    assert mounted == {"ray-head", "ray-worker", "api", "training"}  # shards are written on every node
     assert len(commands) == 2
     for cmd in commands:
         args = build_parser().parse_args([re.sub(r"\$\([A-Z_]+\)", "secret", a) for a in cmd[1:]])
@@ -154,6 +162,8 @@ def test_image_installs_pinned_dependencies_before_the_code_and_runs_as_a_user()
     pins = {
         line.split("==")[0] for line in (ROOT / "deploy" / "constraints.txt").read_text().splitlines() if "==" in line
     }
-    for dep in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]:
+    dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert dependencies and pins  # the loop below checks real lists
+    for dep in dependencies:
         name = re.split(r"[\[<>=!~; ]", dep, maxsplit=1)[0].lower().replace("_", "-")
         assert name in pins, f"{name} is not pinned in deploy/constraints.txt"
