@@ -15,7 +15,6 @@ the commit that wins removes the orphans of its index that earlier attempts left
 from __future__ import annotations
 
 import json
-import os
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,36 +24,11 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
+from services.files import write_atomic
 from workers.errors import DatasetError
 from workers.job import JobSpec
 
 SHARD_GLOB = "shard-*.json"
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_exclusive(path: Path, data: bytes) -> bool:
-    """Create ``path`` with ``data`` unless it exists; True if this call created it."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    try:
-        os.link(tmp, path)  # atomic, fails if the target exists: O_EXCL semantics, complete content
-        created = True
-    except FileExistsError:
-        created = False
-    finally:
-        tmp.unlink()
-    _fsync_dir(path.parent)
-    return created
 
 
 @dataclass(frozen=True)
@@ -89,7 +63,7 @@ class Dataset:
         self.shard_dir.mkdir(parents=True, exist_ok=True)
         self.manifest_dir.mkdir(parents=True, exist_ok=True)
         data = json.dumps({"job_id": job_id, **spec.to_json()}, sort_keys=True, indent=2).encode()
-        if _write_exclusive(self.spec_path, data):
+        if write_atomic(self.spec_path, data, exclusive=True):
             return
         existing = json.loads(self.spec_path.read_text())
         # compared as specs, so that a default written out by an older release still matches
@@ -121,7 +95,7 @@ class Dataset:
         """Tell the shard tasks writing here to stop between samples (a marker on the shared store,
         so every node sees it without a connection to the service)."""
         self.root.mkdir(parents=True, exist_ok=True)
-        _write_exclusive(self.cancel_path, b"cancelled\n")
+        write_atomic(self.cancel_path, b"cancelled\n", exclusive=True)
 
     def is_cancelled(self) -> bool:
         return self.cancel_path.exists()
@@ -144,22 +118,17 @@ class Dataset:
         self.manifest_dir.mkdir(parents=True, exist_ok=True)
         name = f"shard-{shard_index:06d}.{uuid.uuid4().hex[:12]}.parquet"
         final = self.shard_dir / name
-        tmp = self.shard_dir / f".{name}.tmp"
         manifest_path = self.manifest_dir / f"shard-{shard_index:06d}.json"
-        pq.write_table(table, tmp, compression="zstd")
         try:
-            with open(tmp, "rb+") as fh:
-                os.fsync(fh.fileno())
-            size = tmp.stat().st_size
-            os.replace(tmp, final)
+            write_atomic(final, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+            size = final.stat().st_size
         except FileNotFoundError:
-            # an attempt that committed meanwhile removed our unfinished file as an orphan
+            # an attempt that committed meanwhile removed our file (unfinished or not) as an orphan
             if not manifest_path.exists():
                 raise
             return ManifestEntry(**json.loads(manifest_path.read_text()))
-        _fsync_dir(self.shard_dir)
         entry = ManifestEntry(shard_index, name, table.num_rows, size, summary)
-        if _write_exclusive(manifest_path, json.dumps(entry.__dict__).encode()):
+        if write_atomic(manifest_path, json.dumps(entry.__dict__).encode(), exclusive=True):
             self._remove_orphans(shard_index, name)
             return entry
         final.unlink(missing_ok=True)  # another attempt committed first; ours is an orphan
@@ -251,5 +220,6 @@ def write_training_view(source: Path, out: Path) -> ManifestEntry:
         "columns": ["status", *TRAINING_COLUMNS],
     }
     spec = src.spec() if src.spec_path.exists() else None
-    _write_exclusive(view.view_path, json.dumps({**summary, "job": spec}, indent=2, sort_keys=True).encode())
+    description = json.dumps({**summary, "job": spec}, indent=2, sort_keys=True).encode()
+    write_atomic(view.view_path, description, exclusive=True)
     return view.commit_shard(0, compact, summary)

@@ -11,67 +11,60 @@ paampc_policy.h/.c  the dependency-free C99 evaluator (workers.export_c)
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
-from services.training import TrainingData, settings_from_options, torch_policy, train, with_network_defaults
-from services.validation import ValidationSettings, validate_closed_loop
+from services.files import write_atomic
 from workers.export_c import export_c
 from workers.model_card import CARD_FILE, ModelCard, Provenance, load_model_card
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+from workers.training import TrainingData, TrainingSettings, train, validate_closed_loop
+from workers.training.networks import torch_policy
 
 
 def save_model(card: ModelCard, torch_state: dict, out_dir: Path) -> Path:
     """Write every artifact of a model into ``out_dir``; model.json last, so its presence means
-    the version is complete. Returns the path of model.json."""
+    the version is complete (every artifact is durable before it is written). Returns the path
+    of model.json."""
     import torch
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    torch.save(torch_state, out_dir / "weights.pt")
+    write_atomic(out_dir / "weights.pt", lambda tmp: torch.save(torch_state, tmp))
     export_onnx(card, out_dir / "model.onnx")
     header, source = export_c(card)
-    _atomic_write(out_dir / "paampc_policy.h", header.encode())
-    _atomic_write(out_dir / "paampc_policy.c", source.encode())
-    _atomic_write(out_dir / CARD_FILE, json.dumps(card.to_json()).encode())
+    write_atomic(out_dir / "paampc_policy.h", header.encode())
+    write_atomic(out_dir / "paampc_policy.c", source.encode())
+    write_atomic(out_dir / CARD_FILE, json.dumps(card.to_json()).encode())
     return out_dir / CARD_FILE
 
 
 def export_onnx(card: ModelCard, path: Path) -> None:
     """The whole policy (features, normalisation, both networks, adaptation and the card's structure
-    around them: clips, feedback, cut-off) in ONNX, evaluated as :func:`services.training.torch_policy`."""
+    around them: clips, feedback, cut-off) in ONNX, evaluated as :func:`workers.training.networks.torch_policy`."""
     import torch
 
     nx, nt = len(card.state_names), card.n_theta
     example = (torch.zeros(1, nx, dtype=torch.float64), torch.zeros(1, nt, dtype=torch.float64))
     batch = {0: "batch"}
-    tmp = path.with_name(f".{path.name}.tmp")
-    # The TorchScript exporter handles this plain graph without onnxscript; its warning that it
-    # is the legacy path is not actionable here.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        torch.onnx.export(
-            torch_policy(card),
-            example,
-            str(tmp),
-            input_names=["state", "theta"],
-            output_names=["u"],
-            dynamic_axes={"state": batch, "theta": batch, "u": batch},
-            dynamo=False,
-        )
-    os.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        # The TorchScript exporter handles this plain graph without onnxscript; its warning that
+        # it is the legacy path is not actionable here.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            torch.onnx.export(
+                torch_policy(card),
+                example,
+                str(tmp),
+                input_names=["state", "theta"],
+                output_names=["u"],
+                dynamic_axes={"state": batch, "theta": batch, "u": batch},
+                dynamo=False,
+            )
+
+    write_atomic(path, write)
 
 
 def load_model_description(path: Path) -> dict:
@@ -94,17 +87,12 @@ def _git_commit() -> str | None:
 
 def train_validate_save(
     data: TrainingData,
-    options: Mapping[str, Any],
+    settings: TrainingSettings,
     out_dir: Path,
     on_epoch: Callable[[dict], None] | None = None,
 ) -> tuple[ModelCard, Path]:
-    """Make one model version from ``data``: train, validate in closed loop, write the artifacts.
-
-    ``options`` are the fields of a training request (see api.schemas.TrainingCreate): unset
-    network fields take the system's defaults, absent fields the defaults of
-    :class:`TrainingSettings` and :class:`ValidationSettings`; ``validation_instances`` 0 skips
-    the validation. Returns the saved card and the path of its model.json."""
-    settings = settings_from_options(with_network_defaults(dict(options), data.metadata["system"]))
+    """Make one model version from ``data``: train with ``settings`` (see :func:`workers.training.train`), validate in closed loop (``validation_instances`` 0 skips
+    it), write the artifacts. Returns the saved card and the path of its model.json."""
     provenance = Provenance(
         datasets=tuple(data.metadata["datasets"]),
         dataset_rows=data.n_rows_total,
@@ -115,11 +103,6 @@ def train_validate_save(
     )
     model = train(data, settings, on_epoch=on_epoch, provenance=provenance)
     card = model.card
-    validation = ValidationSettings(
-        instances=options.get("validation_instances", ValidationSettings.instances),
-        random_states=options.get("validation_states", ValidationSettings.random_states),
-        seed=settings.seed,
-    )
-    if validation.instances > 0:
-        card = replace(card, validation=validate_closed_loop(card, validation))
+    if settings.validation_instances > 0:
+        card = replace(card, validation=validate_closed_loop(card, settings.validation()))
     return card, save_model(card, model.torch_state, out_dir)
