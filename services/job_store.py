@@ -17,7 +17,7 @@ from sqlalchemy import Engine, Integer, Text, cast, create_engine, event, func, 
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.idempotency import create_once, request_hash
-from services.models import JobRow, JobState, ShardRow, ShardState, utcnow
+from services.models import JobRow, JobState, ShardRow, ShardState, get_or_not_found, utcnow
 from workers.errors import ConflictError, NotFoundError
 from workers.job import JobSpec
 
@@ -130,10 +130,7 @@ class JobStore:
 
     def get_job(self, job_id: str) -> JobRow:
         with self.session() as s:
-            job = s.get(JobRow, job_id)
-            if job is None:
-                raise NotFoundError("job", job_id)
-            return job
+            return get_or_not_found(s, JobRow, job_id, "job")
 
     def list_jobs(self, state: str | None = None, limit: int = 50, offset: int = 0) -> tuple[list[JobRow], int]:
         with self.session() as s:
@@ -153,9 +150,7 @@ class JobStore:
         """Mark a job for cancellation: queued shards are cancelled at once, running ones stop
         between samples. A finished job cannot be cancelled."""
         with self.session() as s:
-            job = s.get(JobRow, job_id, with_for_update=True)
-            if job is None:
-                raise NotFoundError("job", job_id)
+            job = get_or_not_found(s, JobRow, job_id, "job", for_update=True)
             if JobState(job.state).finished:
                 raise ConflictError("job", job_id, job.state, "a finished job cannot be cancelled")
             job.cancel_requested = True
@@ -180,8 +175,7 @@ class JobStore:
     def shard_page(self, job_id: str, limit: int, offset: int) -> tuple[list[ShardRow], int]:
         """One page of a job's shards in index order, and how many the job has."""
         with self.session() as s:
-            if s.get(JobRow, job_id) is None:
-                raise NotFoundError("job", job_id)
+            get_or_not_found(s, JobRow, job_id, "job")
             q = select(ShardRow).where(ShardRow.job_id == job_id).order_by(ShardRow.index).limit(limit).offset(offset)
             total = s.scalar(select(func.count()).where(ShardRow.job_id == job_id))
             return list(s.scalars(q)), int(total or 0)
@@ -331,9 +325,7 @@ class JobStore:
     def refresh_job_state(self, job_id: str) -> JobRow:
         """Derive the job's state from its shards (and its cancel request)."""
         with self.session() as s:
-            job = s.get(JobRow, job_id, with_for_update=True)
-            if job is None:
-                raise NotFoundError("job", job_id)
+            job = get_or_not_found(s, JobRow, job_id, "job", for_update=True)
             if s.scalar(
                 select(func.count()).where(ShardRow.job_id == job_id, ShardRow.state == ShardState.FAILED.value)
             ):

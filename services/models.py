@@ -5,11 +5,12 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 from enum import StrEnum
-from typing import ClassVar
+from typing import ClassVar, TypeVar
 
 from sqlalchemy import JSON, DateTime, ForeignKey, Integer, String, Text, UniqueConstraint, false
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
+from workers.errors import NotFoundError
 from workers.job import JobSpec
 
 
@@ -36,6 +37,18 @@ JobState = ShardState = TrainingState = RunState
 
 class Base(DeclarativeBase):
     type_annotation_map: ClassVar[dict] = {datetime: DateTime(timezone=True)}
+
+
+RowT = TypeVar("RowT", bound=Base)
+
+
+def get_or_not_found(s: Session, table: type[RowT], key: str, what: str, for_update: bool = False) -> RowT:
+    """The row of ``table`` with primary key ``key``, else NotFoundError(``what``, ``key``) (a 404 at
+    the API); ``for_update``: locked until the transaction ends (SELECT … FOR UPDATE)."""
+    row = s.get(table, key, with_for_update=for_update)
+    if row is None:
+        raise NotFoundError(what, key)
+    return row
 
 
 JOB_SPEC_COLUMNS = (
