@@ -2,7 +2,7 @@
 (the receding-horizon MPC), by the robot's deployed LQR alone, and by trained models, on the
 nominal plant and on random plant instances; every figure is read against the expert's.
 
-Controllers: the MPC (workers.episode.MpcPolicy at IPOPT tol 1e-6, every OCP interval of 20 ms)
+Controllers: the MPC (workers.mpc.MpcPolicy at IPOPT tol 1e-6, every OCP interval of 20 ms)
 told θ_nom (with --expert-told nom,true also the instance's true θ: the expert's own adaptation,
 the most a G̃ that imitates it can bring; with --experts banded the expert whose OCP keeps
 every input within the robot's ±0.1 N·m clip around its LQR); the deployed LQR (reference §5.2 gains) every 6 ms;
@@ -34,9 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from workers.episode import MpcPolicy, Plant
 from workers.model_card import load_model_card
+from workers.mpc import MpcPolicy
 from workers.ocp import ParametricOcp
+from workers.plant import Plant
 from workers.policy import AmpcPolicy
 from workers.systems import get_system
 from workers.systems.wheelbot import CONTROL_PERIOD

@@ -6,8 +6,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from workers.episode import Plant, run_episode
+from workers.episode import run_episode
 from workers.errors import InvalidInputError, UnknownSystemError
+from workers.plant import Plant
 from workers.systems import get_system
 from workers.systems.cartpole import L_ROD, M_ROD, G, episode_reward
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from api.client import load_policy
+from workers.episode import EpisodeNoise
 from workers.robot_sim import SimulatedRobot
 from workers.systems import get_system
-from workers.systems.defaults import EpisodeNoise
 
 MODEL = Path(__file__).resolve().parents[1] / "models" / "cartpole"
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from workers.episode import MpcPolicy, Plant, run_episode
+from workers.episode import run_episode
+from workers.mpc import MpcPolicy
+from workers.plant import Plant
 from workers.sample import FD_TOLERANCE, SampleStatus, solve_sample
 from workers.sensitivity import compute_sensitivities, finite_difference_check, finite_difference_check_x0
 from workers.solve import resolve_warm, solve_ocp

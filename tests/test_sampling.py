@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workers.episode import Plant
 from workers.errors import InvalidInputError
 from workers.job import JobSpec, closed_loop_noise
 from workers.model_card import load_model_card
+from workers.plant import Plant
 from workers.policy import AmpcPolicy
 from workers.sample import sample_rng
 from workers.shard import run_shard

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from api.client import load_policy
-from workers.episode import Plant
+from workers.plant import Plant
 from workers.systems import get_system
 from workers.systems.cartpole import episode_reward
 

@@ -1,14 +1,19 @@
 """Systems are plugins: every registered system is complete, an incomplete one fails when it is
-registered, and a system from outside paampc (tests/plugins) goes through the whole pipeline
-of a real `paampc serve`: synthesis, training, a study and the simulated robot."""
+registered, a system from outside paampc (tests/plugins) goes through the whole pipeline
+of a real `paampc serve`: synthesis, training, a study and the simulated robot, and the API it
+is written against pulls in no import circle."""
 
 from __future__ import annotations
 
+import ast
+import graphlib
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -18,9 +23,15 @@ from tests.test_api_jobs import wait_for
 from tests.test_api_trainings import wait_training
 from tests.test_serve_restart import ROOT, _free_port, _serve, _wait_up
 from workers.errors import SystemRegistrationError
-from workers.systems import check_system, get_system, system_names
-from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
-from workers.tasks import EpisodeTask
+from workers.systems import (
+    BenchmarkSizes,
+    EpisodeTask,
+    NetworkDefaults,
+    StudyDefaults,
+    check_system,
+    get_system,
+    system_names,
+)
 
 
 def test_the_outside_system_is_found_through_its_entry_point():
@@ -60,6 +71,66 @@ def test_an_incomplete_system_fails_at_registration():
         check_system(Misnamed, "cartpole")
     with pytest.raises(SystemRegistrationError, match="not a subclass"):
         check_system(dict, "dict")
+
+
+def _workers_modules() -> dict[str, Path]:
+    """Every module of the ``workers`` package by its dotted name (a package by its ``__init__``)."""
+    modules = {}
+    for path in sorted((ROOT / "workers").rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return modules
+
+
+def _imported_modules(name: str, path: Path, modules: dict[str, Path]) -> set[str]:
+    """The workers modules that importing ``name`` runs, read off every import statement in its
+    source (those under TYPE_CHECKING and inside functions too): each module named, and the
+    packages above it, whose ``__init__`` runs first, unless ``name`` is inside them itself."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    named: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            named.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = package.rsplit(".", node.level - 1)[0] if node.level else ""
+            module = ".".join(part for part in (base, node.module) if part)
+            named.add(module)
+            named.update(f"{module}.{alias.name}" for alias in node.names)  # from a package import a module
+    imported = set()
+    for module in named:
+        parts = module.split(".")
+        above = {".".join(parts[:i]) for i in range(1, len(parts))}
+        imported.update(p for p in above if not name.startswith(p + "."))
+        imported.add(module)
+    return {m for m in imported if m in modules and m != name}
+
+
+def test_the_workers_modules_import_one_another_without_a_circle():
+    modules = _workers_modules()
+    graph = {name: _imported_modules(name, path, modules) for name, path in modules.items()}
+    assert graph["workers.systems.cartpole"] >= {"workers.systems"}  # the scan sees the plugin API
+    try:
+        tuple(graphlib.TopologicalSorter(graph).static_order())
+    except graphlib.CycleError as err:
+        pytest.fail(f"import circle: {' → '.join(reversed(err.args[1]))}")
+
+
+def test_the_workers_modules_import_in_any_order():
+    names = sorted(_workers_modules())
+    seed = random.randrange(2**32)
+    random.Random(seed).shuffle(names)
+    code = "import importlib, sys\nfor name in sys.argv[1:]:\n    importlib.import_module(name)"
+    run = subprocess.run([sys.executable, "-c", code, *names], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, f"importing in the order {names} (seed {seed}):\n{run.stderr[-3000:]}"
+
+
+def test_the_outside_system_imports_only_the_plugin_api():
+    import paampc_pointmass
+
+    tree = ast.parse(Path(paampc_pointmass.__file__).read_text())
+    imported = {node.module or "" for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+    imported |= {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+    assert {m for m in imported if m.split(".")[0] == "workers"} == {"workers.systems"}
 
 
 @pytest.mark.slow

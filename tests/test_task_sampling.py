@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workers.episode import MpcPolicy, Plant
 from workers.errors import InvalidInputError
 from workers.job import JobSpec
 from workers.model_card import load_model_card
+from workers.mpc import MpcPolicy
+from workers.plant import Plant
 from workers.policy import AmpcPolicy
 from workers.sample import WORSE_OPTIMUM_TOL, sample_rng, solve_sample
 from workers.shard import cached_ocp, run_shard

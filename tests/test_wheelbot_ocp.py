@@ -7,8 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from workers.episode import MpcPolicy, Plant, run_episode
+from workers.episode import run_episode
+from workers.mpc import MpcPolicy
 from workers.ocp import ParametricOcp, radau_coefficients, rk4_step
+from workers.plant import Plant
 from workers.systems import get_system
 
 

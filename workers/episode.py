@@ -1,128 +1,63 @@
-"""Closed loop of a policy on a plant instance: the plant simulator, the receding-horizon MPC
-as a policy, and the episode runner."""
+"""One closed-loop episode: a policy on a plant from a start for a while, with the robot's
+randomness where asked, and the record it leaves. Nothing here knows which system the plant
+simulates (:class:`workers.plant.Plant` does), so the systems' tasks can build on it."""
 
 from __future__ import annotations
 
-import atexit
-import functools
-import logging
-import shutil
-import tempfile
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
-import casadi as ca
 import numpy as np
-
-from workers.ocp import ParametricOcp, rk4_step
-from workers.solve import OcpSolution, solve_continued, solve_ocp
-from workers.systems.base import System
-from workers.systems.defaults import EpisodeNoise
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """state (nx,) → input (nu,)."""
 
-log = logging.getLogger("paampc.episode")
 
+class SampledPlant(Protocol):
+    """A plant as the closed loop sees it: each input clipped to its bounds and held for one
+    control interval (zero-order hold), the state read at the control instants."""
 
-_JIT_STEPS: dict[tuple[type, float], ca.Function] = {}
-_JIT_LOCK = threading.Lock()
+    @property
+    def control_dt(self) -> float:
+        """Control interval [s]."""
 
-
-@functools.cache
-def _jit_directory() -> str:
-    """This process's folder of compiled plant steps (CasADi writes .c/.so there), removed at exit."""
-    path = tempfile.mkdtemp(prefix="paampc-jit-")
-    atexit.register(shutil.rmtree, path, ignore_errors=True)
-    return path + "/"
-
-
-def _jit_rk4_substep(system: System, h: float) -> ca.Function:
-    """One RK4 step of h seconds, compiled once per process and system type (~0.5 s), else
-    interpreted by CasADi's VM (no C compiler)."""
-    key = (type(system), h)
-    with _JIT_LOCK:
-        if key not in _JIT_STEPS:
-            step = rk4_step(system, h, 1)
-            # the folder goes at exit; CasADi's own clean-up would run after that and warn
-            options = {"flags": ["-O2"], "directory": _jit_directory(), "cleanup": False}
-            try:
-                _JIT_STEPS[key] = ca.Function(
-                    f"{system.name}_rk4_jit",
-                    step.sx_in(),
-                    step.call(step.sx_in()),
-                    step.name_in(),
-                    step.name_out(),
-                    {
-                        "jit": True,
-                        "compiler": "shell",
-                        "jit_name": "plant",
-                        "jit_cleanup": False,
-                        "jit_options": options,
-                    },
-                )
-            except RuntimeError as exc:  # no C compiler here: the same step, interpreted
-                log.warning("compiling the %s plant failed (%s); it runs interpreted", system.name, exc)
-                _JIT_STEPS[key] = step
-        return _JIT_STEPS[key]
-
-
-def jit_rk4_step(system: System, dt: float, substeps: int) -> ca.Function:
-    """F(x, u, θ) → x⁺: like :func:`workers.ocp.rk4_step`, each substep a compiled function."""
-    step = _jit_rk4_substep(system, dt / substeps)
-    x, u, th = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu), ca.MX.sym("theta", system.n_theta)
-    xk = x
-    for _ in range(substeps):
-        xk = step(xk, u, th)
-    return ca.Function("F", [x, u, th], [xk], ["x", "u", "theta"], ["x_next"])
-
-
-def cvodes_step(system: System, dt: float, rtol: float = 1e-9, atol: float = 1e-10) -> ca.Function:
-    """F(x, u, θ) → x⁺: SUNDIALS CVODES (adaptive BDF with Newton iterations) over ``dt``
-    with u held constant; stiff-safe where a fixed explicit step is not."""
-    x = ca.SX.sym("x", system.nx)
-    u = ca.SX.sym("u", system.nu)
-    th = ca.SX.sym("theta", system.n_theta)
-    dae = {"x": x, "u": u, "p": th, "ode": system.dynamics(x, u, th)}
-    integ = ca.integrator("plant", "cvodes", dae, 0.0, dt, {"reltol": rtol, "abstol": atol})
-    xm, um, tm = ca.MX.sym("x", system.nx), ca.MX.sym("u", system.nu), ca.MX.sym("theta", system.n_theta)
-    return ca.Function("F", [xm, um, tm], [integ(x0=xm, u=um, p=tm)["xf"]], ["x", "u", "theta"], ["x_next"])
-
-
-class Plant:
-    """Numerical simulator of a system instance with true parameters θ_true.
-
-    Integrates ẋ = f(x, u; θ_true) under a zero-order-hold input, with RK4 at ``sim_dt``
-    (default the system's ``plant_sim_dt``; compiled where ``plant_jit``) or, for a system whose
-    ``plant_integrator`` is ``cvodes`` (stiff dynamics), adaptively with CVODES; the parameters
-    are clipped to physical values first (see :meth:`System.physical_theta`).
-    """
-
-    def __init__(
-        self,
-        system: System,
-        theta_true: np.ndarray | None = None,
-        control_dt: float | None = None,
-        sim_dt: float | None = None,
-    ) -> None:
-        self.system = system
-        self.theta = system.physical_theta(system.theta_nominal if theta_true is None else np.asarray(theta_true))
-        self.control_dt = control_dt or system.ocp_settings.dt
-        if system.plant_integrator == "cvodes":
-            self._step: ca.Function = cvodes_step(system, self.control_dt)
-        else:
-            substeps = max(1, round(self.control_dt / (sim_dt or system.plant_sim_dt)))
-            rk4 = jit_rk4_step if system.plant_jit else rk4_step
-            self._step = rk4(system, self.control_dt, substeps)
+    @property
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(u_min, u_max): (nu,) each."""
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """State after one control interval from x under input u held constant (all NaN if
-        the integrator gave up, which the episode runner records as a divergence)."""
-        try:
-            return np.asarray(self._step(x, u, self.theta)).ravel()
-        except RuntimeError:  # CVODES: too much work / convergence failure on a runaway state
-            return np.full(self.system.nx, np.nan)
+        """The state one control interval after x under u (non-finite: the simulation diverged)."""
+
+
+@dataclass(frozen=True)
+class EpisodeNoise:
+    """A robot's randomness in one episode, which a simulated robot reproduces (seeded per
+    episode): the start is never exactly the task's, the policy sees a measured state, and the
+    actuator does not apply exactly the commanded input. Empty tuples: no noise of that kind."""
+
+    initial_spread: tuple[float, ...] = ()
+    """Half-widths of a uniform spread of the initial state around the task's start, one per state."""
+    measurement_std: tuple[float, ...] = ()
+    """Standard deviations of Gaussian noise on the state the policy sees, one per state (the
+    plant moves on from the true state)."""
+    input_std: tuple[float, ...] = ()
+    """Standard deviations of Gaussian noise on the applied input, one per input, added to the
+    command before it is clipped to the input bounds (the actuator's own limit)."""
+
+    def check(self, nx: int, nu: int) -> list[str]:
+        """What is wrong with the sizes and signs for a system of nx states and nu inputs."""
+        problems = []
+        for name, values, n in (
+            ("initial_spread", self.initial_spread, nx),
+            ("measurement_std", self.measurement_std, nx),
+            ("input_std", self.input_std, nu),
+        ):
+            if values and len(values) != n:
+                problems.append(f"episode_noise.{name} needs {n} values or none")
+            if any(not v >= 0 for v in values):
+                problems.append(f"episode_noise.{name} must be non-negative")
+        return problems
 
 
 @dataclass
@@ -142,7 +77,7 @@ class Episode:
 
 
 def run_episode(
-    plant: Plant,
+    plant: SampledPlant,
     policy: Policy,
     x0: np.ndarray,
     duration: float,
@@ -159,9 +94,8 @@ def run_episode(
     gets, drawn from ``rng`` (required with it); stop and the recorded states stay the true ones.
     The recorded inputs are the applied (noisy, clipped) ones.
     """
-    sys = plant.system
     n_steps = round(duration / plant.control_dt)
-    lo, hi = np.asarray(sys.u_min), np.asarray(sys.u_max)
+    lo, hi = plant.input_bounds
     meas_std = np.asarray(noise.measurement_std if noise else (), dtype=float)
     input_std = np.asarray(noise.input_std if noise else (), dtype=float)
     if (meas_std.size or input_std.size) and rng is None:
@@ -191,34 +125,3 @@ def run_episode(
         if not np.all(np.isfinite(x_next)) or np.max(np.abs(x_next)) > 1e6:
             return finish(True)
     return finish(False, stop is not None and stop(xs[-1]))
-
-
-class MpcPolicy:
-    """The receding-horizon MPC at a given θ: the exact controller the networks approximate.
-
-    Each call starts IPOPT from the previous solution shifted by one interval (the standard
-    real-time continuation, :func:`workers.solve.solve_continued`); if that start fails, it
-    follows the system's homotopy from the same start, and only then falls back to the full
-    multi-start. ``previous`` is the last call's solution (with its timing) and ``continued``
-    whether it came from the continuation.
-    """
-
-    def __init__(self, ocp: ParametricOcp, theta: np.ndarray | None = None, seed: int = 0) -> None:
-        self.ocp = ocp
-        self.theta = ocp.system.theta_nominal if theta is None else np.asarray(theta, dtype=float)
-        self.seed = seed
-        self.previous: OcpSolution | None = None
-        self.continued = False
-        self.fallbacks = 0
-        """How many steps needed the multi-start because the shifted start failed."""
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        sol = None
-        if self.previous is not None:
-            sol = solve_continued(self.ocp, x, self.theta, self.previous)
-        self.continued = sol is not None and sol.converged
-        if not self.continued:
-            self.fallbacks += self.previous is not None
-            sol = solve_ocp(self.ocp, x, self.theta, seed=self.seed)
-        self.previous = sol
-        return self.ocp.layout.split(sol.w)[1][0]  # type: ignore[union-attr]

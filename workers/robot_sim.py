@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers.episode import Plant
+from workers.plant import Plant
 from workers.policy import AmpcPolicy
 from workers.systems import get_system
 from workers.tasks import EpisodeOutcome

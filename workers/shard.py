@@ -17,11 +17,11 @@ import numpy as np
 import pyarrow as pa
 
 import workers
-from workers.episode import Plant
 from workers.errors import InvalidInputError
 from workers.job import ShardSpec, closed_loop_noise
 from workers.model_card import load_model_card
 from workers.ocp import ParametricOcp
+from workers.plant import Plant
 from workers.policy import AmpcPolicy
 from workers.sample import SampleResult, SampleStatus, sample_rng, solve_sample_continued, worse_optimum
 from workers.systems import get_system

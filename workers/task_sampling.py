@@ -17,14 +17,15 @@ from collections.abc import Callable
 
 import numpy as np
 
-from workers.episode import MpcPolicy, Plant, Policy
+from workers.episode import EpisodeNoise, Policy
 from workers.errors import PaampcError
 from workers.job import ShardSpec
 from workers.model_card import load_model_card
+from workers.mpc import MpcPolicy
 from workers.ocp import ParametricOcp
+from workers.plant import Plant
 from workers.policy import AmpcPolicy
 from workers.sample import SampleResult, SampleStatus, compare_with_multistart, label_solution, sample_rng
-from workers.systems.defaults import EpisodeNoise
 from workers.tasks import EpisodeTask
 
 NOMINAL_SHARE = 0.25

@@ -11,8 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workers.episode import Episode, Plant, Policy, run_episode
-from workers.systems.defaults import EpisodeNoise
+from workers.episode import Episode, EpisodeNoise, Policy, SampledPlant, run_episode
 
 
 @dataclass(frozen=True)
@@ -63,7 +62,7 @@ class EpisodeTask(ABC):
 
     def run(
         self,
-        plant: Plant,
+        plant: SampledPlant,
         policy: Policy,
         x0: np.ndarray | None = None,
         duration_s: float | None = None,

@@ -8,6 +8,12 @@ A system is one :class:`System` subclass, registered through the entry-point gro
 
 Each one is checked when the registry loads (:func:`check_system`), so a system that lacks
 something the pipeline needs fails there, not after a training.
+
+This module is also the whole API a system is written against: its description
+(:class:`System` with its parameters, region, OCP settings and soft limits), its episode task
+(:class:`EpisodeTask` judging an :class:`Episode` into an :class:`EpisodeOutcome`), its
+defaults, and the policy structures around its networks. None of these modules imports the
+OCP, the solver or the plant, which all build on the system, so a plugin pulls in no circle.
 """
 
 from __future__ import annotations
@@ -17,9 +23,13 @@ from importlib.metadata import entry_points
 
 import numpy as np
 
+from workers.episode import Episode, EpisodeNoise
 from workers.errors import SystemRegistrationError, UnknownSystemError
-from workers.systems.base import OcpSettings, Parameter, SamplingRegion, System
-from workers.systems.defaults import BenchmarkSizes, EpisodeNoise, NetworkDefaults, StudyDefaults
+from workers.model_card import AmpcStructure, LqrResidualStructure, PolicyStructure, StateFeedback
+from workers.policy import feedback_input
+from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
+from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
+from workers.tasks import EpisodeOutcome, EpisodeTask
 
 ENTRY_POINT_GROUP = "paampc.systems"
 
@@ -28,8 +38,6 @@ def check_system(cls: type, name: str) -> None:
     """Raise :class:`SystemRegistrationError` unless ``cls`` is a complete system called ``name``:
     a concrete :class:`System` with names, units, bounds, region, OCP, network, study and
     benchmark settings of consistent sizes, and an episode task that starts inside its states."""
-    from workers.tasks import EpisodeTask  # late: the tasks' module imports the episode runner
-
     if not (isinstance(cls, type) and issubclass(cls, System)):
         raise SystemRegistrationError(name, [f"{cls!r} is not a subclass of workers.systems.System"])
     try:
@@ -72,7 +80,7 @@ def check_system(cls: type, name: str) -> None:
         problems.append(f"default_region: {exc}")
     task = system.task()
     if not isinstance(task, EpisodeTask):
-        problems.append("task() must return a workers.tasks.EpisodeTask")
+        problems.append("task() must return a workers.systems.EpisodeTask")
     else:
         start = np.asarray(task.initial_state(), dtype=float)
         if start.shape != (system.nx,):
@@ -113,11 +121,25 @@ def get_system(name: str) -> System:
 
 __all__ = [
     "ENTRY_POINT_GROUP",
+    "AmpcStructure",
+    "BenchmarkSizes",
+    "Episode",
+    "EpisodeNoise",
+    "EpisodeOutcome",
+    "EpisodeTask",
+    "LqrResidualStructure",
+    "NetworkDefaults",
+    "NetworkSettings",
     "OcpSettings",
     "Parameter",
+    "PolicyStructure",
     "SamplingRegion",
+    "SoftStateLimit",
+    "StateFeedback",
+    "StudyDefaults",
     "System",
     "check_system",
+    "feedback_input",
     "get_system",
     "system_names",
 ]

@@ -7,17 +7,15 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
+from workers.episode import EpisodeNoise
 from workers.errors import InvalidInputError
 from workers.model_card import AmpcStructure, PolicyStructure
-from workers.systems.defaults import BenchmarkSizes, EpisodeNoise, NetworkDefaults, StudyDefaults
-
-if TYPE_CHECKING:
-    from workers.tasks import EpisodeTask
+from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
+from workers.tasks import EpisodeTask
 
 
 @dataclass(frozen=True)
@@ -145,7 +143,7 @@ class System(ABC):
     angle_states: tuple[int, ...] = ()
     """Indices of states that are angles (periodic, 2π)."""
     plant_integrator: str = "rk4"
-    """How :class:`workers.episode.Plant` simulates: ``rk4`` (fixed step) or ``cvodes``
+    """How :class:`workers.plant.Plant` simulates: ``rk4`` (fixed step) or ``cvodes``
     (adaptive BDF, for stiff dynamics)."""
     plant_sim_dt: float = 0.005
     """RK4 step of the simulated plant [s] (the control interval is split into steps of at most this)."""

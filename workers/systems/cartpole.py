@@ -11,10 +11,21 @@ from collections.abc import Callable
 import casadi as ca
 import numpy as np
 
-from workers.episode import Episode
-from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
-from workers.systems.defaults import BenchmarkSizes, EpisodeNoise, NetworkDefaults, NetworkSettings, StudyDefaults
-from workers.tasks import EpisodeOutcome, EpisodeTask
+from workers.systems import (
+    BenchmarkSizes,
+    Episode,
+    EpisodeNoise,
+    EpisodeOutcome,
+    EpisodeTask,
+    NetworkDefaults,
+    NetworkSettings,
+    OcpSettings,
+    Parameter,
+    SamplingRegion,
+    SoftStateLimit,
+    StudyDefaults,
+    System,
+)
 
 G = 9.81
 """Gravitational acceleration [m/s²]."""

@@ -65,33 +65,3 @@ class BenchmarkSizes:
     """What the reference rate is (printed with the ratio)."""
     reference_rate: float
     """The reference's accepted samples per core-hour."""
-
-
-@dataclass(frozen=True)
-class EpisodeNoise:
-    """A robot's randomness in one episode, which a simulated robot reproduces (seeded per
-    episode): the start is never exactly the task's, the policy sees a measured state, and the
-    actuator does not apply exactly the commanded input. Empty tuples: no noise of that kind."""
-
-    initial_spread: tuple[float, ...] = ()
-    """Half-widths of a uniform spread of the initial state around the task's start, one per state."""
-    measurement_std: tuple[float, ...] = ()
-    """Standard deviations of Gaussian noise on the state the policy sees, one per state (the
-    plant moves on from the true state)."""
-    input_std: tuple[float, ...] = ()
-    """Standard deviations of Gaussian noise on the applied input, one per input, added to the
-    command before it is clipped to the input bounds (the actuator's own limit)."""
-
-    def check(self, nx: int, nu: int) -> list[str]:
-        """What is wrong with the sizes and signs for a system of nx states and nu inputs."""
-        problems = []
-        for name, values, n in (
-            ("initial_spread", self.initial_spread, nx),
-            ("measurement_std", self.measurement_std, nx),
-            ("input_std", self.input_std, nu),
-        ):
-            if values and len(values) != n:
-                problems.append(f"episode_noise.{name} needs {n} values or none")
-            if any(not v >= 0 for v in values):
-                problems.append(f"episode_noise.{name} must be non-negative")
-        return problems

@@ -24,12 +24,24 @@ import casadi as ca
 import numpy as np
 import scipy.linalg as sla
 
-from workers.episode import Episode
-from workers.model_card import LqrResidualStructure, StateFeedback
-from workers.policy import feedback_input
-from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
-from workers.systems.defaults import BenchmarkSizes, EpisodeNoise, NetworkDefaults, NetworkSettings, StudyDefaults
-from workers.tasks import EpisodeOutcome, EpisodeTask
+from workers.systems import (
+    BenchmarkSizes,
+    Episode,
+    EpisodeNoise,
+    EpisodeOutcome,
+    EpisodeTask,
+    LqrResidualStructure,
+    NetworkDefaults,
+    NetworkSettings,
+    OcpSettings,
+    Parameter,
+    SamplingRegion,
+    SoftStateLimit,
+    StateFeedback,
+    StudyDefaults,
+    System,
+    feedback_input,
+)
 
 G0 = 9.81
 """Gravitational acceleration [m/s²] (the model's 981/100)."""

@@ -13,10 +13,19 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from workers.episode import Episode
-from workers.systems import OcpSettings, Parameter, SamplingRegion, System
-from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
-from workers.tasks import EpisodeOutcome, EpisodeTask
+from workers.systems import (
+    BenchmarkSizes,
+    Episode,
+    EpisodeOutcome,
+    EpisodeTask,
+    NetworkDefaults,
+    NetworkSettings,
+    OcpSettings,
+    Parameter,
+    SamplingRegion,
+    StudyDefaults,
+    System,
+)
 
 CRASH_POSITION = 3.0
 """|p| beyond this [m] ends an episode as a crash."""
