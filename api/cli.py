@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from api.options import add_settings_options, settings_from_args
 from workers.errors import (
     AuthenticationError,
     DatasetError,
@@ -29,6 +30,7 @@ from workers.errors import (
 )
 from workers.job import SAMPLING_MODES, JobSpec
 from workers.systems import get_system, system_names
+from workers.training.settings import TrainingSettings
 
 
 class _Parser(argparse.ArgumentParser):
@@ -163,44 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="dataset directory (committed shards are used); repeat to train on several",
     )
     tr.add_argument("--out", type=Path, required=True, help="model directory to write")
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--epochs", type=_positive_int, default=400, help="upper bound per network")
-    tr.add_argument("--batch-size", type=_positive_int, default=512, help="small datasets want 32-64")
-    tr.add_argument("--patience", type=_positive_int, default=40, help="early stopping: epochs without improvement")
-    tr.add_argument("--action-hidden", type=_widths, help="widths, e.g. 64,64,64,64 (default: the system's)")
-    tr.add_argument("--sensitivity-hidden", type=_widths, help="widths (default: the system's)")
-    tr.add_argument(
-        "--activation",
-        choices=["tanh", "relu", "gelu", "relu-tanh"],
-        help="default: the system's",
-    )
-    tr.add_argument(
-        "--linear-skip",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="add a linear map of the state to both networks (default: the system's)",
-    )
-    tr.add_argument(
-        "--structure",
-        choices=["system", "ampc"],
-        default="system",
-        help="around the networks: the system's own controller (wheelbot: its LQR plus a bounded residual) or the "
-        "plain AMPC (default: system)",
-    )
-    tr.add_argument(
-        "--sobolev-weight",
-        type=float,
-        default=0.0,
-        help="also fit Ũ's Jacobian ∂Ũ/∂x to the stored ∂u*_0/∂x0 with this weight (default 0: off)",
-    )
-    tr.add_argument(
-        "--sensitivity-smoothness",
-        type=float,
-        default=0.0,
-        help="penalise the slope of G̃'s correction in the state, ∂(G̃Δθ)/∂s for Δθ in the bounds, with this "
-        "weight (default 0: off)",
-    )
-    tr.add_argument("--instances", type=int, default=20, help="random plant instances for validation (0: none)")
+    add_settings_options(tr, TrainingSettings, aliases={"validation_instances": "--instances"})
 
     robot = sub.add_parser("robot-sim", help="a simulated robot (the model's system) that runs episodes for a study")
     robot.add_argument("--study", required=True, help="study id")
@@ -406,27 +371,14 @@ def _cmd_training_view(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from services.model_store import train_validate_save
-    from services.training import load_training_data
+    from services.training_data import load_training_data
 
+    settings = settings_from_args(TrainingSettings, args)  # refused before any data is read
     for d in args.dataset:
         if not d.is_dir():
             raise InvalidInputError("--dataset", f"{d} is not a dataset directory ({_missing_or_file(d)})")
     out = _output_dir(args.out, "--out")  # before the training, not after it
     data = load_training_data([d.resolve() for d in args.dataset])
-    options = {
-        "activation": args.activation,
-        "action_hidden": args.action_hidden,
-        "sensitivity_hidden": args.sensitivity_hidden,
-        "linear_skip": args.linear_skip,
-        "structure": args.structure,
-        "sobolev_weight": args.sobolev_weight,
-        "sensitivity_smoothness": args.sensitivity_smoothness,
-        "epochs": args.epochs,
-        "batch_size": args.batch_size,
-        "patience": args.patience,
-        "seed": args.seed,
-        "validation_instances": args.instances,
-    }
 
     def show(rec: dict) -> None:
         if rec["epoch"] % 25 == 0:
@@ -436,7 +388,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
-    card, path = train_validate_save(data, options, out, on_epoch=show)
+    card, path = train_validate_save(data, settings, out, on_epoch=show)
     print(json.dumps({"model": str(path), "metrics": card.metrics, "validation": card.validation}, indent=2))
     return 0
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from api.client import load_policy
-from services.training import load_training_data
+from services.training_data import load_training_data
 from workers.ocp import ParametricOcp
 from workers.sample import label_solution
 from workers.solve import resolve_warm, solve_ocp

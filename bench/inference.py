@@ -24,13 +24,14 @@ from pathlib import Path
 import numpy as np
 
 from services.model_store import export_onnx
-from services.training import policy_structure, system_card, torch_policy
 from workers.export_c import export_c
 from workers.model_card import CARD_FILE, ModelCard, ModelError, Network, Normalisation, load_model_card
 from workers.policy import AmpcPolicy, state_features
 from workers.systems import get_system, system_names
 from workers.systems.base import System
 from workers.systems.defaults import NetworkSettings
+from workers.training.networks import torch_policy
+from workers.training.structure import policy_structure, system_card
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "models" / "cartpole"

@@ -3,7 +3,7 @@
 Writes a synthetic dataset with the real sample-row schema of the wheelbot (every column at its
 real size, trajectories and sensitivities included, committed shard by shard through the store),
 then, in a fresh process per size, loads the first k shards (a manifest of k entries over the
-same files) with :func:`services.training.load_training_data` and trains one epoch of each
+same files) with :func:`services.training_data.load_training_data` and trains one epoch of each
 network with the mirror images on. Each child reports its peak RSS (``ru_maxrss``); the slope
 per million rows is fitted over the sizes and extrapolated to the paper's 3.5 M rows.
 
@@ -95,7 +95,8 @@ def subset(root: Path, k: int, into: Path) -> Path:
 
 def measure(path: Path) -> dict:
     """In this process: peak RSS after imports, after loading, after one epoch of both nets."""
-    from services.training import NetworkSettings, TrainingSettings, load_training_data, train
+    from services.training_data import load_training_data
+    from workers.training import TrainingSettings, train
 
     def peak_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
@@ -104,9 +105,7 @@ def measure(path: Path) -> dict:
     t0 = time.perf_counter()
     data = load_training_data(path)
     load_s, loaded = time.perf_counter() - t0, peak_mb()
-    nets = TrainingSettings(
-        action=NetworkSettings((32, 32)), sensitivity=NetworkSettings((32, 32)), epochs=1, patience=1, batch_size=4096
-    )
+    nets = TrainingSettings(action_hidden=[32, 32], sensitivity_hidden=[32, 32], epochs=1, patience=1, batch_size=4096)
     t0 = time.perf_counter()
     model = train(data, nets)
     return {

@@ -91,8 +91,9 @@ def train_validate_save(
     out_dir: Path,
     on_epoch: Callable[[dict], None] | None = None,
 ) -> tuple[ModelCard, Path]:
-    """Make one model version from ``data``: train with ``settings`` (see :func:`workers.training.train`), validate in closed loop (``validation_instances`` 0 skips
-    it), write the artifacts. Returns the saved card and the path of its model.json."""
+    """Make one model version from ``data``: train with ``settings`` (see :func:`workers.training.train`),
+    validate in closed loop (``validation_instances`` 0 skips it), write the artifacts. Returns the
+    saved card and the path of its model.json."""
     provenance = Provenance(
         datasets=tuple(data.metadata["datasets"]),
         dataset_rows=data.n_rows_total,

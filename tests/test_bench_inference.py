@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from services.training import torch_policy
 from workers.policy import AmpcPolicy
 from workers.systems import get_system, system_names
+from workers.training.networks import torch_policy
 
 BENCH = Path(__file__).resolve().parents[1] / "bench" / "inference.py"
 spec = importlib.util.spec_from_file_location("bench_inference", BENCH)

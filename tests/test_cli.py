@@ -83,7 +83,7 @@ def test_solve_json_reports_inputs_sensitivities_and_check(tmp_path):
         ),
         (["synth", "--samples", "2", "--out", "x", "--rollout-steps", "0"], "positive integer"),
         (["synth", "--samples", "2", "--out", "x", "--bound-residual"], "options.bound_residual: needs a system"),
-        (["train", "--dataset", "d", "--out", "m", "--action-hidden", "64,0"], "layer widths must be positive"),
+        (["train", "--dataset", "d", "--out", "m", "--action-hidden", "64,0"], "--action-hidden: Input should be greater"),
         (["train", "--dataset", "d", "--out", "m", "--activation", "sigmoid"], "invalid choice"),
     ],
 )
@@ -112,7 +112,7 @@ def test_existing_dataset_with_other_arguments_is_refused(tmp_path):
         (["train", "--dataset", "{tmp}", "--out", "m"], "has no finished shard to train on"),
         (
             ["train", "--dataset", "{view}", "--out", "m", "--sensitivity-smoothness", "-1"],
-            "sensitivity_smoothness: must lie in [0, 1000]",
+            "--sensitivity-smoothness: Input should be greater than or equal to 0",
         ),
         (["training-view", "--dataset", "/nowhere", "--out", "v"], "--dataset: /nowhere is not a dataset directory"),
         (["training-view", "--dataset", "{tmp}", "--out", "v"], "has no committed shards"),

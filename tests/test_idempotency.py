@@ -16,6 +16,7 @@ from services.training_service import TrainingStore
 from services.tuning import TuningEngine
 from tests.helpers import job_spec, shard_entry
 from workers.errors import ConflictError
+from workers.training import TrainingSettings
 
 CALLERS = 8
 """Concurrent requests per key: enough that several pass the look-up before one commits."""
@@ -76,8 +77,8 @@ def test_concurrent_job_creates_with_one_key(store):
 
 def test_concurrent_training_creates_with_one_key(store, tmp_path: Path):
     trainings = TrainingStore(store)
-    options = {"dataset_id": finished_job(store).id, "seed": 0, "epochs": 1}
-    results = all_at_once(lambda: trainings.create(options, tmp_path, "training-key"))
+    dataset_id, settings = finished_job(store).id, TrainingSettings(epochs=1)
+    results = all_at_once(lambda: trainings.create(dataset_id, settings, False, tmp_path, "training-key"))
     assert_one_record(store, TrainingRow, results, "training-key")
 
 

@@ -11,17 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.training import (
-    NetworkSettings,
-    TrainingData,
-    TrainingSettings,
-    _mlp,
-    action_labels,
-    card_network,
-    system_card,
-    torch_policy,
-    train,
-)
 from workers.export_c import export_c
 from workers.model_card import (
     AmpcStructure,
@@ -35,7 +24,11 @@ from workers.model_card import (
 from workers.policy import AmpcPolicy, feedback_input
 from workers.robot_sim import SimulatedRobot
 from workers.systems import get_system
+from workers.systems.defaults import NetworkSettings
 from workers.systems.wheelbot import CONTROL_PERIOD, DEPLOYED_K_PITCH, DEPLOYED_K_ROLL, DEPLOYED_STRUCTURE
+from workers.training import TrainingData, TrainingSettings, train
+from workers.training.networks import card_network, mlp, torch_policy
+from workers.training.structure import action_labels, system_card
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +47,7 @@ def _residual_card(wheelbot, zero: bool = False) -> ModelCard:
     nt = wheelbot.n_theta
     nets = []
     for n_out, hidden in ((2, (16, 16)), (2 * nt, (16,))):
-        net = card_network(_mlp(10, n_out, NetworkSettings(hidden, "relu-tanh", skip=True)), "relu-tanh")
+        net = card_network(mlp(10, n_out, NetworkSettings(hidden, "relu-tanh", skip=True)), "relu-tanh")
         last, skip = net.weights[-1], rng.normal(size=(n_out, 10)) * 0.3
         if zero:
             last, skip = 0 * last, 0 * skip
@@ -180,7 +173,15 @@ def test_training_learns_the_residual_around_the_deployed_lqr(wheelbot):
     np.testing.assert_array_equal(action_labels(AmpcStructure(), states, u0), u0)
     data = TrainingData(states, u0, g0, {"system": "wheelbot", "dt": 0.02}, 80)
     small = TrainingSettings(
-        action=NetworkSettings((16,)), sensitivity=NetworkSettings((8,)), epochs=60, patience=60, augment=False
+        action_hidden=[16],
+        sensitivity_hidden=[8],
+        activation="tanh",
+        action_lr=3e-3,
+        sensitivity_lr=3e-3,
+        linear_skip=False,
+        epochs=60,
+        patience=60,
+        augment=False,
     )
     model = train(data, small)
     card = model.card
@@ -197,7 +198,7 @@ def test_training_learns_the_residual_around_the_deployed_lqr(wheelbot):
     np.testing.assert_allclose(pol.sensitivity(spun), pol.sensitivity(states), atol=1e-9)
     # the residual is small: measured against it, not against u0 (ten times its spread)
     assert card.metrics["rmse_u"] < 0.5 * residual.std()
-    plain = train(data, TrainingSettings(**{**small.__dict__, "structure": "ampc"})).card
+    plain = train(data, small.model_copy(update={"structure": "ampc"})).card
     assert plain.structure == AmpcStructure() and plain.control_dt == 0.02
     assert plain.settings["structure"] == "ampc"
 

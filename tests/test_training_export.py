@@ -12,13 +12,15 @@ import pyarrow.compute as pc
 import pytest
 
 from services.dataset_store import Dataset
-from services.training import NetworkSettings, TrainingSettings, load_training_data, torch_policy, train
+from services.training_data import load_training_data
 from workers.errors import DatasetError, InvalidInputError
 from workers.export_c import export_c
 from workers.job import JobSpec
 from workers.model_card import layer_activations, load_model_card
 from workers.policy import AmpcPolicy
 from workers.shard import run_shard
+from workers.training import TrainingSettings, train
+from workers.training.networks import torch_policy
 
 
 @pytest.fixture(scope="module")
@@ -35,10 +37,14 @@ def dataset_dir(tmp_path_factory):
 
 
 SMALL_NETS = TrainingSettings(
-    # a linear skip on Ũ, so that every evaluator below is checked with and without one
-    action=NetworkSettings((32, 32), skip=True),
-    # the paper's mix on G̃, so that every evaluator below is checked on ReLU and tanh layers
-    sensitivity=NetworkSettings((32, 32, 32), "relu-tanh"),
+    action_hidden=[32, 32],
+    sensitivity_hidden=[32, 32, 32],
+    # a linear skip, so that every evaluator below is checked with one (the shipped models have none)
+    linear_skip=True,
+    # the paper's mix, so that every evaluator below is checked on ReLU and tanh layers
+    activation="relu-tanh",
+    action_lr=3e-3,
+    sensitivity_lr=3e-3,
     epochs=300,
     patience=300,
     batch_size=64,
@@ -192,16 +198,20 @@ def test_bad_training_inputs(tmp_path):
     with pytest.raises(DatasetError, match="no finished shard"):
         load_training_data(tmp_path / "empty")
     with pytest.raises(InvalidInputError) as err:
-        TrainingSettings(action=NetworkSettings((32,), activation="sigmoid")).validate()
-    assert err.value.field == "action.activation"
-    with pytest.raises(InvalidInputError):
-        TrainingSettings(val_fraction=0.9).validate()
+        TrainingSettings.parse({"action_hidden": [32], "activation": "sigmoid"})
+    assert err.value.field == "activation"
+    with pytest.raises(InvalidInputError) as err:
+        TrainingSettings.parse({"action_hidden": [32, 0]})
+    assert err.value.field == "action_hidden.1"
+    with pytest.raises(InvalidInputError) as err:
+        TrainingSettings.parse({"val_fraction": 0.9})
+    assert err.value.field == "val_fraction"
 
 
 def test_validation_and_artifacts_round_trip(model, tmp_path):
     from api.client import load_policy
     from services.model_store import save_model
-    from services.validation import ValidationSettings, validate_closed_loop
+    from workers.training import ValidationSettings, validate_closed_loop
 
     report = validate_closed_loop(model.card, ValidationSettings(instances=2, random_states=1, duration_s=2.0))
     for key in ("nominal_hanging", "nominal_random_states", "instances_theta_nominal", "instances_theta_true"):
@@ -228,14 +238,23 @@ def test_one_pipeline_trains_validates_and_saves_with_provenance(dataset_dir, tm
     from services.model_store import train_validate_save
 
     data = load_training_data(dataset_dir)
-    options = {"action_hidden": [8], "sensitivity_hidden": [8], "epochs": 3, "patience": 3, "seed": 5}
-    card, path = train_validate_save(data, {**options, "validation_instances": 1, "validation_states": 0}, tmp_path)
+    settings = TrainingSettings(
+        action_hidden=[8],
+        sensitivity_hidden=[8],
+        epochs=3,
+        patience=3,
+        seed=5,
+        validation_instances=1,
+        validation_states=0,
+    )
+    card, path = train_validate_save(data, settings, tmp_path)
     saved = load_model_card(path, "cartpole")
     assert saved.to_json() == card.to_json()
     assert saved.provenance.datasets == (str(dataset_dir),) and saved.provenance.seed == 5
     assert (saved.provenance.ok_rows, saved.provenance.dataset_rows) == (len(data.states), data.n_rows_total)
     assert saved.validation["instances_theta_true"]["episodes"] == 1
-    assert saved.settings["action"]["hidden"] == [8] and saved.settings["epochs"] == 3
+    assert saved.settings["action_hidden"] == [8] and saved.settings["epochs"] == 3
+    assert saved.settings["activation"] == "tanh"  # the cartpole's own, filled in where the settings left it
 
 
 def test_onnx_export_matches_torch(model, tmp_path):
@@ -252,8 +271,8 @@ def test_onnx_export_matches_torch(model, tmp_path):
 
 
 def test_mirror_images_carry_exact_labels_and_stay_out_of_the_hold_out():
-    from services.training import MirroredSamples, TrainingData
     from workers.systems import get_system
+    from workers.training import MirroredSamples, TrainingData
 
     wheelbot = get_system("wheelbot")
     region = wheelbot.default_region
@@ -284,21 +303,19 @@ def test_mirror_images_carry_exact_labels_and_stay_out_of_the_hold_out():
     np.testing.assert_allclose(with_jac.jacobians(np.arange(240)), [lqr_jacobian(x) for x in xs], atol=1e-6)
 
     data = TrainingData(states, u0, g0, {"system": "wheelbot", "dt": 0.02}, 60)
-    small = TrainingSettings(
-        action=NetworkSettings((16,), "relu-tanh"), sensitivity=NetworkSettings((16,)), epochs=5, patience=5
-    )
+    small = TrainingSettings(action_hidden=[16], sensitivity_hidden=[16], activation="relu-tanh", epochs=5, patience=5)
     model = train(data, small)
     metrics = model.card.metrics
     assert metrics["n_val"] == 6 and metrics["n_train_augmented"] == 4 * metrics["n_train"]
-    plain = train(data, TrainingSettings(**{**small.__dict__, "augment": False}))
+    plain = train(data, small.model_copy(update={"augment": False}))
     assert plain.card.metrics["n_train_augmented"] == plain.card.metrics["n_train"] == 54
 
 
 def test_sobolev_training_fits_the_jacobian_it_is_given():
     """With the Sobolev term Ũ's Jacobian ∂Ũ/∂x moves towards the labels' ∂r*/∂x (here of a
     clipped LQR, around the deployed gains): its held-out error falls against the same run without."""
-    from services.training import TrainingData
     from workers.systems import get_system
+    from workers.training import TrainingData
 
     wheelbot = get_system("wheelbot")
     rng = np.random.default_rng(1)
@@ -313,7 +330,14 @@ def test_sobolev_training_fits_the_jacobian_it_is_given():
         ]
     )
     data = TrainingData(states, u0, np.zeros((300, 2, 11)), {"system": "wheelbot", "dt": 0.02}, 300, dx0=dx0)
-    nets = {"action": NetworkSettings((32, 32), "tanh"), "sensitivity": NetworkSettings((8,))}
+    nets = {
+        "action_hidden": [32, 32],
+        "sensitivity_hidden": [8],
+        "activation": "tanh",
+        "action_lr": 3e-3,
+        "sensitivity_lr": 3e-3,
+        "linear_skip": False,
+    }
     runs = {
         w: train(data, TrainingSettings(**nets, epochs=60, patience=60, batch_size=32, sobolev_weight=w)).card.metrics
         for w in (0.0, 1.0)
@@ -326,9 +350,9 @@ def test_sobolev_training_fits_the_jacobian_it_is_given():
 def test_sensitivity_smoothness_flattens_the_correction_in_the_state():
     """The penalty on ∂(G̃Δθ)/∂s: on sensitivity labels that swing with the state, G̃'s
     correction for Δθ in the bounds has a smaller slope in the state than the same run without."""
-    from services.training import TrainingData
     from workers.policy import AmpcPolicy
     from workers.systems import get_system
+    from workers.training import TrainingData
 
     wheelbot = get_system("wheelbot")
     rng = np.random.default_rng(2)
@@ -338,7 +362,14 @@ def test_sensitivity_smoothness_flattens_the_correction_in_the_state():
     swing = np.sin(40.0 * states[:, 1])[:, None, None] / wheelbot.theta_bound[None, None, :]
     g0 = 0.01 * swing * np.ones((300, 2, 11))
     data = TrainingData(states, u0, g0, {"system": "wheelbot", "dt": 0.02}, 300)
-    nets = {"action": NetworkSettings((8,)), "sensitivity": NetworkSettings((32, 32), "tanh")}
+    nets = {
+        "action_hidden": [8],
+        "sensitivity_hidden": [32, 32],
+        "activation": "tanh",
+        "action_lr": 3e-3,
+        "sensitivity_lr": 3e-3,
+        "linear_skip": False,
+    }
 
     def slope(weight: float) -> float:
         card = train(
@@ -350,11 +381,11 @@ def test_sensitivity_smoothness_flattens_the_correction_in_the_state():
 
     assert slope(100.0) < 0.5 * slope(0.0)
     with pytest.raises(InvalidInputError, match="sensitivity_smoothness"):
-        TrainingSettings(sensitivity_smoothness=-1.0).validate()
+        TrainingSettings.parse({"sensitivity_smoothness": -1.0})
 
 
 def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, model):
-    from services.training import held_out_metrics
+    from workers.training.metrics import held_out_metrics
 
     data = load_training_data(dataset_dir)
     two = slice(0, 2)

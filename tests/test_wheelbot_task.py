@@ -6,8 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.training import system_card
-from services.validation import ValidationSettings, validate_closed_loop
 from workers.model_card import ModelCard, Network, Normalisation
 from workers.policy import AmpcPolicy
 from workers.robot_sim import SimulatedRobot
@@ -19,6 +17,8 @@ from workers.systems.wheelbot import (
     settled_yaw_error,
     yaw_reference,
 )
+from workers.training import ValidationSettings, validate_closed_loop
+from workers.training.structure import system_card
 
 K = 1100  # 22 s at 20 ms
 
@@ -133,7 +133,7 @@ def test_the_compiled_rk4_plant_agrees_with_tight_cvodes_along_the_task(wheelbot
     """The plant every episode runs on (RK4 at 0.5 ms, compiled) against CVODES at rtol 1e-12,
     one control step at a time from the states of an LQR run through the task on a random
     instance, turning and not: within 1e-6 per state (the plugin's stated accuracy)."""
-    from workers.episode import Plant, _jit_rk4_substep, cvodes_step
+    from workers.plant import Plant, _jit_rk4_substep, cvodes_step
     from workers.systems.wheelbot import CONTROL_PERIOD
 
     # compiled (not the interpreted fallback), once per process whichever instance asks

@@ -373,11 +373,11 @@ class ModelCard:
     """G̃: (n_features,) → (nu · n_theta,) normalised, row-major (nu, n_theta)."""
     structure: PolicyStructure = field(default_factory=AmpcStructure)
     settings: Mapping[str, Any] = field(default_factory=dict)
-    """The training settings as trained (see services.training.TrainingSettings)."""
+    """The training settings as trained (see workers.training.TrainingSettings)."""
     metrics: Mapping[str, Any] = field(default_factory=dict)
-    """Held-out errors and training counts (see services.training.train)."""
+    """Held-out errors and training counts (see workers.training.train)."""
     validation: Mapping[str, Any] | None = None
-    """Closed-loop figures (see services.validation); None: not validated."""
+    """Closed-loop figures (see workers.training.validation); None: not validated."""
     history: tuple[Mapping[str, Any], ...] = ()
     """One record per epoch and network: network, epoch, train_loss, val_loss."""
     provenance: Provenance | None = None

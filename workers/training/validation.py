@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workers.episode import Plant
 from workers.model_card import ModelCard
+from workers.plant import Plant
 from workers.policy import AmpcPolicy
 from workers.systems import get_system
 from workers.tasks import EpisodeTask
@@ -21,11 +21,11 @@ from workers.tasks import EpisodeTask
 
 @dataclass(frozen=True)
 class ValidationSettings:
-    """Size of the closed-loop validation."""
+    """Size of the closed-loop validation (a training's: :meth:`TrainingSettings.validation`)."""
 
-    instances: int = 20
+    instances: int
     """K random plant instances for (b) and (c)."""
-    random_states: int = 10
+    random_states: int
     """Random initial states (besides the task's start) on the nominal plant."""
     duration_s: float | None = None
     """Episode length; None: the task's (the paper's T)."""
@@ -57,9 +57,8 @@ def _summary(results: list[dict]) -> dict:
     return summary
 
 
-def validate_closed_loop(card: ModelCard, settings: ValidationSettings | None = None) -> dict:
+def validate_closed_loop(card: ModelCard, st: ValidationSettings) -> dict:
     """The (a)–(c) figures of a model card."""
-    st = settings or ValidationSettings()
     system = get_system(card.system)
     task = system.task()
     duration = st.duration_s or task.duration_s
