@@ -7,56 +7,20 @@ from fastapi import APIRouter, Request, Response
 from api.errors import problems
 from api.routes import Id, IdempotencyKey, Limit, Offset, Service, conditional, link, not_modified, repeated
 from api.schemas import JobCreate, JobOut, JobProgressOut, Page, ShardOut
-from services.job_store import JobProgress, as_utc
-from services.models import JobRow, RunState, ShardRow
+from services.job_store import JobProgress
+from services.models import JobRow, RunState
 from services.service import SynthesisService
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
 
 def job_out(job: JobRow, progress: JobProgress, status_counts: dict[str, int] | None = None) -> JobOut:
-    return JobOut(
-        id=job.id,
-        state=RunState(job.state),
-        system=job.system,
-        samples=job.samples,
-        shard_size=job.shard_size,
-        seed=job.seed,
-        check_fraction=job.check_fraction,
-        sampling=job.sampling,
-        rollout_steps=job.rollout_steps,
-        policy_model=job.policy_model,
-        warm_start=job.warm_start,
-        priority=job.priority,
-        region=job.region,
-        options=job.options or {},
-        error=job.error,
-        cancel_requested=job.cancel_requested,
-        created_at=as_utc(job.created_at),
-        started_at=job.started_at and as_utc(job.started_at),
-        finished_at=job.finished_at and as_utc(job.finished_at),
-        dataset_id=job.id,
-        progress=JobProgressOut(**progress.__dict__, status_counts=status_counts),
-    )
+    return JobOut.of(job, dataset_id=job.id, progress=JobProgressOut.of(progress, status_counts=status_counts))
 
 
 def job_detail(service: SynthesisService, job: JobRow) -> JobOut:
     """A job with its progress and sample status counts: two aggregates, no shard row loaded."""
     return job_out(job, service.jobs.progress(job), service.jobs.status_counts(job.id))
-
-
-def shard_out(sh: ShardRow) -> ShardOut:
-    return ShardOut(
-        index=sh.index,
-        state=RunState(sh.state),
-        attempts=sh.attempts,
-        n_samples=sh.n_samples,
-        n_rows=sh.n_rows,
-        accepted=sh.accepted,
-        last_error=sh.last_error,
-        node_id=sh.node_id,
-        status_counts=sh.status_counts or {},
-    )
 
 
 @router.post(
@@ -116,7 +80,7 @@ def get_job(job_id: Id, service: Service, request: Request) -> Response:
 def list_job_shards(job_id: Id, service: Service, limit: Limit = 100, offset: Offset = 0) -> Page[ShardOut]:
     """One page of a job's shards in index order: their attempts, rows and last errors."""
     rows, total = service.jobs.shard_page(job_id, limit, offset)
-    return Page(items=[shard_out(sh) for sh in rows], total=total, limit=limit, offset=offset)
+    return Page(items=[ShardOut.of(sh) for sh in rows], total=total, limit=limit, offset=offset)
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut, responses=problems(404, 409))

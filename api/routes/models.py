@@ -10,8 +10,7 @@ from fastapi.responses import FileResponse
 
 from api.errors import problems
 from api.routes import Id, Limit, Offset, Service
-from api.schemas import EpochRecord, ModelOut, Page, ProvenanceOut
-from services.job_store import as_utc
+from api.schemas import EpochRecord, ModelOut, Page
 from services.model_store import load_model_description
 from services.models import ModelRow
 from services.service import SynthesisService
@@ -24,19 +23,9 @@ ArtifactFormat = Literal[tuple(SynthesisService.ARTIFACTS)]  # type: ignore[vali
 
 def model_out(service: SynthesisService, row: ModelRow) -> ModelOut:
     desc = load_model_description(Path(row.path))
-    return ModelOut(
-        id=row.id,
-        shipped=row.shipped,
-        training_id=row.training_id,
-        dataset_id=row.dataset_id,
-        system=row.system,
-        created_at=as_utc(row.created_at),
-        metrics=row.metrics,
-        validation=row.validation,
-        parameter_names=desc["parameter_names"],
-        theta_nominal=desc["theta_nominal"],
-        normalisation=desc["normalisation"],
-        provenance=ProvenanceOut.model_validate(desc["provenance"]),
+    return ModelOut.of(
+        row,
+        **{name: desc[name] for name in ("parameter_names", "theta_nominal", "normalisation", "provenance")},
         artifacts={fmt: f"/api/v1/models/{row.id}/artifacts/{fmt}" for fmt in service.ARTIFACTS},
     )
 

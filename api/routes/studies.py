@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import io
-from dataclasses import asdict
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request, Response
@@ -23,14 +22,11 @@ from api.schemas import (
     Page,
     StudyCreate,
     StudyOut,
-    StudySettings,
     StudySummaryOut,
     TellFailed,
     TellIn,
     TrialOut,
-    TrustRegionOut,
 )
-from services.job_store import as_utc
 from services.models import StudyRow, TrialRow
 from services.suggestions import turbo_settings
 from services.tuning import TuningEngine
@@ -50,53 +46,24 @@ Engine = Annotated[TuningEngine, Depends(engine)]
 
 def trial_out(t: TrialRow | Row) -> TrialOut:
     """A trial (an ORM row, or a row of TuningEngine.TRIAL_VIEW) as the API shows it."""
-    return TrialOut(
-        trial_id=t.number,
-        theta=t.theta,
-        status=t.status,  # type: ignore[arg-type]
-        reward=t.reward,
-        failure_reason=t.failure_reason,
-        client_id=t.client_id,
-        robot_id=t.robot_id,
-        created_at=as_utc(t.created_at),
-        finished_at=t.finished_at and as_utc(t.finished_at),
-    )
+    return TrialOut.of(t, trial_id=t.number)
 
 
 def study_summary(study: StudyRow) -> StudySummaryOut:
     """From the counts the study keeps: no trial is read."""
-    return StudySummaryOut(
-        id=study.id,
-        system=study.system,
-        model_id=study.model_id,
-        strategy=study.strategy,
-        state=study.state,  # type: ignore[arg-type]
-        created_at=as_utc(study.created_at),
-        trials=study.n_trials,
-        told=study.n_told,
-        failed=study.n_failed,
-        best_reward=study.best_reward,
-    )
+    return StudySummaryOut.of(study, trials=study.n_trials, told=study.n_told, failed=study.n_failed)
 
 
 def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
     trials = eng.trial_view(study.id)
     best = None if study.best_number is None else trials[study.best_number]
     system = get_system(study.system)
-    return StudyOut(
-        id=study.id,
-        system=study.system,
-        model_id=study.model_id,
-        strategy=study.strategy,
-        seed=study.seed,
-        state=study.state,  # type: ignore[arg-type]
-        created_at=as_utc(study.created_at),
-        parameters=study.parameters,
-        settings=StudySettings.model_validate(asdict(turbo_settings(study))),
-        failure_reward=study.failure_reward,
+    return StudyOut.of(
+        study,
+        settings=turbo_settings(study).model_dump(),
         nominal={p.name: p.nominal for p in system.parameters},
-        trust_region=None if study.turbo_state is None else TrustRegionOut.model_validate(study.turbo_state),
-        best=None if best is None else BestOut(trial_id=best.number, theta=best.theta, reward=best.reward),
+        trust_region=study.turbo_state,
+        best=None if best is None else BestOut.of(best, trial_id=best.number),
         trials=[trial_out(t) for t in trials],
     )
 
@@ -164,7 +131,7 @@ def ask(study_id: Id, body: AskIn, eng: Engine) -> AskOut:
     answer's trial_id and theta are the first robot's, ``trials`` holds every robot's. A q that
     does not match the robots, or a robot named twice, gives 422; a closed study 409."""
     batch = eng.ask_batch(study_id, body.client_id, body.robot_ids())
-    trials = [AskedTrial(trial_id=t.number, theta=t.theta, robot_id=t.robot_id) for t in batch]
+    trials = [AskedTrial.of(t, trial_id=t.number) for t in batch]
     return AskOut(**trials[0].model_dump(), trials=trials)
 
 
