@@ -28,8 +28,8 @@ from workers.errors import (
     PermissionDeniedError,
     ServiceUnavailableError,
 )
-from workers.job import SAMPLING_MODES, JobSpec
-from workers.systems import get_system, system_names
+from workers.job import JobSpec, Sampling
+from workers.systems import SolverOverrides, get_system, system_names
 from workers.training.settings import TrainingSettings
 
 
@@ -68,26 +68,6 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _widths(text: str) -> tuple[int, ...]:
-    try:
-        widths = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated layer widths, got {text!r}") from None
-    if not widths or min(widths) <= 0:
-        raise argparse.ArgumentTypeError(f"layer widths must be positive, got {text!r}")
-    return widths
-
-
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="paampc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -111,44 +91,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     synth = sub.add_parser("synth", help="synthesise a dataset of OCP solutions on Ray")
     synth.add_argument("--system", default="cartpole", choices=system_names())
-    synth.add_argument("--samples", type=_positive_int, required=True)
-    synth.add_argument("--shard-size", type=_positive_int, default=JobSpec.shard_size)
     synth.add_argument("--workers", type=_positive_int, default=2, help="shards in flight (CPUs of a local Ray)")
     synth.add_argument("--out", type=Path, required=True, help="dataset directory (resumed if it exists)")
-    synth.add_argument("--seed", type=int, default=JobSpec.seed)
     synth.add_argument(
-        "--check-fraction",
-        type=_fraction,
-        default=JobSpec.check_fraction,
-        help="share of samples checked against finite differences",
-    )
-    synth.add_argument(
-        "--sampling",
-        choices=SAMPLING_MODES,
-        default=JobSpec.sampling,
-        help="uniform in the region, along noisy closed-loop runs of the MPC, or of --policy-model (DAgger)",
-    )
-    synth.add_argument("--policy-model", help="--sampling policy: the model directory whose policy drives the runs")
-    synth.add_argument(
-        "--rollout-steps",
-        type=_positive_int,
-        default=JobSpec.rollout_steps,
-        help="closed_loop, policy: control steps per run before a fresh state is drawn",
-    )
-    synth.add_argument(
-        "--warm-start",
-        action="store_true",
-        help="closed_loop, policy: solve each later sample of a run from the one before (task always does)",
-    )
-    synth.add_argument(
-        "--bound-residual",
-        action="store_true",
-        help="plan every input within the robot's clip around its feedback (OcpSettings.bound_residual; wheelbot)",
+        "--policy-model", help="--sampling policy or task: the model directory whose policy drives the runs"
     )
     synth.add_argument("--region-lower", type=_floats, help="lower corner of the sampling box")
     synth.add_argument("--region-upper", type=_floats, help="upper corner of the sampling box")
     synth.add_argument("--ray-address", default=None, help="join this Ray cluster (default: $RAY_ADDRESS or local)")
     synth.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_settings_options(synth, Sampling)
+    add_settings_options(synth, SolverOverrides)
 
     view = sub.add_parser(
         "training-view", help="a compact float32 copy of a dataset's ok rows, only what training reads (to commit)"
@@ -318,18 +271,14 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         raise InvalidInputError("region", "--region-lower and --region-upper go together")
     region = None if args.region_lower is None else (tuple(args.region_lower), tuple(args.region_upper))
     out = _output_dir(args.out, "--out")
+    sampling = settings_from_args(Sampling, args)
     spec = JobSpec(
-        system=args.system,
-        samples=args.samples,
-        shard_size=args.shard_size,
-        seed=args.seed,
+        args.system,
+        sampling.samples,
+        **sampling.model_dump(exclude={"samples"}),
         region=region,
-        check_fraction=args.check_fraction,
-        sampling=args.sampling,
-        rollout_steps=args.rollout_steps,
-        warm_start=args.warm_start,
         policy_model=None if args.policy_model is None else str(Path(args.policy_model).resolve()),
-        solver_options=(("bound_residual", True),) if args.bound_residual else (),
+        solver_options=settings_from_args(SolverOverrides, args).given(),
     )
     spec.validate()
     job_id = out.resolve().name

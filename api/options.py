@@ -44,7 +44,7 @@ def _comma_list(text: str) -> list[str]:
 
 def _help(info: FieldInfo) -> str:
     text = plain(info.description or "")
-    default = info.get_default(call_default_factory=True)
+    default = None if info.is_required() else info.get_default(call_default_factory=True)
     if default is not None and not isinstance(default, bool):
         text += f" (default {default})"
     return text.replace("%", "%%")  # argparse formats help with %
@@ -58,13 +58,14 @@ def add_settings_options(
 ) -> None:
     """One option per field of ``settings`` but ``exclude``; ``aliases``: field → an older flag
     that is accepted too."""
-    group = parser.add_argument_group(f"{settings.__name__} ({plain(settings.__doc__ or '').split('. ')[0]})")
+    summary = plain(settings.__doc__ or "").split(":")[0].split(". ")[0]
+    group = parser.add_argument_group(f"{settings.__name__}: {summary}")
     for name, info in settings.model_fields.items():
         if name in exclude:
             continue
         flags = [flag(name), *([aliases[name]] if name in aliases else [])]
         kind = _base(info.annotation)
-        kwargs: dict[str, Any] = {"dest": name, "default": None, "help": _help(info)}
+        kwargs: dict[str, Any] = {"dest": name, "default": None, "help": _help(info), "required": info.is_required()}
         if kind is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
         elif typing.get_origin(kind) is Literal:

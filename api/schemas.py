@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Annotated, Any, ClassVar, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, Self, TypeVar
 
 from pydantic import (
+    AfterValidator,
     BaseModel,
-    BeforeValidator,
     ConfigDict,
     Field,
     StrictBool,
@@ -17,34 +17,20 @@ from pydantic import (
     model_validator,
 )
 
+from services.job_store import as_utc
 from services.models import RunState
-from services.training import TrainingSettings
-from workers.job import JobSpec
-from workers.systems import get_system, system_names
+from workers.job import JobSpec, Sampling
+from workers.settings import INT32_MAX, Bounded, JsonInt, plain_descriptions
+from workers.systems import SolverOverrides, get_system, system_names
+from workers.training import TrainingSettings
+from workers.turbo import TurboOptions, TurboSettings
 
-INT32_MAX = 2**31 - 1
-"""Largest value of an SQL INTEGER column (PostgreSQL's is 32 bits): seeds, sizes, trial numbers."""
 INT64_MAX = 2**63 - 1
 """Largest OFFSET SQLite and PostgreSQL take."""
 MAX_SHARDS = 10_000
 """Shards one job may have: each is a row written when the job is queued."""
 ID_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 """What every id of this API looks like (hex for created records, a directory name for a shipped model)."""
-
-
-def _integral(value: object) -> object:
-    # JSON Schema counts 3.0 as an integer; strict validation would refuse it
-    return int(value) if isinstance(value, float) and value.is_integer() else value
-
-
-JsonInt = Annotated[int, BeforeValidator(_integral)]
-"""An integer of a request body: what JSON Schema calls one (7 or 7.0), never true or "7"."""
-
-
-def Bounded(lower: int, upper: int) -> Any:
-    """A :data:`JsonInt` in [lower, upper] that can also be a list item or an optional field
-    (bounds given to Field there would not reach the JSON Schema through the validator)."""
-    return Annotated[int, Field(ge=lower, le=upper), BeforeValidator(_integral)]
 
 
 class Strict(BaseModel):
@@ -70,7 +56,6 @@ def _system_enum(schema: dict[str, Any]) -> None:
 SystemName = Annotated[
     str, Field(description="a registered system (GET /systems)", examples=["cartpole"], json_schema_extra=_system_enum)
 ]
-SamplingMode = Literal["uniform", "closed_loop", "policy", "task"]
 Strategy = Literal["turbo", "sobol"]
 
 
@@ -90,29 +75,18 @@ class Region(Strict):
         return self
 
 
-class SolverOptions(Strict):
-    """Overrides of the system's OCP solver settings; unknown names are rejected."""
+class SolverOptions(SolverOverrides, Strict):  # type: ignore[misc,valid-type]
+    """Overrides of the system's OCP solver settings (:class:`workers.systems.OcpSettings`); unknown
+    names are rejected."""
 
-    starts: Bounded(1, 32) | None = Field(None, description="maximum starts of the multi-start")
-    max_iter: Bounded(5, 5000) | None = Field(None, description="IPOPT iterations per start")
-    ipopt_tol: float | None = Field(None, ge=1e-14, le=1e-6, description="IPOPT tol")
-    bound_residual: bool | None = Field(
-        None,
-        description="plan every input within the robot's clip around its feedback, |u_k + K x_k| ≤ residual limit "
-        "(systems with an lqr_residual policy structure; else 422)",
-    )
-
-    def overrides(self) -> dict[str, float | bool]:
-        return {k: v for k, v in self.model_dump().items() if v is not None}
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
-class JobCreate(Strict):
-    """A synthesis job."""
-
+def _job_schema(schema: dict[str, Any]) -> None:
+    plain_descriptions(schema)
     # what _policy_model_with_policy_sampling checks, said in JSON Schema for clients and fuzzers
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={
+    schema.update(
+        {
             "if": {"properties": {"sampling": {"const": "policy"}}, "required": ["sampling"]},
             "then": {"required": ["policy_model_id"], "properties": {"policy_model_id": {"type": "string"}}},
             "else": {
@@ -120,33 +94,18 @@ class JobCreate(Strict):
                 "then": {},
                 "else": {"properties": {"policy_model_id": {"type": "null"}}},
             },
-        },
+        }
     )
 
+
+class JobCreate(Sampling, Strict):
+    """A synthesis job: the system, its sampling (:class:`workers.job.Sampling`), where from, how solved."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, json_schema_extra=_job_schema)
+
     system: SystemName
-    samples: JsonInt = Field(gt=0, le=50_000_000, description="number of sampled states (rows)")
-    shard_size: JsonInt = Field(
-        JobSpec.shard_size, gt=0, le=100_000, description=f"samples per shard; at most {MAX_SHARDS} shards a job"
-    )
-    seed: JsonInt = Field(JobSpec.seed, ge=0, le=INT32_MAX, description="seed of the whole job")
     region: Region | None = Field(
         None, description="sampling box, one value per state of the system per corner (else 422); default: the system's"
-    )
-    check_fraction: float = Field(
-        JobSpec.check_fraction, ge=0.0, le=1.0, description="share of samples checked by finite differences"
-    )
-    sampling: SamplingMode = Field(
-        JobSpec.sampling,
-        description="uniform in the region, along noisy closed-loop runs of the MPC or of a trained model (DAgger), "
-        "or whole episodes of the system's task on random plants (driven by the MPC, or by policy_model_id)",
-    )
-    rollout_steps: JsonInt = Field(
-        JobSpec.rollout_steps, ge=1, le=100_000, description="closed_loop, policy: control steps per run"
-    )
-    warm_start: bool = Field(
-        JobSpec.warm_start,
-        description="closed_loop, policy: solve each later sample of a run from the one before (multi-start "
-        "only where that fails); task sampling always does",
     )
     policy_model_id: str | None = Field(
         None,
@@ -178,7 +137,7 @@ class JobCreate(Strict):
         """The job this request describes; ``policy_model``: the directory of the model named by
         ``policy_model_id``, resolved by the service."""
         fields = self.model_dump(exclude={"priority", "policy_model_id", "options"})
-        return JobSpec.from_json({**fields, "options": self.options.overrides(), "policy_model": policy_model})
+        return JobSpec.from_json({**fields, "options": self.options.given(), "policy_model": policy_model})
 
     @model_validator(mode="after")
     def _policy_model_with_policy_sampling(self) -> JobCreate:
@@ -189,7 +148,33 @@ class JobCreate(Strict):
         return self
 
 
-class JobProgressOut(BaseModel):
+UtcDatetime = Annotated[datetime, AfterValidator(as_utc)]
+"""A timestamp of a row, in UTC (SQLite hands them back naive)."""
+
+
+class FromRow(BaseModel):
+    """A response filled from the attributes of a record (an ORM row, a row of a select, a
+    dataclass) of the same names; :meth:`of` adds the fields the record does not hold."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    @classmethod
+    def of(cls, record: object, **computed: object) -> Self:
+        """The response of ``record``, with ``computed`` (field → value) over its attributes."""
+        return cls.model_validate(_Overlay(record, computed) if computed else record)
+
+
+class _Overlay:
+    """``record``'s attributes with ``computed`` over them, as from_attributes reads them."""
+
+    def __init__(self, record: object, computed: dict[str, object]) -> None:
+        self._record, self._computed = record, computed
+
+    def __getattr__(self, name: str) -> object:
+        return self._computed[name] if name in self._computed else getattr(self._record, name)
+
+
+class JobProgressOut(FromRow):
     """How far a job is, in samples and shards."""
 
     samples_total: int = Field(description="samples the job was asked for")
@@ -210,7 +195,7 @@ class JobProgressOut(BaseModel):
 SampleStatus = Literal["ok", "infeasible", "degenerate", "failed"]
 
 
-class ShardOut(BaseModel):
+class ShardOut(FromRow):
     """One shard of a job: its attempts and what it wrote."""
 
     index: int
@@ -224,20 +209,14 @@ class ShardOut(BaseModel):
     status_counts: dict[str, int] = Field(description="rows per solve status (ok, infeasible, degenerate, failed)")
 
 
-class JobOut(BaseModel):
+class JobOut(Sampling, FromRow):
     """A synthesis job: what it computes (the request with every default filled) and how far it is."""
 
+    model_config = ConfigDict(from_attributes=True, json_schema_serialization_defaults_required=True)
     id: str
     state: RunState
     system: str
-    samples: int
-    shard_size: int
-    seed: int
-    check_fraction: float
-    sampling: SamplingMode
-    rollout_steps: int
     policy_model: str | None = Field(description="policy sampling: directory of the driving model")
-    warm_start: bool
     priority: int
     region: Region | None = Field(description="the sampling box; None: the system's")
     options: dict[str, bool | float] = Field(
@@ -245,9 +224,9 @@ class JobOut(BaseModel):
     )
     error: str | None = Field(description="why the job failed")
     cancel_requested: bool
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
+    created_at: UtcDatetime
+    started_at: UtcDatetime | None
+    finished_at: UtcDatetime | None
     dataset_id: str = Field(description="the dataset the job writes (GET /datasets/{id})")
     progress: JobProgressOut
 
@@ -375,57 +354,19 @@ class Problem(BaseModel):
     )
 
 
-LayerWidth = Bounded(1, 4096)
+class TrainingCreate(TrainingSettings, Strict):
+    """A training run on a dataset (the dataset of a synthesis job, by its id): the settings of
+    the training (:class:`workers.training.TrainingSettings`), which dataset, and whether to follow it."""
 
-
-class TrainingCreate(Strict):
-    """A training run on a dataset (the dataset of a synthesis job, by its id)."""
-
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
     dataset_id: str = Field(pattern=ID_PATTERN, description="id of the dataset (= its synthesis job)")
-    seed: JsonInt = Field(TrainingSettings.seed, ge=0, le=INT32_MAX)
-    epochs: JsonInt = Field(
-        TrainingSettings.epochs, ge=1, le=100_000, description="upper bound per network (early stopping)"
-    )
-    batch_size: JsonInt = Field(TrainingSettings.batch_size, ge=1, le=1_000_000)
-    patience: JsonInt = Field(TrainingSettings.patience, ge=1, le=10_000)
-    loss: Literal["l1.5", "mse"] = TrainingSettings.loss
-    activation: Literal["tanh", "relu", "gelu", "relu-tanh"] | None = Field(
-        None, description="None: the system's (GET /systems)"
-    )
-    action_hidden: list[LayerWidth] | None = Field(
-        None, min_length=1, max_length=32, description="widths of Ũ's hidden layers; None: the system's"
-    )
-    sensitivity_hidden: list[LayerWidth] | None = Field(
-        None, min_length=1, max_length=32, description="widths of G̃'s hidden layers; None: the system's"
-    )
-    action_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
-    linear_skip: bool | None = Field(
-        None, description="a linear map of the state added to both networks' outputs; None: the system's"
-    )
-    sensitivity_lr: float | None = Field(None, gt=0, lt=1, description="None: the system's")
-    sobolev_weight: float = Field(
-        TrainingSettings.sobolev_weight,
-        ge=0.0,
-        le=1e3,
-        description="weight of fitting Ũ's Jacobian ∂Ũ/∂x to the stored ∂u*_0/∂x0 (Sobolev training); 0: off",
-    )
-    sensitivity_smoothness: float = Field(
-        TrainingSettings.sensitivity_smoothness,
-        ge=0.0,
-        le=1e3,
-        description="weight of a penalty on ∂(G̃Δθ)/∂s, the slope of G̃'s correction in the state for Δθ in the "
-        "parameter bounds; 0: off",
-    )
-    structure: Literal["system", "ampc"] = Field(
-        "system",
-        description="around the networks: the system's own controller (wheelbot: its deployed LQR plus the networks' "
-        "residual clipped to 0.1 N m, every 6 ms) or the plain AMPC at the OCP's dt",
-    )
-    validation_instances: JsonInt = Field(20, ge=0, le=1000, description="random plant instances, (b) and (c)")
-    validation_states: JsonInt = Field(10, ge=0, le=1000, description="random initial states on the nominal plant")
     follow: bool = Field(
         False, description="on a running job: retrain as new shards commit, one model version per round"
     )
+
+    def settings(self) -> TrainingSettings:
+        """The training's settings, without the dataset and follow."""
+        return TrainingSettings.from_record(self.model_dump())
 
 
 class TrainingProgress(EpochRecord):
@@ -434,7 +375,7 @@ class TrainingProgress(EpochRecord):
     n_samples: int = Field(description="ok rows it trains and validates on")
 
 
-class TrainingOut(BaseModel):
+class TrainingOut(FromRow):
     """A training: its state, the model version it made, the options it runs with."""
 
     id: str
@@ -449,9 +390,9 @@ class TrainingOut(BaseModel):
         description="the request's fields with every network default filled (TrainingCreate's names): what is trained"
     )
     cancel_requested: bool
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
+    created_at: UtcDatetime
+    started_at: UtcDatetime | None
+    finished_at: UtcDatetime | None
     progress: TrainingProgress | None = Field(description="the last epoch record; None before the first")
 
 
@@ -466,7 +407,7 @@ class ProvenanceOut(BaseModel):
     git_commit: str | None = Field(description="commit of the code that trained; None outside a git checkout")
 
 
-class ModelOut(BaseModel):
+class ModelOut(FromRow):
     """A model version: what it was trained on, how good it is, what a robot needs to run it."""
 
     id: str
@@ -474,7 +415,7 @@ class ModelOut(BaseModel):
     training_id: str | None = Field(description="the training that made it; None for a shipped model")
     dataset_id: str | None = Field(description="the dataset it was trained on; None for a shipped model")
     system: str
-    created_at: datetime
+    created_at: UtcDatetime
     metrics: dict[str, Any] = Field(
         description="held-out errors of Ũ and G̃ (rmse_u, rmse_g per parameter, relative ones), sizes, times"
     )
@@ -504,10 +445,11 @@ class StudyParameter(Strict):
     initial: float | None = Field(None, description="first trial's value; default θ_nom (always set in a response)")
 
 
-class StudyCreate(Strict):
-    """A tuning study; parameters default to every MPC parameter within the paper's bounds."""
+class StudyCreate(TurboOptions, Strict):
+    """A tuning study; parameters default to every MPC parameter within the paper's bounds, the
+    TuRBO options (:class:`workers.turbo.TurboOptions`) to the system's where it sets them."""
 
-    model_config = ConfigDict(allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
     system: SystemName
     model_id: str | None = Field(
         None,
@@ -522,42 +464,12 @@ class StudyCreate(Strict):
     )
     strategy: Strategy = "turbo"
     seed: JsonInt = Field(0, ge=0, le=INT32_MAX)
+    # the two TuRBO options a system sets (workers.systems.defaults.StudyDefaults): None is the system's
     length_init: float | None = Field(
-        None,
-        gt=0,
-        le=1.6,
-        description="TuRBO's initial base length; default: the system's",
+        None, gt=0, le=1.6, description="TuRBO's initial base length; default: the system's"
     )
-    success_tolerance: JsonInt = Field(3, ge=1, le=100)
     failure_tolerance: Bounded(1, 100) | None = Field(
         None, description="non-improvements that halve L; default: the system's, else ceil(max(4, d))"
-    )
-    noise_min: float = Field(1e-6, gt=0, le=10, description="lower bound of the GP's noise variance")
-    noise_max: float = Field(
-        0.1,
-        gt=0,
-        le=10,
-        validate_default=True,  # the default must lie above a given noise_min too
-        description="upper bound of the GP's noise variance (standardised rewards), above noise_min",
-    )
-    n_init: Bounded(0, 64) = Field(
-        4, description="points of a Sobol design in the initial region, right after the initial point, before the GP"
-    )
-    centre: Literal["observed", "mean"] = Field(
-        "observed",
-        description="centre of the region: the best observed reward (TuRBO's rule) or the observed point "
-        "of highest posterior mean (which one lucky noisy episode does not move)",
-    )
-    widen_when_flat: bool = Field(
-        True, description="while every reward is at or below the failure reward, the region is the whole box"
-    )
-    crashes: Literal["reward", "constraint"] = Field(
-        "reward",
-        description="a crash enters the reward GP as the failure reward, or as a constraint (a second GP on "
-        "the crash indicator; candidates sampled feasible first, SCBO)",
-    )
-    restart_on_collapse: bool = Field(
-        False, description="a fresh region at length_init once L falls below L_min (the paper lets it collapse)"
     )
     failure_reward: float | None = Field(
         None, description="reward recorded for a crashed episode; default: the system's"
@@ -570,41 +482,18 @@ class StudyCreate(Strict):
     def _known_system(cls, value: str) -> str:
         return registered_system(value)
 
-    @field_validator("noise_max")
-    @classmethod
-    def _noise_bounds_ordered(cls, value: float, info: ValidationInfo) -> float:
-        low = info.data.get("noise_min")
-        if low is not None and not low < value:
-            raise ValueError(f"must be above noise_min ({low:g})")
-        return value
-
-    TURBO_FIELDS: ClassVar[tuple[str, ...]] = (
-        "length_init",
-        "success_tolerance",
-        "failure_tolerance",
-        "noise_min",
-        "noise_max",
-        "n_init",
-        "centre",
-        "widen_when_flat",
-        "crashes",
-        "restart_on_collapse",
-    )
-    """The fields that are workers.turbo.TurboSettings (stored as the study's settings)."""
-
     def store_spec(self) -> dict[str, Any]:
+        """The study as the tuning engine stores it: the TuRBO options under ``settings``, every
+        default the system sets filled in."""
         defaults = get_system(self.system).study
-        spec = self.model_dump(exclude=set(self.TURBO_FIELDS))
+        spec = self.model_dump(exclude=set(TurboOptions.model_fields))
         if spec["failure_reward"] is None:
             spec["failure_reward"] = defaults.failure_reward
         spec["parameters"] = None if self.parameters is None else [p.model_dump() for p in self.parameters]
-        spec["settings"] = {
-            **{name: getattr(self, name) for name in self.TURBO_FIELDS},
-            "length_init": self.length_init if self.length_init is not None else defaults.length_init,
-            "failure_tolerance": self.failure_tolerance
-            if self.failure_tolerance is not None
-            else defaults.failure_tolerance,
-        }
+        options = TurboOptions.from_record(self.model_dump(exclude={"length_init", "failure_tolerance"}))
+        system_set = {"length_init": defaults.length_init, "failure_tolerance": defaults.failure_tolerance}
+        given = {k: getattr(self, k) for k in system_set if getattr(self, k) is not None}
+        spec["settings"] = options.model_copy(update={**system_set, **given}).model_dump()
         return spec
 
 
@@ -699,7 +588,7 @@ TellIn = Annotated[TellReward | TellFailed, Field(description="exactly one of a 
 """An episode's outcome."""
 
 
-class TrialTheta(BaseModel):
+class TrialTheta(FromRow):
     """A trial and its θ (the fields every trial answer starts with)."""
 
     trial_id: int = Field(description="the trial to tell the reward of")
@@ -727,8 +616,8 @@ class TrialOut(TrialTheta):
     failure_reason: str | None
     client_id: str = Field(description="who asked for it (or told it by hand)")
     robot_id: str = Field(description="the robot that runs it: one of the robots of the ask, else the client")
-    created_at: datetime
-    finished_at: datetime | None
+    created_at: UtcDatetime
+    finished_at: UtcDatetime | None
 
 
 class BestOut(TrialTheta):
@@ -737,23 +626,11 @@ class BestOut(TrialTheta):
     reward: float
 
 
-class StudySettings(BaseModel):
-    """The TuRBO settings a study runs with (the request's, else the system's defaults)."""
+class StudySettings(TurboSettings):
+    """The TuRBO settings a study runs with (the request's, else the system's defaults; the
+    plateau is the study's failure reward)."""
 
-    length_init: float
-    length_min: float
-    length_max: float
-    success_tolerance: int
-    failure_tolerance: int | None = Field(description="None: ceil(max(4, d))")
-    n_candidates: int | None = Field(description="Sobol candidates per step; None: min(5000, max(2000, 200 d))")
-    noise_min: float
-    noise_max: float
-    n_init: int
-    centre: Literal["observed", "mean"]
-    widen_when_flat: bool
-    plateau_reward: float | None = Field(description="rewards at or below it are the plateau: the failure reward")
-    crashes: Literal["reward", "constraint"]
-    restart_on_collapse: bool
+    model_config = ConfigDict(json_schema_serialization_defaults_required=True)
 
 
 class TrustRegionOut(BaseModel):
@@ -769,7 +646,7 @@ class TrustRegionOut(BaseModel):
     history: list[float] = Field(description="L after each told trial")
 
 
-class StudySummaryOut(BaseModel):
+class StudySummaryOut(FromRow):
     """A study in a list: its trial counts and best reward."""
 
     id: str
@@ -777,14 +654,14 @@ class StudySummaryOut(BaseModel):
     model_id: str | None
     strategy: Strategy
     state: StudyStateName
-    created_at: datetime
+    created_at: UtcDatetime
     trials: int = Field(description="trials asked")
     told: int = Field(description="trials with a reward (a crash counts)")
     failed: int = Field(description="trials told as crashed")
     best_reward: float | None
 
 
-class StudyOut(BaseModel):
+class StudyOut(FromRow):
     """A study with every trial, the best one and the trust region."""
 
     id: str
@@ -793,7 +670,7 @@ class StudyOut(BaseModel):
     strategy: Strategy
     seed: int
     state: StudyStateName
-    created_at: datetime
+    created_at: UtcDatetime
     parameters: list[StudyParameter]
     settings: StudySettings
     failure_reward: float

@@ -110,7 +110,12 @@ def main() -> None:
     ap.add_argument("--check-fraction", type=float, default=0.05, help="as in production (synth's default)")
     ap.add_argument("--fd-samples", type=int, default=None, help="samples of the all-checked agreement phase")
     ap.add_argument("--sampling", choices=("uniform", "closed_loop", "task"), default="uniform")
-    ap.add_argument("--rollout-steps", type=int, default=JobSpec.rollout_steps, help="closed_loop: steps per run")
+    ap.add_argument(
+        "--rollout-steps",
+        type=int,
+        default=JobSpec.model_fields["rollout_steps"].default,
+        help="closed_loop: steps per run",
+    )
     ap.add_argument("--shard-size", type=int, default=None, help="default: the system's benchmark size")
     ap.add_argument("--warm-start", action="store_true", help="closed_loop: continue each run's solves")
     args = ap.parse_args()

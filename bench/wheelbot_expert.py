@@ -29,7 +29,7 @@ import sys
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -177,7 +177,9 @@ def main() -> None:
     experts = {"plain": ("expert", "expert (MPC, 20 ms)", False)}
     experts["banded"] = ("banded expert", "banded expert (MPC, 20 ms)", True)
     for key, label, banded in (experts[e] for e in args.experts.split(",")):
-        ocp = ParametricOcp(system, replace(system.ocp_settings, ipopt_tol=EXPERT_TOL, bound_residual=banded))
+        ocp = ParametricOcp(
+            system, system.ocp_settings.model_copy(update={"ipopt_tol": EXPERT_TOL, "bound_residual": banded})
+        )
         for told in args.expert_told.split(","):
             # on the nominal plant the true θ is θ_nom: told it once
             for name, theta in plants[:n_expert] if told == "nom" else plants[1:n_expert]:

@@ -11,8 +11,8 @@ import uuid
 from sqlalchemy import func, select
 
 from services.job_store import JobStore
-from services.models import StudyRow, TokenRow, utcnow
-from workers.errors import InvalidInputError, NotFoundError
+from services.models import StudyRow, TokenRow, get_or_not_found, utcnow
+from workers.errors import InvalidInputError
 
 SCOPES = ("admin", "robot")
 
@@ -33,8 +33,8 @@ class TokenStore:
             raise InvalidInputError("study", "a robot token needs a study; an admin token takes none")
         token = "paampc_" + secrets.token_urlsafe(32)
         with self.session() as s:
-            if study_id is not None and s.get(StudyRow, study_id) is None:
-                raise NotFoundError("study", study_id)
+            if study_id is not None:
+                get_or_not_found(s, StudyRow, study_id, "study")
             row = TokenRow(
                 id=uuid.uuid4().hex[:16],
                 name=name or scope,
@@ -64,9 +64,7 @@ class TokenStore:
     def revoke(self, token_id: str) -> TokenRow:
         """Revoke a token by its id; it is refused from the next request on. Idempotent."""
         with self.session() as s:
-            row = s.get(TokenRow, token_id)
-            if row is None:
-                raise NotFoundError("token", token_id)
+            row = get_or_not_found(s, TokenRow, token_id, "token")
             if row.revoked_at is None:
                 row.revoked_at = utcnow()
                 s.commit()

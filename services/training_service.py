@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import threading
 import uuid
 from pathlib import Path
 
@@ -20,12 +19,24 @@ from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from services.background import BackgroundLoop
 from services.idempotency import create_once, request_hash
 from services.job_store import JobStore
-from services.models import JobRow, JobState, ModelRow, ShardRow, ShardState, TrainingRow, TrainingState, utcnow
-from services.training import with_network_defaults
-from workers.errors import ConflictError, NotFoundError
+from services.models import (
+    JobRow,
+    JobState,
+    ModelRow,
+    ShardRow,
+    ShardState,
+    TrainingRow,
+    TrainingState,
+    get_or_not_found,
+    utcnow,
+)
+from workers.errors import ConflictError
 from workers.model_card import load_model_card
+from workers.systems import get_system
+from workers.training import TrainingSettings
 
 log = logging.getLogger("paampc.training")
 
@@ -34,11 +45,11 @@ def _progress_path(out_dir: Path) -> Path:
     return out_dir / "progress.json"
 
 
-def run_training(dataset_dir: str, options: dict, out_dir: str) -> dict:
+def run_training(dataset_dir: str, settings: TrainingSettings, out_dir: str) -> dict:
     """Body of the training task: train, validate in closed loop, write the artifacts
     (:func:`services.model_store.train_validate_save`), reporting each epoch beside the model."""
     from services.model_store import train_validate_save
-    from services.training import load_training_data
+    from services.training_data import load_training_data
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -46,11 +57,12 @@ def run_training(dataset_dir: str, options: dict, out_dir: str) -> dict:
     progress = _progress_path(out)
 
     def report(rec: dict) -> None:
+        # a whole file for readers, but no fsync: a progress line lost in a crash is rewritten next epoch
         tmp = progress.with_suffix(".tmp")
         tmp.write_text(json.dumps({**rec, "n_samples": len(data.states)}))
         os.replace(tmp, progress)
 
-    card, _ = train_validate_save(data, options, out, on_epoch=report)
+    card, _ = train_validate_save(data, settings, out, on_epoch=report)
     return {
         "metrics": dict(card.metrics),
         "validation": card.validation,
@@ -69,15 +81,17 @@ class TrainingStore:
         self.jobs = jobs
         self.session = jobs.session
 
-    def create(self, options: dict, models_root: Path, key: str | None) -> tuple[TrainingRow, bool]:
-        """Queue a training on a dataset with a finished shard; returns (training, created).
-        A repeat of an idempotency ``key`` returns the first training (see create_once)."""
-        digest = request_hash(options)
+    def create(
+        self, dataset_id: str, settings: TrainingSettings, follow: bool, models_root: Path, key: str | None
+    ) -> tuple[TrainingRow, bool]:
+        """Queue a training with ``settings`` on a dataset with a finished shard (``follow``: again as
+        new shards commit); returns (training, created). A repeat of an idempotency ``key`` returns
+        the first training (see create_once)."""
+        request = {"dataset_id": dataset_id, **settings.model_dump(mode="json"), "follow": follow}
+        digest = request_hash(request)
 
         def build(s: Session) -> TrainingRow:
-            job = s.get(JobRow, options["dataset_id"])
-            if job is None:
-                raise NotFoundError("dataset", options["dataset_id"])
+            job = get_or_not_found(s, JobRow, dataset_id, "dataset")
             done = s.scalar(
                 select(func.count()).where(ShardRow.job_id == job.id, ShardRow.state == ShardState.SUCCEEDED.value)
             )
@@ -87,7 +101,8 @@ class TrainingStore:
             row = TrainingRow(
                 id=tid,
                 dataset_id=job.id,
-                options=with_network_defaults(options, job.system),  # stored as trained
+                # the request with the system's networks filled in: what is trained
+                options={**request, **settings.for_system(get_system(job.system)).model_dump(mode="json")},
                 state=TrainingState.QUEUED.value,
                 attempts=0,
                 output_dir=str(models_root / tid),
@@ -104,10 +119,7 @@ class TrainingStore:
 
     def get(self, training_id: str) -> TrainingRow:
         with self.session() as s:
-            row = s.get(TrainingRow, training_id)
-            if row is None:
-                raise NotFoundError("training", training_id)
-            return row
+            return get_or_not_found(s, TrainingRow, training_id, "training")
 
     def list(self, limit: int = 50, offset: int = 0) -> tuple[list[TrainingRow], int]:
         with self.session() as s:
@@ -123,9 +135,7 @@ class TrainingStore:
 
     def request_cancel(self, training_id: str) -> TrainingRow:
         with self.session() as s:
-            row = s.get(TrainingRow, training_id)
-            if row is None:
-                raise NotFoundError("training", training_id)
+            row = get_or_not_found(s, TrainingRow, training_id, "training")
             if TrainingState(row.state).finished:
                 raise ConflictError("training", training_id, row.state, "a finished training cannot be cancelled")
             row.cancel_requested = True
@@ -216,9 +226,7 @@ class TrainingStore:
 
     def get_model(self, model_id: str) -> ModelRow:
         with self.session() as s:
-            row = s.get(ModelRow, model_id)
-            if row is None:
-                raise NotFoundError("model", model_id)
+            row = get_or_not_found(s, ModelRow, model_id, "model")
             return row
 
     def register_shipped(self, directory: Path) -> ModelRow:
@@ -260,46 +268,35 @@ class TrainingRunner:
         self.store = store
         self.max_attempts = max_attempts
         self.poll_s = poll_s
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._loop = BackgroundLoop("training", self.step, log)
         self._current: tuple[ray.ObjectRef, str] | None = None
 
     def start(self) -> None:
         """Start running trainings (again, after a :meth:`stop`)."""
-        self._stop.clear()
         n = self.store.requeue_running()
         if n:
             log.info("resuming: %d trainings that were running are queued again", n)
-        self._thread = threading.Thread(target=self._run, name="paampc-training", daemon=True)
-        self._thread.start()
+        self._loop.start()
 
     def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=30)
+        self._loop.stop()
         if self._current is not None:
             ray.cancel(self._current[0], force=True)
             self._current = None
         self.store.requeue_running()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.step()
-            except Exception:
-                log.exception("training runner step failed")
-                self._stop.wait(1.0)
-
     def step(self) -> None:
         if self._current is None:
             row = self.store.next_queued()
             if row is None:
-                self._stop.wait(self.poll_s)
+                self._loop.wait(self.poll_s)
                 return
             job = self.store.jobs.get_job(row.dataset_id)
             if not self.store.claim(row):
                 return  # another runner took it first
-            ref = training_task.remote(job.dataset_uri, row.options, self.store.round_dir(row, row.rounds + 1))
+            ref = training_task.remote(
+                job.dataset_uri, TrainingSettings.from_record(row.options), self.store.round_dir(row, row.rounds + 1)
+            )
             self._current = (ref, row.id)
             return
         ref, tid = self._current

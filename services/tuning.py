@@ -32,7 +32,7 @@ from sqlalchemy.orm.exc import StaleDataError
 
 from services.idempotency import create_once, request_hash
 from services.job_store import JobStore, as_utc
-from services.models import StudyRow, TrialRow, utcnow
+from services.models import StudyRow, TrialRow, get_or_not_found, utcnow
 from services.suggestions import (
     ABANDONED,
     COMPLETED,
@@ -108,10 +108,7 @@ class TuningEngine:
     @staticmethod
     def _study(s: Session, study_id: str, for_change: bool = False) -> StudyRow:
         """The study; ``for_change``: locked until the transaction ends (SELECT … FOR UPDATE)."""
-        study = s.get(StudyRow, study_id, with_for_update=for_change)
-        if study is None:
-            raise NotFoundError("study", study_id)
-        return study
+        return get_or_not_found(s, StudyRow, study_id, "study", for_update=for_change)
 
     def _study_and_trials(self, s: Session, study_id: str) -> tuple[StudyRow, list[TrialRow]]:
         return self._study(s, study_id), self._all_trials(s, study_id)

@@ -65,8 +65,8 @@ def test_solve_json_reports_inputs_sensitivities_and_check(tmp_path):
         (["solve", "--x0", "0,1,0,0", "--theta", "Q=1"], "theta.Q: unknown parameter"),
         (["solve", "--x0", "0,1,0,0", "--theta", "M"], "NAME=VALUE"),
         (["solve", "--system", "segway", "--x0", "0,1,0,0"], "invalid choice: 'segway'"),
-        (["synth", "--samples", "0", "--out", "x"], "positive integer"),
-        (["synth", "--samples", "10", "--out", "x", "--check-fraction", "2"], "[0, 1]"),
+        (["synth", "--samples", "0", "--out", "x"], "--samples: Input should be greater than 0"),
+        (["synth", "--samples", "10", "--out", "x", "--check-fraction", "2"], "--check-fraction: Input should be less"),
         (["synth", "--samples", "10", "--out", "x", "--region-lower", "0,0,0,0"], "go together"),
         (
             ["synth", "--samples", "10", "--out", "x", "--region-lower=1,-1,-1,-1", "--region-upper=-1,1,1,1"],
@@ -81,9 +81,12 @@ def test_solve_json_reports_inputs_sensitivities_and_check(tmp_path):
             ["synth", "--samples", "2", "--out", "x", "--sampling", "policy", "--policy-model", "/nowhere"],
             "cannot read a model at /nowhere",
         ),
-        (["synth", "--samples", "2", "--out", "x", "--rollout-steps", "0"], "positive integer"),
+        (["synth", "--samples", "2", "--out", "x", "--rollout-steps", "0"], "--rollout-steps: Input should be greater"),
         (["synth", "--samples", "2", "--out", "x", "--bound-residual"], "options.bound_residual: needs a system"),
-        (["train", "--dataset", "d", "--out", "m", "--action-hidden", "64,0"], "--action-hidden: Input should be greater"),
+        (
+            ["train", "--dataset", "d", "--out", "m", "--action-hidden", "64,0"],
+            "--action-hidden: Input should be greater",
+        ),
         (["train", "--dataset", "d", "--out", "m", "--activation", "sigmoid"], "invalid choice"),
     ],
 )

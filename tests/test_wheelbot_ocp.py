@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -68,7 +66,7 @@ def test_mpc_balances_and_follows_a_90_degree_yaw_step(wheelbot):
     yaw error of −π/2: the turn is done and the robot upright after 1.2 s. The MPC solves to
     tol 1e-6 here: closed-loop control needs no sensitivities, and near rest, where yaw is
     only nonlinearly controllable, the 1e-10 of synthesis costs many iterations per step."""
-    ocp = ParametricOcp(wheelbot, replace(wheelbot.ocp_settings, ipopt_tol=1e-6))
+    ocp = ParametricOcp(wheelbot, wheelbot.ocp_settings.model_copy(update={"ipopt_tol": 1e-6}))
     x0 = np.zeros(10)
     x0[:3] = (-np.pi / 2, 0.05, -0.05)
     ep = run_episode(Plant(wheelbot), MpcPolicy(ocp), x0, duration=1.2)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -99,7 +97,7 @@ def test_the_residual_band_ocp_plans_within_the_robots_clip_and_its_sensitivitie
     free = solve_sample(ocp, x, seed=0)
     assert free.status is SampleStatus.OK
     assert np.max(np.abs(free.u_opt + free.x_opt[:-1] @ gain.T)) > 0.15  # measured: 0.17
-    banded_ocp = ParametricOcp(wheelbot, replace(wheelbot.ocp_settings, bound_residual=True))
+    banded_ocp = ParametricOcp(wheelbot, wheelbot.ocp_settings.model_copy(update={"bound_residual": True}))
     banded = solve_sample(banded_ocp, x, seed=0, check_fd=True)
     assert banded.status is SampleStatus.OK, banded.ipopt_status
     residual = banded.u_opt + banded.x_opt[:-1] @ gain.T
@@ -112,5 +110,5 @@ def test_the_residual_band_ocp_plans_within_the_robots_clip_and_its_sensitivitie
 def test_the_residual_band_needs_an_lqr_residual_structure():
     cartpole = get_system("cartpole")
     with pytest.raises(InvalidInputError) as err:
-        ParametricOcp(cartpole, replace(cartpole.ocp_settings, bound_residual=True))
+        ParametricOcp(cartpole, cartpole.ocp_settings.model_copy(update={"bound_residual": True}))
     assert err.value.field == "options.bound_residual"

@@ -1,87 +1,96 @@
 """What a synthesis job computes, from the REST request to the shard task: one :class:`JobSpec`,
-cut into :class:`ShardSpec` s. Every default of a job is written here once; the REST schema, the
-CLI, the job store and ``dataset.json`` take theirs from this class."""
+cut into :class:`ShardSpec` s. Every field of a job is declared here once (:class:`Sampling`
+holds those a request shares); the REST schema, the CLI, the job store and ``dataset.json`` take
+theirs from these classes."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field, field_validator
 
 from workers.errors import InvalidInputError
 from workers.model_card import load_model_card
 from workers.ocp import residual_band
+from workers.settings import INT32_MAX, JsonInt, Settings
 from workers.systems import get_system
 from workers.systems.base import SamplingRegion, System
 
-SAMPLING_MODES = ("uniform", "closed_loop", "policy", "task")
-"""How a job draws its initial states (see :attr:`JobSpec.sampling`)."""
+SamplingMode = Literal["uniform", "closed_loop", "policy", "task"]
+"""How a job draws its initial states (see :attr:`Sampling.sampling`)."""
 
 Box = tuple[tuple[float, ...], tuple[float, ...]]
 """(lower, upper) corners of a sampling box, one entry per state."""
 
 
-@dataclass(frozen=True)
-class JobSpec:
-    """A synthesis job: which samples, from where, how solved and how checked."""
+class Sampling(Settings):
+    """How many samples a synthesis job draws, how, and how many it checks: the fields a job's
+    request (``api.schemas.JobCreate``), ``paampc synth`` and :class:`JobSpec` share."""
 
-    system: str
-    """Registered system name."""
-    samples: int
-    """Total number of samples (rows) in the dataset."""
-    shard_size: int = 100
-    """Samples per shard; the last shard may be smaller."""
-    seed: int = 0
+    samples: JsonInt = Field(gt=0, le=50_000_000)
+    """Number of sampled states (rows) of the dataset."""
+    shard_size: JsonInt = Field(100, gt=0, le=100_000)
+    """Samples per shard (the last one may be smaller); at most 10,000 shards a job."""
+    seed: JsonInt = Field(0, ge=0, le=INT32_MAX)
     """Seed of the whole job; with a sample's global index it fixes that sample."""
-    region: Box | None = None
-    """Sampling box; None: the system's default region."""
-    check_fraction: float = 0.05
-    """Share of samples whose sensitivities are checked against finite differences."""
-    sampling: str = "uniform"
+    check_fraction: float = Field(0.05, ge=0.0, le=1.0)
+    """Share of samples whose sensitivities are checked against finite differences of re-solves."""
+    sampling: SamplingMode = "uniform"
     """uniform: every state uniform in the region. closed_loop: states along noisy closed-loop
     runs of the MPC itself, where its policy will be used. policy: runs driven by a trained
     model's π(s, θ_nom), labelled by the MPC (DAgger: the states the learned policy's own errors
     take it to). task: whole episodes of the system's task (start, setpoints, a robot's noise) on
-    nominal and random plants, driven by the MPC, or with ``policy_model`` by that policy (DAgger
-    along the task), every OCP interval a sample continued from the one before
-    (:mod:`workers.task_sampling`); ``region`` does not apply, and ``rollout_steps`` shorter
-    than the task starts each episode just before one of its setpoint changes (the turns)."""
-    rollout_steps: int = 40
+    nominal and random plants, driven by the MPC, or by a trained model (DAgger along the task),
+    every OCP interval a sample continued from the one before (:mod:`workers.task_sampling`);
+    the region does not apply, and ``rollout_steps`` shorter than the task starts each episode
+    just before one of its setpoint changes (the turns)."""
+    rollout_steps: JsonInt = Field(40, ge=1, le=100_000)
     """closed_loop, policy: samples (control steps) per run before a fresh state is drawn. task:
     OCP intervals per episode; the whole task when it is at least the task's length."""
-    policy_model: str | None = None
-    """policy: the model (directory or model.json) whose π(s, θ_nom) drives the runs."""
     warm_start: bool = False
     """closed_loop, policy: solve each later sample of a run from the solution before it, shifted
     by one interval, and by the multi-start only where that fails (task sampling always does). Much
     cheaper where solves are dear (the wheelbot); where the OCP has several local optima (the
     cartpole's swing-up) a run keeps to the branch it is on, which the checks count."""
-    solver_options: tuple[tuple[str, float | bool], ...] = ()
+
+
+class JobSpec(Sampling):
+    """A synthesis job: which samples, from where, how solved and how checked."""
+
+    system: str
+    """Registered system name."""
+    region: Box | None = None
+    """Sampling box; None: the system's default region."""
+    policy_model: str | None = None
+    """policy, task: the model (directory or model.json) whose π(s, θ_nom) drives the runs."""
+    solver_options: tuple[tuple[str, bool | int | float], ...] = ()
     """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs (JSON and
     REST: ``options``, a mapping)."""
 
-    def __post_init__(self) -> None:
+    def __init__(self, system: str, samples: int, **fields: Any) -> None:
+        super().__init__(system=system, samples=samples, **fields)
+
+    @field_validator("solver_options", mode="before")
+    @classmethod
+    def _sorted_options(cls, value: Any) -> tuple:
         # sorted and hashable whatever the caller passed: the OCP cache is keyed by them
-        object.__setattr__(self, "solver_options", tuple(sorted(dict(self.solver_options).items())))
-        if self.region is not None:
-            object.__setattr__(self, "region", (tuple(self.region[0]), tuple(self.region[1])))
+        return tuple(sorted(dict(value).items()))
+
+    @field_validator("region", mode="before")
+    @classmethod
+    def _box(cls, value: Any) -> Any:
+        if isinstance(value, Mapping):  # the REST's and the job store's {"lower": [...], "upper": [...]}
+            value = (value["lower"], value["upper"])
+        return None if value is None else (tuple(value[0]), tuple(value[1]))
 
     def validate(self) -> None:
-        """Raise :class:`InvalidInputError` (with the field) for a job that cannot run."""
+        """Raise :class:`InvalidInputError` (with the field) for a job that cannot run on its system."""
         system = get_system(self.system)
-        if self.samples <= 0:
-            raise InvalidInputError("samples", "must be a positive integer")
-        if self.shard_size <= 0:
-            raise InvalidInputError("shard_size", "must be a positive integer")
-        if not 0.0 <= self.check_fraction <= 1.0:
-            raise InvalidInputError("check_fraction", "must lie in [0, 1]")
         self.sampling_region(system)
-        if self.sampling not in SAMPLING_MODES:
-            raise InvalidInputError("sampling", f"must be one of {', '.join(SAMPLING_MODES)}")
-        if self.rollout_steps <= 0:
-            raise InvalidInputError("rollout_steps", "must be a positive integer")
         if self.sampling == "policy" and self.policy_model is None:
             raise InvalidInputError("policy_model", "policy sampling needs the model that drives the runs")
         if self.sampling not in ("policy", "task") and self.policy_model is not None:
@@ -131,20 +140,15 @@ class JobSpec:
         return data
 
     @classmethod
-    def from_json(cls, data: Mapping[str, object]) -> JobSpec:
+    def from_json(cls, data: Mapping[str, Any]) -> JobSpec:
         """Inverse of :meth:`to_json`; ignores the keys that are not the spec's (``job_id``).
         ``region`` may also be the REST's and the job store's ``{"lower": [...], "upper": [...]}``."""
-        known = {f.name for f in fields(cls)}
-        kwargs = {k: v for k, v in data.items() if k in known}
-        region = data.get("region")
-        if isinstance(region, Mapping):
-            region = (region["lower"], region["upper"])
-        kwargs["region"] = None if region is None else (tuple(region[0]), tuple(region[1]))  # type: ignore[index]
-        kwargs["solver_options"] = tuple(dict(data.get("options") or {}).items())  # type: ignore[call-overload]
-        return cls(**kwargs)  # type: ignore[arg-type]
+        kwargs = {k: v for k, v in data.items() if k in cls.model_fields and k not in ("system", "samples")}
+        kwargs["solver_options"] = dict(data.get("options") or {})
+        return cls(data["system"], data["samples"], **kwargs)
 
 
-_DEFAULTS = {f.name: f.default for f in fields(JobSpec)}
+_DEFAULTS = {name: f.default for name, f in JobSpec.model_fields.items()}
 _LATER_FIELDS = ("rollout_steps", "policy_model", "warm_start")
 
 

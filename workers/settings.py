@@ -12,7 +12,8 @@ import re
 from collections.abc import Mapping
 from typing import Annotated, Any, Self
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, create_model
+from pydantic.fields import FieldInfo
 
 from workers.errors import InvalidInputError
 
@@ -44,7 +45,8 @@ def plain(text: str) -> str:
     return " ".join(_ROLE.sub(r"\1", text).replace("``", "").split())
 
 
-def _plain_descriptions(schema: dict[str, Any]) -> None:
+def plain_descriptions(schema: dict[str, Any]) -> None:
+    """A settings class's JSON Schema with its descriptions in :func:`plain` text."""
     if "description" in schema:
         schema["description"] = plain(schema["description"])
     for prop in schema.get("properties", {}).values():
@@ -58,7 +60,7 @@ class Settings(BaseModel):
     derived from the class is strict (see ``api.schemas.Strict``)."""
 
     model_config = ConfigDict(
-        frozen=True, extra="forbid", use_attribute_docstrings=True, json_schema_extra=_plain_descriptions
+        frozen=True, extra="forbid", use_attribute_docstrings=True, json_schema_extra=plain_descriptions
     )
 
     @classmethod
@@ -76,3 +78,21 @@ class Settings(BaseModel):
         """The settings stored in a record that holds them among other fields (a stored request):
         the keys that are fields of this class; absent ones keep their defaults."""
         return cls.parse({k: v for k, v in record.items() if k in cls.model_fields})
+
+
+class Overrides(Settings):
+    """Optional overrides of some fields of another settings class (see :func:`overrides_of`)."""
+
+    def given(self) -> dict[str, Any]:
+        """The fields that override, by name."""
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
+def overrides_of(settings: type[Settings], names: tuple[str, ...], doc: str) -> type[Overrides]:
+    """A settings class of optional overrides of the fields ``names`` of ``settings``: each of the
+    same type, range and docstring, None (not overridden) by default; ``doc``: its docstring."""
+    fields: dict[str, Any] = {}
+    for name in names:
+        info = settings.model_fields[name]
+        fields[name] = (info.annotation | None, FieldInfo.merge_field_infos(info, default=None))
+    return create_model(f"{settings.__name__}Overrides", __base__=Overrides, __doc__=doc, **fields)

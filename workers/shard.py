@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -63,7 +63,7 @@ class ShardResult:
 def cached_ocp(system_name: str, solver_options: tuple[tuple[str, float], ...] = ()) -> ParametricOcp:
     """One OCP (and its compiled solvers) per worker process, system and solver options."""
     system = get_system(system_name)
-    return ParametricOcp(system, replace(system.ocp_settings, **dict(solver_options)))
+    return ParametricOcp(system, system.ocp_settings.model_copy(update=dict(solver_options)))
 
 
 def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:

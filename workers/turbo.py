@@ -15,58 +15,70 @@ from __future__ import annotations
 import contextlib
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Literal
 
 import numpy as np
+from pydantic import Field, ValidationInfo, field_validator
+
+from workers.settings import Bounded, JsonInt, Settings
 
 
-@dataclass(frozen=True)
-class TurboSettings:
-    """TuRBO's knobs; defaults are BoTorch's tutorial values unless the paper says otherwise, and
-    the plateau handling and the design as measured on the noisy cartpole study
+class TurboOptions(Settings):
+    """TuRBO's knobs a study may set; defaults are BoTorch's tutorial values unless the paper says
+    otherwise, and the plateau handling and the design as measured on the noisy cartpole study
     (``bench/simulation_study.py``): n_init 4 and widen_when_flat put TuRBO ahead of Sobol after
     5, 10 and 20 episodes; the centre and L_init 0.8 made no or a worse difference."""
 
-    length_init: float = 0.8
+    length_init: float = Field(0.8, gt=0, le=1.6)
     """Initial base side length L of the trust region in the unit cube (a system's study sets its own)."""
-    length_min: float = 0.5**7
+    length_min: float = Field(0.5**7, gt=0, le=1.6)
     """Below this the region has collapsed onto a local optimum."""
-    length_max: float = 1.6
-    success_tolerance: int = 3
+    length_max: float = Field(1.6, gt=0, le=1.6)
+    """Largest side length L (the whole box and more)."""
+    success_tolerance: JsonInt = Field(3, ge=1, le=100)
     """Consecutive improvements that double L (the paper's original code: 3)."""
-    failure_tolerance: int | None = None
-    """Consecutive non-improvements that halve L; None: ceil(max(4, d)) (a system's study may set its own)."""
-    n_candidates: int | None = None
+    failure_tolerance: Bounded(1, 100) | None = None
+    """Consecutive non-improvements that halve L; None: ceil(max(4, d))."""
+    n_candidates: Bounded(16, 100_000) | None = None
     """Sobol candidates per step; None: min(5000, max(2000, 200 d))."""
-    noise_min: float = 1e-6
+    noise_min: float = Field(1e-6, gt=0, le=10)
     """Lower bound of the GP's noise variance on standardised rewards."""
-    noise_max: float = 0.1
-    """Upper bound (rewards measured on a robot are noisy; BoTorch's tutorial uses 1e-3)."""
+    noise_max: float = Field(0.1, gt=0, le=10, validate_default=True)
+    """Upper bound of the GP's noise variance, above noise_min (rewards measured on a robot are
+    noisy; BoTorch's tutorial uses 1e-3)."""
     restart_on_collapse: bool = False
-    """Start a fresh region at L_init once L < L_min; the paper lets the region collapse."""
-    n_init: int = 4
+    """A fresh region at length_init once L < length_min; the paper lets the region collapse."""
+    n_init: Bounded(0, 64) = 4
     """Points of a scrambled Sobol design in the initial region around the initial point,
     suggested right after it and before the GP decides; their rewards move no counter."""
-    centre: str = "observed"
+    centre: Literal["observed", "mean"] = "observed"
     """Where the region is centred: ``observed`` (the best observed reward, TuRBO's rule) or
     ``mean`` (the observed point of highest posterior mean, which one lucky noisy episode does
     not move)."""
     widen_when_flat: bool = True
-    """While every reward so far lies on the plateau (see ``plateau_reward``: nothing worked yet),
-    the region is the whole box (L_max), a global search instead of failures that shrink it onto
-    the plateau; the first reward off it restarts the region at L_init around that point."""
-    plateau_reward: float | None = None
-    """Rewards at or below this are the plateau (a study's failure reward: a failed or crashed
-    episode); None: there is none."""
-    crashes: str = "reward"
+    """While every reward so far lies on the plateau (the failure reward: nothing worked yet), the
+    region is the whole box (length_max), a global search instead of failures that shrink it onto
+    the plateau; the first reward off it restarts the region at length_init around that point."""
+    crashes: Literal["reward", "constraint"] = "reward"
     """How a crashed episode enters: ``reward`` (its failure reward, in the reward GP) or
     ``constraint`` (the reward GP on the episodes that did not crash, a second GP on the crash
     indicator, candidates sampled feasible first: SCBO's constrained Thompson sampling)."""
 
-    def __post_init__(self) -> None:
-        if self.centre not in ("observed", "mean"):
-            raise ValueError(f"centre must be 'observed' or 'mean', not {self.centre!r}")
-        if self.crashes not in ("reward", "constraint"):
-            raise ValueError(f"crashes must be 'reward' or 'constraint', not {self.crashes!r}")
+    @field_validator("noise_max")
+    @classmethod
+    def _noise_bounds_ordered(cls, value: float, info: ValidationInfo) -> float:
+        low = info.data.get("noise_min")
+        if low is not None and not low < value:
+            raise ValueError(f"must be above noise_min ({low:g})")
+        return value
+
+
+class TurboSettings(TurboOptions):
+    """Everything a TuRBO step reads: the options and the plateau of the study's rewards."""
+
+    plateau_reward: float | None = None
+    """Rewards at or below this are the plateau (a study's failure reward: a failed or crashed
+    episode); None: there is none."""
 
     def failure_tol(self, dim: int) -> int:
         return self.failure_tolerance or math.ceil(max(4.0, float(dim)))

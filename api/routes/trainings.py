@@ -6,32 +6,15 @@ from fastapi import APIRouter, Response
 
 from api.errors import problems
 from api.routes import Id, IdempotencyKey, Limit, Offset, Service, link, repeated
-from api.schemas import Page, TrainingCreate, TrainingOut, TrainingProgress
-from services.job_store import as_utc
-from services.models import RunState, TrainingRow
+from api.schemas import Page, TrainingCreate, TrainingOut
+from services.models import TrainingRow
 from services.service import SynthesisService
 
 router = APIRouter(prefix="/trainings", tags=["trainings"])
 
 
 def training_out(service: SynthesisService, row: TrainingRow) -> TrainingOut:
-    progress = service.trainings.progress(row)
-    return TrainingOut(
-        id=row.id,
-        dataset_id=row.dataset_id,
-        state=RunState(row.state),
-        attempts=row.attempts,
-        error=row.error,
-        model_id=row.model_id,
-        rounds=row.rounds,
-        shards_used=row.shards_used,
-        options=row.options,
-        cancel_requested=row.cancel_requested,
-        created_at=as_utc(row.created_at),
-        started_at=row.started_at and as_utc(row.started_at),
-        finished_at=row.finished_at and as_utc(row.finished_at),
-        progress=None if progress is None else TrainingProgress.model_validate(progress),
-    )
+    return TrainingOut.of(row, progress=service.trainings.progress(row))
 
 
 @router.post(
@@ -57,7 +40,9 @@ def create_training(
 ) -> TrainingOut:
     """Queue a training on a dataset with at least one finished shard (else 409). With an
     ``Idempotency-Key`` a repeat returns the first training (200)."""
-    row, created = service.trainings.create(body.model_dump(), service.models_root, idempotency_key)
+    row, created = service.trainings.create(
+        body.dataset_id, body.settings(), body.follow, service.models_root, idempotency_key
+    )
     if not created:
         response.status_code = 200
     return training_out(service, row)

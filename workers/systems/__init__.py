@@ -27,7 +27,7 @@ from workers.episode import Episode, EpisodeNoise
 from workers.errors import SystemRegistrationError, UnknownSystemError
 from workers.model_card import AmpcStructure, LqrResidualStructure, PolicyStructure, StateFeedback
 from workers.policy import feedback_input
-from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, System
+from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, SolverOverrides, System
 from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
 from workers.tasks import EpisodeOutcome, EpisodeTask
 
@@ -135,6 +135,7 @@ __all__ = [
     "PolicyStructure",
     "SamplingRegion",
     "SoftStateLimit",
+    "SolverOverrides",
     "StateFeedback",
     "StudyDefaults",
     "System",

@@ -7,13 +7,16 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import casadi as ca
 import numpy as np
+from pydantic import Field
 
 from workers.episode import EpisodeNoise
 from workers.errors import InvalidInputError
 from workers.model_card import AmpcStructure, PolicyStructure
+from workers.settings import JsonInt, Settings, overrides_of
 from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
 from workers.tasks import EpisodeTask
 
@@ -69,48 +72,57 @@ class SamplingRegion:
         return rng.uniform(np.asarray(self.lower), np.asarray(self.upper))
 
 
-@dataclass(frozen=True)
-class OcpSettings:
-    """Discretisation, cost and solver settings of a system's parametric OCP."""
+class OcpSettings(Settings):
+    """Discretisation, cost and solver settings of a system's parametric OCP. A job may override
+    those of :data:`SolverOverrides` (REST ``options``, e.g. ``paampc synth --bound-residual``)."""
 
-    dt: float
+    dt: float = Field(gt=0)
     """Control interval [s]; the input is held constant over it."""
-    horizon: int
+    horizon: int = Field(ge=1)
     """N: number of control intervals in the prediction horizon."""
-    substeps: int = 2
+    substeps: int = Field(2, ge=1)
     """RK4 steps per control interval in the OCP's integrator (``integrator`` rk4)."""
-    integrator: str = "rk4"
+    integrator: Literal["rk4", "collocation"] = "rk4"
     """How the OCP discretises the dynamics: ``rk4`` (explicit, ``substeps`` steps per
     interval, the states at the nodes only) or ``collocation`` (Radau IIA direct collocation,
     one collocation polynomial per interval whose stage states are decision variables: stiff-safe)."""
-    collocation_degree: int = 2
+    collocation_degree: int = Field(2, ge=1)
     """Radau IIA stages per interval (``integrator`` collocation); order 2·degree − 1."""
-    slack_l1: float = 1e2
+    slack_l1: float = Field(1e2, ge=0)
     """Weight of the L1 penalty on soft state-limit violations (exact penalty)."""
-    slack_l2: float = 1e4
+    slack_l2: float = Field(1e4, ge=0)
     """Weight of the quadratic penalty on soft state-limit violations."""
-    ipopt_tol: float = 1e-10
+    ipopt_tol: float = Field(1e-10, ge=1e-14, le=1e-6)
     """IPOPT's ``tol``: tight, because sensitivities read the active set off the solution."""
-    max_iter: int = 400
+    max_iter: JsonInt = Field(400, ge=5, le=5000)
     """IPOPT's ``max_iter`` per start."""
-    max_wall_time: float = 60.0
+    max_wall_time: float = Field(60.0, gt=0)
     """IPOPT's ``max_wall_time`` per start [s]: a solve that hangs ends as a failed start
     (status ``Maximum_WallTime_Exceeded``, recorded with the sample) instead of holding its worker."""
-    starts: int = 4
+    starts: JsonInt = Field(4, ge=1, le=32)
     """Maximum number of initial guesses tried per sample (deterministic multi-start)."""
-    agree_tol: float = 1e-6
+    agree_tol: float = Field(1e-6, gt=0)
     """Relative cost difference under which two starts count as the same local optimum;
     once ``min_agreeing`` starts agree on the best cost, the remaining starts are skipped."""
-    min_agreeing: int = 2
+    min_agreeing: int = Field(2, ge=1)
     """Number of starts that must find the best cost before multi-start stops early."""
     bound_residual: bool = False
-    """Constrain every predicted input to the band the robot can apply around its feedback:
+    """Plan every input within the band the robot can apply around its feedback:
     |u_k − u_fb(x_k)| ≤ residual_limit for the system's ``lqr_residual`` policy structure (the OCP
     over r_k = u_k − u_fb(x_k), the LQR inside the prediction), so that u*_0 − u_fb(x_0) and its
-    sensitivities are exactly what the structure's clipped correction can reproduce."""
+    sensitivities are exactly what the structure's clipped correction can reproduce (systems with
+    an lqr_residual policy structure only)."""
 
-    def as_dict(self) -> dict[str, float | int]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+    def as_dict(self) -> dict[str, float | int | str | bool]:
+        return self.model_dump()
+
+
+SolverOverrides = overrides_of(
+    OcpSettings,
+    ("starts", "max_iter", "ipopt_tol", "bound_residual"),
+    "Overrides of the system's OCP solver settings a synthesis job may make (REST options).",
+)
+"""The fields of :class:`OcpSettings` a synthesis job may override (REST ``options``)."""
 
 
 @dataclass(frozen=True)
