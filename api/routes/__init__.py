@@ -10,8 +10,9 @@ from typing import Annotated
 from fastapi import Depends, Header, Path, Query, Request, Response
 from pydantic import BaseModel
 
-from api.schemas import ID_PATTERN, INT32_MAX, INT64_MAX
+from api.schemas import ID_PATTERN, INT64_MAX
 from services.service import SynthesisService
+from workers.settings import INT32_MAX
 
 
 def get_service(request: Request) -> SynthesisService:
