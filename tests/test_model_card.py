@@ -11,15 +11,9 @@ import pytest
 
 from workers.errors import InvalidInputError, PaampcError
 from workers.export_c import export_c
-from workers.model_card import (
-    CARD_VERSION,
-    AmpcStructure,
-    ModelError,
-    Provenance,
-    card_from_json,
-    load_model_card,
-)
+from workers.model_card import CARD_VERSION, ModelError, Provenance, card_from_json, load_model_card
 from workers.policy import AmpcPolicy
+from workers.structures import AmpcStructure
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "cartpole"
 

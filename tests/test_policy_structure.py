@@ -12,17 +12,10 @@ import numpy as np
 import pytest
 
 from workers.export_c import export_c
-from workers.model_card import (
-    AmpcStructure,
-    LqrResidualStructure,
-    ModelCard,
-    ModelError,
-    Network,
-    Normalisation,
-    card_from_json,
-)
+from workers.model_card import ModelCard, ModelError, Network, Normalisation, card_from_json
 from workers.policy import AmpcPolicy, feedback_input
 from workers.robot_sim import SimulatedRobot
+from workers.structures import AmpcStructure, LqrResidualStructure
 from workers.systems import get_system
 from workers.systems.defaults import NetworkSettings
 from workers.systems.wheelbot import CONTROL_PERIOD, DEPLOYED_K_PITCH, DEPLOYED_K_ROLL, DEPLOYED_STRUCTURE

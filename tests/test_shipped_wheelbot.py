@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from api.client import load_policy
-from workers.model_card import LqrResidualStructure
 from workers.plant import Plant
+from workers.structures import LqrResidualStructure
 from workers.systems import get_system
 from workers.systems.wheelbot import CONTROL_PERIOD, DEPLOYED_STRUCTURE
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers.model_card import LqrResidualStructure, ModelCard, Network, layer_activations
+from workers.model_card import ModelCard, Network, layer_activations
+from workers.structures import LqrResidualStructure
 
 
 def _array(name: str, values: np.ndarray) -> str:

@@ -17,7 +17,7 @@ import casadi as ca
 import numpy as np
 
 from workers.errors import InvalidInputError
-from workers.model_card import LqrResidualStructure
+from workers.structures import LqrResidualStructure
 from workers.systems.base import OcpSettings, System
 
 INTEGRATORS = ("rk4", "collocation")

@@ -13,7 +13,8 @@ from collections.abc import Mapping
 import numpy as np
 
 from workers.errors import InvalidInputError
-from workers.model_card import LqrResidualStructure, ModelCard, Network, PolicyStructure, layer_activations
+from workers.model_card import ModelCard, Network, layer_activations
+from workers.structures import LqrResidualStructure, PolicyStructure
 
 
 def state_features(states: np.ndarray, angle_states: tuple[int, ...] | list[int]) -> np.ndarray:

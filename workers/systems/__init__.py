@@ -25,8 +25,8 @@ import numpy as np
 
 from workers.episode import Episode, EpisodeNoise
 from workers.errors import SystemRegistrationError, UnknownSystemError
-from workers.model_card import AmpcStructure, LqrResidualStructure, PolicyStructure, StateFeedback
 from workers.policy import feedback_input
+from workers.structures import AmpcStructure, LqrResidualStructure, PolicyStructure, StateFeedback
 from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, SolverOverrides, System
 from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
 from workers.tasks import EpisodeOutcome, EpisodeTask

@@ -15,8 +15,8 @@ from pydantic import Field
 
 from workers.episode import EpisodeNoise
 from workers.errors import InvalidInputError
-from workers.model_card import AmpcStructure, PolicyStructure
 from workers.settings import JsonInt, Settings, overrides_of
+from workers.structures import AmpcStructure, PolicyStructure
 from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
 from workers.tasks import EpisodeTask
 

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers.model_card import LqrResidualStructure, ModelCard, Network, layer_activations
+from workers.model_card import ModelCard, Network, layer_activations
+from workers.structures import LqrResidualStructure
 from workers.systems.defaults import NetworkSettings
 
 

@@ -9,8 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from workers.model_card import AmpcStructure, LqrResidualStructure, ModelCard, Network, Normalisation, PolicyStructure
+from workers.model_card import ModelCard, Network, Normalisation
 from workers.policy import feedback_input
+from workers.structures import AmpcStructure, LqrResidualStructure, PolicyStructure
 from workers.systems import System
 
 

@@ -20,8 +20,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from workers.errors import InvalidInputError
-from workers.model_card import ModelCard, Normalisation, PolicyStructure, Provenance
+from workers.model_card import ModelCard, Normalisation, Provenance
 from workers.policy import state_features
+from workers.structures import PolicyStructure
 from workers.systems import System, get_system
 from workers.training.fit import StateSlopes, fit_network
 from workers.training.metrics import held_out_metrics
