@@ -24,11 +24,18 @@ def client(ray_cluster, tmp_path_factory):
     svc.close()
 
 
-@pytest.mark.slow
-def test_wheelbot_job_synthesises_a_dataset(client):
+@pytest.fixture(scope="module")
+def wheelbot_job(client):
+    """The answer to POST /jobs of JOB and the job once it has finished: synthesised once, for
+    both tests (a wheelbot sample takes seconds)."""
     res = client.post("/api/v1/jobs", json=JOB)
+    return res, wait_for(client, res.json()["id"], {"succeeded", "failed"})
+
+
+@pytest.mark.slow
+def test_wheelbot_job_synthesises_a_dataset(client, wheelbot_job):
+    res, job = wheelbot_job
     assert res.status_code == 201
-    job = wait_for(client, res.json()["id"], {"succeeded", "failed"})
     assert job["state"] == "succeeded" and job["progress"]["samples_done"] == 2
     ds = client.get(f"/api/v1/datasets/{job['id']}").json()
     meta = ds["metadata"]
@@ -42,8 +49,9 @@ def test_wheelbot_job_synthesises_a_dataset(client):
 
 
 @pytest.mark.slow
-def test_wheelbot_training_gets_the_papers_networks(client):
-    job = wait_for(client, client.post("/api/v1/jobs", json=JOB).json()["id"], {"succeeded"})
+def test_wheelbot_training_gets_the_papers_networks(client, wheelbot_job):
+    _, job = wheelbot_job
+    assert job["state"] == "succeeded"
     res = client.post("/api/v1/trainings", json={"dataset_id": job["id"], "validation_instances": 0})
     assert res.status_code == 201
     opts = res.json()["options"]
