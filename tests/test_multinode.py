@@ -78,7 +78,7 @@ def test_shards_run_on_both_nodes_and_losing_one_loses_nothing(tmp_path):
         procs.append(worker)
         (worker_id,) = set(_wait_nodes(address, 2)) - {head_id}
 
-        url = fresh_postgres_database("paampc_multinode")
+        url = fresh_postgres_database(f"paampc_multinode_{os.getpid()}")
         api_port = free_port()
         base = f"http://127.0.0.1:{api_port}/api/v1"
         serve = _start(

@@ -4,6 +4,7 @@ URL stays secret), liveness and readiness, and /metrics scraped and parsed as Pr
 from __future__ import annotations
 
 import argparse
+import os
 
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
@@ -62,7 +63,8 @@ def test_live_and_ready_and_metrics_from_a_real_app(tmp_path):
 
 
 def test_ready_is_503_with_the_reason_when_the_database_is_gone(tmp_path):
-    url = fresh_postgres_database("paampc_test_ready")
+    name = f"paampc_test_ready_{os.getpid()}"  # a run beside this one has its own
+    url = fresh_postgres_database(name)
     service = SynthesisService(EnvSettings(data_dir=tmp_path, database_url=url).service(), start_scheduler=False)
     try:
         with TestClient(create_app(service=service)) as client:
@@ -70,7 +72,7 @@ def test_ready_is_503_with_the_reason_when_the_database_is_gone(tmp_path):
             service.jobs.engine.dispose()
             admin = create_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT")
             with admin.connect() as conn:
-                conn.execute(text('DROP DATABASE "paampc_test_ready" WITH (FORCE)'))
+                conn.execute(text(f'DROP DATABASE "{name}" WITH (FORCE)'))
             admin.dispose()
             res = client.get("/api/v1/health/ready")
             assert res.status_code == 503 and res.json()["reasons"][0].startswith("database unreachable")
