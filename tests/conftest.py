@@ -32,6 +32,15 @@ def ray_cluster():
     ray.shutdown()
 
 
+@pytest.fixture(scope="session")
+def ray_address(ray_cluster) -> str:
+    """The address of that Ray instance, for a `paampc serve` or `paampc training-service`
+    subprocess to join with --ray-address, as a deployment's services join their cluster, instead
+    of starting a Ray instance of its own (seconds of CPU on each start). Tests that kill a service
+    mid-job keep their own: there the service's Ray goes down with it."""
+    return ray_cluster.get_runtime_context().gcs_address
+
+
 @pytest.fixture(scope="module")
 def cartpole():
     from workers.systems import get_system
@@ -55,15 +64,15 @@ def database_url(request, tmp_path):
 
 
 @pytest.fixture(scope="session")
-def served(tmp_path_factory) -> Iterator[str]:
-    """The base URL of one `paampc serve` on PostgreSQL (no training runner, one shard at a time),
-    started once for the run: the tests that take it (tests/test_client.py, tests/test_batch_ask.py)
-    each work on studies of their own."""
+def served(tmp_path_factory, ray_address) -> Iterator[str]:
+    """The base URL of one `paampc serve` on PostgreSQL (no training runner, one shard at a time,
+    on the session's Ray instance), started once for the run: the tests that take it
+    (tests/test_client.py, tests/test_batch_ask.py) each work on studies of their own."""
     data_dir = tmp_path_factory.mktemp("client-serve")
     url = fresh_postgres_database(f"paampc_client_{os.getpid()}")
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    proc = serve(data_dir, port, url, "--no-training", "--max-in-flight", "1")
+    proc = serve(data_dir, port, url, "--no-training", "--max-in-flight", "1", "--ray-address", ray_address)
     try:
         wait_up(base, proc)
         yield base

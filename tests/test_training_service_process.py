@@ -1,6 +1,7 @@
 """The training service as its own process, as docker-compose runs it: `paampc serve
 --no-training` leaves a queued training alone, and `paampc training-service` on the same
-PostgreSQL database picks it up, trains, and registers the model that the API then serves."""
+PostgreSQL database and the same Ray cluster (the test session's) picks it up, trains, and
+registers the model that the API then serves."""
 
 from __future__ import annotations
 
@@ -43,11 +44,11 @@ def _get(base: str, path: str) -> dict:
 
 
 @pytest.mark.slow
-def test_trainings_run_in_the_separate_training_service(tmp_path):
+def test_trainings_run_in_the_separate_training_service(tmp_path, ray_address):
     url = fresh_postgres_database(f"paampc_trainer_{os.getpid()}")
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    common = ["--data-dir", str(tmp_path), "--database-url", url, "--num-cpus", "1"]
+    common = ["--data-dir", str(tmp_path), "--database-url", url, "--ray-address", ray_address]
     api = _start(["serve", "--port", str(port), "--no-training", *common], tmp_path / "serve.log")
     trainer = None
     try:

@@ -28,11 +28,12 @@ def _robot_sim(study: str, base: str, *extra: str) -> subprocess.CompletedProces
 
 
 @pytest.mark.slow
-def test_robot_sim_concurrent_clients_and_restart(tmp_path):
+def test_robot_sim_concurrent_clients_and_restart(tmp_path, ray_address):
     url = f"sqlite:///{tmp_path / 'jobs.db'}"
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    proc = serve(tmp_path, port, url)
+    # on the session's Ray instance: no job runs here, and the restart is of the service alone
+    proc = serve(tmp_path, port, url, "--ray-address", ray_address)
     try:
         wait_up(base, proc)
         # a fresh service lists the shipped policy, read-only, with its validation
@@ -76,7 +77,7 @@ def test_robot_sim_concurrent_clients_and_restart(tmp_path):
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    proc = serve(tmp_path, port, url)
+    proc = serve(tmp_path, port, url, "--ray-address", ray_address)
     try:
         wait_up(base, proc)
         after = httpx.get(f"{base}/api/v1/studies/{sid}").json()
