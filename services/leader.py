@@ -31,9 +31,9 @@ log = logging.getLogger("paampc.leader")
 
 ADVISORY_KEY = 0x7061616D7063_00  # "paampc" and a role byte: one lease per database and role
 """Base of the PostgreSQL advisory-lock keys of the leases."""
-ROLES = ("synthesis", "training")
-"""What a lease guards: the synthesis scheduler, or the training runner (which a separate
-``paampc training-service`` may hold instead of ``serve``)."""
+ROLES = ("synthesis", "training", "campaign")
+"""What a lease guards: the synthesis scheduler, the training runner (which a separate
+``paampc training-service`` may hold instead of ``serve``), or the campaign runner."""
 
 
 def instance_id() -> str:

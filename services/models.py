@@ -268,3 +268,28 @@ class TokenRow(Base):
     """The one study a robot token may ask and tell on."""
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(nullable=True)
+
+
+class CampaignRow(Base):
+    __tablename__ = "campaigns"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    system: Mapped[str] = mapped_column(String(64))
+    spec: Mapped[dict] = mapped_column(JSON)
+    """{seed, targets, budget, recipe} with every default filled (workers.campaign's settings)."""
+    state: Mapped[str] = mapped_column(String(16), index=True)
+    """queued | running | succeeded (targets met) | stopped (budget, rounds or no improvement) | failed | cancelled"""
+    round: Mapped[int] = mapped_column(Integer, default=0)
+    step: Mapped[str] = mapped_column(String(16), default="label")
+    """The step of ``round`` to do next: label | train | select | test."""
+    rounds: Mapped[list] = mapped_column(JSON, default=list)
+    """Per round what it made and measured (jobs, trainings, models, selection and test figures)."""
+    best_model_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    stop_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    cancel_requested: Mapped[bool] = mapped_column(default=False)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True, unique=True)
+    request_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(nullable=True)
+    seq: Mapped[int] = mapped_column(Integer, index=True)

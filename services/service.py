@@ -13,6 +13,7 @@ import ray
 from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
+from services.campaigns import CampaignRunner, CampaignStore
 from services.dataset_stats import dataset_histograms
 from services.dataset_store import Dataset
 from services.job_store import JobStore
@@ -99,6 +100,7 @@ class SynthesisService:
         self.trainings = TrainingStore(self.jobs)
         self.tuning = TuningEngine(self.jobs)
         self.tokens = TokenStore(self.jobs)
+        self.campaigns = CampaignStore(self.jobs, self.trainings)
         shipped = settings.shipped_models_dir
         for directory in sorted(shipped.iterdir()) if shipped is not None else ():
             if (directory / "model.json").is_file():
@@ -124,6 +126,8 @@ class SynthesisService:
             if settings.run_training:
                 self.training_runner = runner = TrainingRunner(self.trainings)
                 self.leases.append(LeaderElection(engine, "training", runner.start, runner.stop, poll, owner))
+            campaigns = CampaignRunner(self.campaigns, self.store_root, self.models_root)
+            self.leases.append(LeaderElection(engine, "campaign", campaigns.start, campaigns.stop, poll, owner))
             for lease in self.leases:
                 lease.start()
 

@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
 
 import ray
@@ -33,7 +34,7 @@ from services.models import (
     get_or_not_found,
     utcnow,
 )
-from workers.errors import ConflictError
+from workers.errors import ConflictError, InvalidInputError
 from workers.model_card import load_model_card
 from workers.systems import get_system
 from workers.training import TrainingSettings
@@ -45,15 +46,16 @@ def _progress_path(out_dir: Path) -> Path:
     return out_dir / "progress.json"
 
 
-def run_training(dataset_dir: str, settings: TrainingSettings, out_dir: str) -> dict:
-    """Body of the training task: train, validate in closed loop, write the artifacts
-    (:func:`services.model_store.train_validate_save`), reporting each epoch beside the model."""
+def run_training(dataset_dirs: list[str], settings: TrainingSettings, out_dir: str) -> dict:
+    """Body of the training task: train on the datasets together, validate in closed loop, write
+    the artifacts (:func:`services.model_store.train_validate_save`), reporting each epoch beside
+    the model."""
     from services.model_store import train_validate_save
     from services.training_data import load_training_data
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    data = load_training_data(Path(dataset_dir))
+    data = load_training_data([Path(d) for d in dataset_dirs])
     progress = _progress_path(out)
 
     def report(rec: dict) -> None:
@@ -82,21 +84,32 @@ class TrainingStore:
         self.session = jobs.session
 
     def create(
-        self, dataset_id: str, settings: TrainingSettings, follow: bool, models_root: Path, key: str | None
+        self,
+        dataset_id: str,
+        settings: TrainingSettings,
+        follow: bool,
+        models_root: Path,
+        key: str | None,
+        also_dataset_ids: Sequence[str] = (),
     ) -> tuple[TrainingRow, bool]:
-        """Queue a training with ``settings`` on a dataset with a finished shard (``follow``: again as
-        new shards commit); returns (training, created). A repeat of an idempotency ``key`` returns
-        the first training (see create_once)."""
-        request = {"dataset_id": dataset_id, **settings.model_dump(mode="json"), "follow": follow}
+        """Queue a training with ``settings`` on a dataset with a finished shard, together with
+        ``also_dataset_ids`` (each of the same system, with a finished shard; ``follow``: again as
+        the first dataset's new shards commit); returns (training, created). A repeat of an
+        idempotency ``key`` returns the first training (see create_once)."""
+        also = list(dict.fromkeys(also_dataset_ids))
+        request = {
+            "dataset_id": dataset_id,
+            **settings.model_dump(mode="json"),
+            "follow": follow,
+            "also_dataset_ids": also,
+        }
         digest = request_hash(request)
 
         def build(s: Session) -> TrainingRow:
-            job = get_or_not_found(s, JobRow, dataset_id, "dataset")
-            done = s.scalar(
-                select(func.count()).where(ShardRow.job_id == job.id, ShardRow.state == ShardState.SUCCEEDED.value)
-            )
-            if not done:
-                raise ConflictError("dataset", job.id, job.state, "it has no finished shard to train on yet")
+            job = self._trainable(s, dataset_id, "dataset_id")
+            for other in also:
+                if self._trainable(s, other, "also_dataset_ids").system != job.system:
+                    raise InvalidInputError("also_dataset_ids", f"{other} is not a {job.system} dataset")
             tid = uuid.uuid4().hex[:16]
             row = TrainingRow(
                 id=tid,
@@ -116,6 +129,17 @@ class TrainingStore:
             return row
 
         return create_once(self.session, TrainingRow, "training", key, digest, build)
+
+    @staticmethod
+    def _trainable(s: Session, dataset_id: str, field: str) -> JobRow:
+        """The job of a dataset with at least one finished shard (else NotFoundError or ConflictError)."""
+        job = get_or_not_found(s, JobRow, dataset_id, "dataset")
+        done = s.scalar(
+            select(func.count()).where(ShardRow.job_id == job.id, ShardRow.state == ShardState.SUCCEEDED.value)
+        )
+        if not done:
+            raise ConflictError("dataset", job.id, job.state, f"{field}: it has no finished shard to train on yet")
+        return job
 
     def get(self, training_id: str) -> TrainingRow:
         with self.session() as s:
@@ -291,12 +315,12 @@ class TrainingRunner:
             if row is None:
                 self._loop.wait(self.poll_s)
                 return
-            job = self.store.jobs.get_job(row.dataset_id)
+            datasets = [row.dataset_id, *row.options.get("also_dataset_ids", [])]
+            uris = [self.store.jobs.get_job(d).dataset_uri for d in datasets]
             if not self.store.claim(row):
                 return  # another runner took it first
-            ref = training_task.remote(
-                job.dataset_uri, TrainingSettings.from_record(row.options), self.store.round_dir(row, row.rounds + 1)
-            )
+            settings = TrainingSettings.from_record(row.options)
+            ref = training_task.remote(uris, settings, self.store.round_dir(row, row.rounds + 1))
             self._current = (ref, row.id)
             return
         ref, tid = self._current

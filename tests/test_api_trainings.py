@@ -165,3 +165,16 @@ def test_policy_sampling_job_is_driven_by_a_trained_model(client, dataset_id):
     meta = client.get(f"/api/v1/datasets/{job['id']}").json()["metadata"]
     assert meta["sampling"]["mode"] == "policy" and meta["sampling"]["rollout_steps"] == 3
     assert meta["sampling"]["policy_model"] == job["policy_model"] and model["id"] == model_id
+
+
+def test_a_training_on_several_datasets_reads_them_all(client, dataset_id):
+    body = {"system": "cartpole", "samples": 12, "shard_size": 12, "seed": 9, "check_fraction": 0.0}
+    other = wait_for(client, client.post("/api/v1/jobs", json=body).json()["id"], {"succeeded"})["id"]
+    request = {"dataset_id": dataset_id, "also_dataset_ids": [other], **TINY, "validation_instances": 0}
+    row = wait_training(client, client.post("/api/v1/trainings", json=request).json()["id"], {"succeeded", "failed"})
+    assert row["state"] == "succeeded", row["error"]
+    assert row["shards_used"] == 3 and row["options"]["also_dataset_ids"] == [other]  # 2 shards + 1
+    provenance = client.get(f"/api/v1/models/{row['model_id']}").json()["provenance"]
+    assert len(provenance["datasets"]) == 2 and provenance["dataset_rows"] == 36
+    missing = client.post("/api/v1/trainings", json={**request, "also_dataset_ids": ["nope"]})
+    assert missing.status_code == 404

@@ -1,6 +1,15 @@
 """The client–server contract: request and response bodies of the REST API (pydantic v2), one
 module per resource; every name is importable from here."""
 
+from api.schemas.campaigns import (
+    BudgetIn,
+    CampaignCreate,
+    CampaignOut,
+    CampaignState,
+    CampaignStep,
+    RecipeIn,
+    TargetsIn,
+)
 from api.schemas.common import (
     ID_PATTERN,
     INT64_MAX,
@@ -82,6 +91,11 @@ __all__ = [
     "AskOut",
     "AskedTrial",
     "BestOut",
+    "BudgetIn",
+    "CampaignCreate",
+    "CampaignOut",
+    "CampaignState",
+    "CampaignStep",
     "DatasetOut",
     "DatasetShardOut",
     "EpochRecord",
@@ -99,6 +113,7 @@ __all__ = [
     "Page",
     "Problem",
     "ProvenanceOut",
+    "RecipeIn",
     "Region",
     "RequestId",
     "RobotId",
@@ -116,6 +131,7 @@ __all__ = [
     "StudySummaryOut",
     "SystemName",
     "SystemOut",
+    "TargetsIn",
     "TellFailed",
     "TellIn",
     "TellReward",

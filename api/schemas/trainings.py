@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
@@ -37,6 +37,12 @@ class TrainingCreate(TrainingSettings, Strict):
     dataset_id: str = Field(pattern=ID_PATTERN, description="id of the dataset (= its synthesis job)")
     follow: bool = Field(
         False, description="on a running job: retrain as new shards commit, one model version per round"
+    )
+    also_dataset_ids: list[Annotated[str, Field(pattern=ID_PATTERN)]] = Field(
+        default_factory=list,
+        max_length=64,
+        description="more datasets of the same system to train on together with dataset_id (each with a finished "
+        "shard), as paampc train --dataset repeated",
     )
 
     def settings(self) -> TrainingSettings:

@@ -28,7 +28,15 @@ from workers.errors import SystemRegistrationError, UnknownSystemError
 from workers.policy import feedback_input
 from workers.structures import AmpcStructure, LqrResidualStructure, PolicyStructure, StateFeedback
 from workers.systems.base import OcpSettings, Parameter, SamplingRegion, SoftStateLimit, SolverOverrides, System
-from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, NetworkSettings, StudyDefaults
+from workers.systems.defaults import (
+    BenchmarkSizes,
+    CampaignBudget,
+    CampaignRecipe,
+    CampaignTargets,
+    NetworkDefaults,
+    NetworkSettings,
+    StudyDefaults,
+)
 from workers.tasks import EpisodeOutcome, EpisodeTask
 
 ENTRY_POINT_GROUP = "paampc.systems"
@@ -123,6 +131,9 @@ __all__ = [
     "ENTRY_POINT_GROUP",
     "AmpcStructure",
     "BenchmarkSizes",
+    "CampaignBudget",
+    "CampaignRecipe",
+    "CampaignTargets",
     "Episode",
     "EpisodeNoise",
     "EpisodeOutcome",

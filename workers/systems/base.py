@@ -17,7 +17,7 @@ from workers.episode import EpisodeNoise
 from workers.errors import InvalidInputError
 from workers.settings import JsonInt, Settings, overrides_of
 from workers.structures import AmpcStructure, PolicyStructure
-from workers.systems.defaults import BenchmarkSizes, NetworkDefaults, StudyDefaults
+from workers.systems.defaults import BenchmarkSizes, CampaignRecipe, CampaignTargets, NetworkDefaults, StudyDefaults
 from workers.tasks import EpisodeTask
 
 
@@ -185,6 +185,10 @@ class System(ABC):
     told to run deterministically; the default: none."""
     benchmark: BenchmarkSizes
     """Sizes of ``bench/synthesis.py`` for the system."""
+    campaign_recipe: CampaignRecipe = CampaignRecipe()
+    """How a campaign's rounds label and train where its request leaves them unset."""
+    campaign_targets: CampaignTargets = CampaignTargets()
+    """When a campaign's policy is worth tuning, where its request leaves them unset."""
 
     @property
     def nx(self) -> int:

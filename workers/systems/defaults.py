@@ -1,11 +1,16 @@
 """What a system sets for the generic pipeline beyond its OCP: the networks that learn its MPC,
 the settings of a study that tunes it, and the sizes of its synthesis benchmark. Every
 system declares all three (checked when it is registered), so no generic code falls back to
-another system's choices."""
+another system's choices. A campaign's targets, budget and recipe (:mod:`workers.campaign`) have
+generic defaults that a system may set for itself."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from pydantic import Field
+
+from workers.settings import JsonInt, Settings
 
 
 @dataclass(frozen=True)
@@ -65,3 +70,50 @@ class BenchmarkSizes:
     """What the reference rate is (printed with the ratio)."""
     reference_rate: float
     """The reference's accepted samples per core-hour."""
+
+
+class CampaignTargets(Settings):
+    """When the policy is worth tuning, measured on the test instances."""
+
+    crash_free: float = Field(0.95, ge=0.0, le=1.0)
+    """Share of test instances the policy keeps from crashing through the whole task, told θ_nom."""
+    success_true: float = Field(0.9, ge=0.0, le=1.0)
+    """Share of test instances on which the task succeeds, told the instance's true θ."""
+    gain_above: float | None = 0.0
+    """The adaptation gain (told the true θ minus told θ_nom, paired per instance) must have its
+    95 % bootstrap interval's lower end above this; None: no target on it (a system whose task
+    does not depend on θ enough to show one)."""
+
+
+class CampaignBudget(Settings):
+    """What a campaign may spend before it stops."""
+
+    core_hours: float = Field(5.0, gt=0.0, le=10_000.0)
+    """Core-hours of synthesis and training, summed from the shard and training records."""
+    max_rounds: JsonInt = Field(6, ge=1, le=100)
+    """Rounds of label, train, select, validate."""
+    max_samples: JsonInt = Field(200_000, ge=1, le=50_000_000)
+    """Samples labelled over all rounds."""
+
+
+class CampaignRecipe(Settings):
+    """How each round labels and trains (a system's default: :attr:`System.campaign`)."""
+
+    first_samples: JsonInt = Field(2000, ge=1, le=10_000_000)
+    """Samples of round 0, along the expert's (the MPC's) own task runs on random plants."""
+    round_samples: JsonInt = Field(1000, ge=1, le=10_000_000)
+    """Samples of each later round, along the current policy's task runs (DAgger: the expert labels them)."""
+    rollout_steps: JsonInt = Field(100_000, ge=1, le=100_000)
+    """OCP intervals per task run: the whole task when at least its length (see JobSpec.rollout_steps)."""
+    shard_size: JsonInt = Field(200, ge=1, le=100_000)
+    """Samples per shard of the rounds' synthesis jobs."""
+    seeds: JsonInt = Field(2, ge=1, le=16)
+    """Trainings per round (seeds 0 … k−1), of which the selection instances pick one."""
+    epochs: JsonInt = Field(400, ge=1, le=100_000)
+    """Upper bound on each training's epochs per network (early stopping)."""
+    batch_size: JsonInt = Field(512, ge=1, le=1_000_000)
+    """Each training's batch size."""
+    selection_instances: JsonInt = Field(20, ge=1, le=1000)
+    """Random plants that pick among the seeds."""
+    test_instances: JsonInt = Field(100, ge=1, le=1000)
+    """Random plants the figures are reported on, which took no part in any choice."""

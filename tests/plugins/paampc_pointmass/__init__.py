@@ -15,6 +15,8 @@ import numpy as np
 
 from workers.systems import (
     BenchmarkSizes,
+    CampaignRecipe,
+    CampaignTargets,
     Episode,
     EpisodeOutcome,
     EpisodeTask,
@@ -57,6 +59,13 @@ class PointMass(System):
         target_rate=50_000,
         reference="the cartpole's target, 10,000/core-hour",
         reference_rate=10_000,
+    )
+
+    # the point mass settles the same told any θ in its bounds (a gain of 0.0004 [−0.0009, 0.0018]
+    # on 30 instances, measured): its campaign's targets are staying up and settling, not adapting
+    campaign_targets = CampaignTargets(crash_free=0.95, success_true=0.9, gain_above=None)
+    campaign_recipe = CampaignRecipe(
+        first_samples=400, round_samples=200, shard_size=100, epochs=150, batch_size=64, test_instances=30
     )
 
     def task(self) -> SettleAtOrigin:

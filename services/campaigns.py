@@ -1,0 +1,322 @@
+"""Campaigns in the job store, and the runner that takes them through their rounds.
+
+Each round is four steps — label (a synthesis job), train (k trainings on every dataset so far),
+select (the k models on the selection instances), test (the chosen one on the test instances) —
+and the step to do next is a column of the campaign's row. Every job and training a step makes
+is created under an idempotency key derived from (campaign, round, step, seed), so a step that
+runs again after a ``kill -9`` finds what it made before instead of making it twice; evaluations
+are deterministic and are simply recomputed. Only the leader of the ``campaign`` role runs steps.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ray
+from ray.exceptions import RayError
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from services.background import BackgroundLoop
+from services.idempotency import create_once, request_hash
+from services.job_store import JobStore
+from services.models import CampaignRow, RunState, ShardRow, TrainingRow, get_or_not_found, utcnow
+from services.training_service import TrainingStore
+from workers.campaign import (
+    SELECTION,
+    TEST,
+    CampaignSpec,
+    evaluate,
+    instance_thetas,
+    selection_score,
+    targets_met,
+)
+from workers.errors import ConflictError
+from workers.job import JobSpec
+from workers.model_card import load_model_card
+from workers.systems import get_system
+from workers.training import TrainingSettings
+
+log = logging.getLogger("paampc.campaigns")
+
+ACTIVE = ("queued", "running")
+FINISHED = ("succeeded", "stopped", "failed", "cancelled")
+
+
+def run_evaluation(model_dir: str, seed: int, which: int, n: int) -> dict[str, Any]:
+    """Body of an evaluation task: the model on the n instances of set ``which``; its figures and
+    the seconds it took (counted in the campaign's core-hours)."""
+    t0 = time.perf_counter()
+    card = load_model_card(model_dir)
+    figures = evaluate(card, instance_thetas(get_system(card.system), seed, which, n)).figures(seed)
+    return {**figures, "seconds": time.perf_counter() - t0}
+
+
+evaluation_task = ray.remote(num_cpus=1, max_retries=1)(run_evaluation)
+
+
+class CampaignStore:
+    """Campaigns in the job store's database."""
+
+    def __init__(self, jobs: JobStore, trainings: TrainingStore) -> None:
+        self.jobs, self.trainings, self.session = jobs, trainings, jobs.session
+
+    def create(self, spec: CampaignSpec, key: str | None) -> tuple[CampaignRow, bool]:
+        """Queue a campaign (the spec with the system's targets and recipe filled); returns
+        (campaign, created). A repeat of an idempotency ``key`` returns the first campaign."""
+        filled = spec.for_system()
+        digest = request_hash(spec.model_dump(mode="json"))
+
+        def build(s: Session) -> CampaignRow:
+            row = CampaignRow(
+                id=uuid.uuid4().hex[:16],
+                system=spec.system,
+                spec=filled.model_dump(mode="json"),
+                state="queued",
+                round=0,
+                step="label",
+                rounds=[],
+                cancel_requested=False,
+                idempotency_key=key,
+                request_hash=digest,
+                created_at=utcnow(),
+                seq=(s.scalar(select(func.max(CampaignRow.seq))) or 0) + 1,
+            )
+            s.add(row)
+            return row
+
+        return create_once(self.session, CampaignRow, "campaign", key, digest, build)
+
+    def get(self, campaign_id: str) -> CampaignRow:
+        with self.session() as s:
+            return get_or_not_found(s, CampaignRow, campaign_id, "campaign")
+
+    def list(self, limit: int = 50, offset: int = 0) -> tuple[list[CampaignRow], int]:
+        with self.session() as s:
+            query = select(CampaignRow).order_by(CampaignRow.seq.desc()).limit(limit).offset(offset)
+            return list(s.scalars(query)), int(s.scalar(select(func.count()).select_from(CampaignRow)) or 0)
+
+    def request_cancel(self, campaign_id: str) -> CampaignRow:
+        with self.session() as s:
+            row = get_or_not_found(s, CampaignRow, campaign_id, "campaign", for_update=True)
+            if row.state in FINISHED:
+                raise ConflictError("campaign", campaign_id, row.state, "it has finished")
+            row.cancel_requested = True
+            s.commit()
+            s.refresh(row)
+            return row
+
+    def next_active(self) -> CampaignRow | None:
+        with self.session() as s:
+            query = select(CampaignRow).where(CampaignRow.state.in_(ACTIVE)).order_by(CampaignRow.seq).limit(1)
+            return s.scalars(query).first()
+
+    def save(self, campaign_id: str, **values: Any) -> CampaignRow:
+        """Record a step's outcome (durable before the runner acts on it)."""
+        with self.session() as s:
+            row = get_or_not_found(s, CampaignRow, campaign_id, "campaign", for_update=True)
+            for name, value in values.items():
+                setattr(row, name, value)
+            s.commit()
+            s.refresh(row)
+            return row
+
+    def spent_core_hours(self, row: CampaignRow) -> float:
+        """Core-hours of the campaign's shards (their last attempts), trainings and evaluations."""
+        job_ids = [r["job_id"] for r in row.rounds if r.get("job_id")]
+        training_ids = [t for r in row.rounds for t in r.get("training_ids", [])]
+        seconds = sum(r.get("evaluation_seconds", 0.0) for r in row.rounds)
+        with self.session() as s:
+            for table, ids, key in ((ShardRow, job_ids, ShardRow.job_id), (TrainingRow, training_ids, TrainingRow.id)):
+                if not ids:
+                    continue
+                for started, finished in s.execute(select(table.started_at, table.finished_at).where(key.in_(ids))):
+                    if started is not None and finished is not None:
+                        seconds += (finished - started).total_seconds()
+        return seconds / 3600.0
+
+
+class CampaignRunner:
+    """Takes the oldest active campaign one step further at a time (on the leader only)."""
+
+    def __init__(self, store: CampaignStore, dataset_root: Path, models_root: Path, poll_s: float = 0.5) -> None:
+        self.store, self.dataset_root, self.models_root, self.poll_s = store, dataset_root, models_root, poll_s
+        self._loop = BackgroundLoop("campaign", self.step, log)
+        self._evaluations: dict[tuple[str, int, str, str], ray.ObjectRef] = {}
+        """In-flight evaluations by (campaign, round, set, model); recomputed after a restart."""
+
+    def start(self) -> None:
+        self._loop.start()
+
+    def stop(self) -> None:
+        self._loop.stop()
+        for ref in self._evaluations.values():
+            ray.cancel(ref, force=True)
+        self._evaluations.clear()
+
+    def step(self) -> None:
+        row = self.store.next_active()
+        if row is None:
+            self._loop.wait(self.poll_s)
+            return
+        if row.cancel_requested:
+            self.store.save(row.id, state="cancelled", stop_reason="cancelled", finished_at=utcnow())
+            return
+        if row.state == "queued":
+            row = self.store.save(row.id, state="running")
+        try:
+            waiting = getattr(self, f"_{row.step}")(row, CampaignSpec.model_validate(row.spec))
+        except _CampaignFailed as exc:
+            self.store.save(row.id, state="failed", error=str(exc), finished_at=utcnow())
+            return
+        if waiting:
+            self._loop.wait(self.poll_s)
+
+    # -- the four steps; each returns True while it waits on something it started --------------
+
+    def _rounds(self, row: CampaignRow) -> list[dict[str, Any]]:
+        rounds = [dict(r) for r in row.rounds]
+        while len(rounds) <= row.round:
+            rounds.append({"round": len(rounds)})
+        return rounds
+
+    def _label(self, row: CampaignRow, spec: CampaignSpec) -> bool:
+        rounds, recipe = self._rounds(row), spec.recipe
+        this = rounds[row.round]
+        if "job_id" not in this:
+            policy = None if row.best_model_id is None else self.store.trainings.get_model(row.best_model_id).path
+            job = JobSpec(
+                spec.system,
+                recipe.first_samples if row.round == 0 else recipe.round_samples,
+                shard_size=recipe.shard_size,
+                seed=spec.seed * 1000 + row.round,
+                check_fraction=0.0,
+                sampling="task",
+                rollout_steps=recipe.rollout_steps,
+                policy_model=policy,
+            )
+            created, _ = self.store.jobs.create_job(job, str(self.dataset_root), f"campaign-{row.id}-{row.round}-label")
+            this |= {
+                "job_id": created.id,
+                "kind": "expert task runs" if policy is None else "policy task runs (DAgger)",
+            }
+            self.store.save(row.id, rounds=rounds)
+        job = self.store.jobs.get_job(this["job_id"])
+        if job.state in (RunState.QUEUED.value, RunState.RUNNING.value):
+            return True
+        if job.state != RunState.SUCCEEDED.value:
+            raise _CampaignFailed(f"round {row.round}: synthesis job {job.id} {job.state}: {job.error}")
+        this["samples"] = job.samples
+        self.store.save(row.id, rounds=rounds, step="train")
+        return False
+
+    def _train(self, row: CampaignRow, spec: CampaignSpec) -> bool:
+        rounds, recipe = self._rounds(row), spec.recipe
+        this = rounds[row.round]
+        datasets = [r["job_id"] for r in rounds[: row.round + 1]]
+        if "training_ids" not in this:
+            ids = []
+            for seed in range(recipe.seeds):
+                settings = TrainingSettings(
+                    seed=seed, epochs=recipe.epochs, batch_size=recipe.batch_size, validation_instances=0
+                )
+                key = f"campaign-{row.id}-{row.round}-seed{seed}"
+                training, _ = self.store.trainings.create(
+                    datasets[-1], settings, False, self.models_root, key, also_dataset_ids=datasets[:-1]
+                )
+                ids.append(training.id)
+            this["training_ids"] = ids
+            self.store.save(row.id, rounds=rounds)
+        trainings = [self.store.trainings.get(t) for t in this["training_ids"]]
+        if any(t.state in (RunState.QUEUED.value, RunState.RUNNING.value) for t in trainings):
+            return True
+        models = [t.model_id for t in trainings if t.state == RunState.SUCCEEDED.value and t.model_id]
+        if not models:
+            raise _CampaignFailed(f"round {row.round}: every training failed: {trainings[0].error}")
+        this["model_ids"] = models
+        self.store.save(row.id, rounds=rounds, step="select")
+        return False
+
+    def _evaluate(self, row: CampaignRow, spec: CampaignSpec, which: int, models: list[str]) -> list[dict] | None:
+        """The figures of ``models`` on instance set ``which``, None while any is still running."""
+        n = spec.recipe.selection_instances if which == SELECTION else spec.recipe.test_instances
+        keys = [(row.id, row.round, str(which), m) for m in models]
+        for key, model in zip(keys, models, strict=True):
+            if key not in self._evaluations:
+                path = self.store.trainings.get_model(model).path
+                self._evaluations[key] = evaluation_task.remote(path, spec.seed, which, n)
+        refs = [self._evaluations[k] for k in keys]
+        done, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s)
+        if len(done) < len(refs):
+            return None
+        try:
+            return ray.get(refs)
+        except RayError as exc:
+            raise _CampaignFailed(f"round {row.round}: an evaluation failed: {exc}") from None
+        finally:
+            for k in keys:
+                self._evaluations.pop(k, None)
+
+    def _select(self, row: CampaignRow, spec: CampaignSpec) -> bool:
+        rounds = self._rounds(row)
+        this = rounds[row.round]
+        figures = self._evaluate(row, spec, SELECTION, this["model_ids"])
+        if figures is None:
+            return True
+        scores = [selection_score(f) for f in figures]
+        chosen = int(np.argmax(scores))
+        this |= {
+            "selection": dict(zip(this["model_ids"], figures, strict=True)),
+            "model_id": this["model_ids"][chosen],
+            "selection_score": scores[chosen],
+            "evaluation_seconds": this.get("evaluation_seconds", 0.0) + sum(f["seconds"] for f in figures),
+        }
+        self.store.save(row.id, rounds=rounds, step="test")
+        return False
+
+    def _test(self, row: CampaignRow, spec: CampaignSpec) -> bool:
+        rounds = self._rounds(row)
+        this = rounds[row.round]
+        figures = self._evaluate(row, spec, TEST, [this["model_id"]])
+        if figures is None:
+            return True
+        this["test"] = figures[0]
+        this["evaluation_seconds"] += figures[0]["seconds"]
+        previous = [r["selection_score"] for r in rounds[: row.round]]
+        improved = not previous or this["selection_score"] > max(previous)
+        best = this["model_id"] if improved else row.best_model_id
+        row = self.store.save(row.id, rounds=rounds, best_model_id=best)
+        this["core_hours"] = self.store.spent_core_hours(row)
+        this["samples_total"] = sum(r.get("samples", 0) for r in rounds)
+        stop = self._stop_reason(spec, rounds, improved)
+        if stop is None:
+            self.store.save(row.id, rounds=rounds, round=row.round + 1, step="label")
+        else:
+            state = "succeeded" if stop == "targets met" else "stopped"
+            self.store.save(row.id, rounds=rounds, state=state, stop_reason=stop, finished_at=utcnow())
+        return False
+
+    @staticmethod
+    def _stop_reason(spec: CampaignSpec, rounds: list[dict], improved: bool) -> str | None:
+        this, budget = rounds[-1], spec.budget
+        if improved and targets_met(this["test"], spec.targets):
+            return "targets met"
+        if len(rounds) >= budget.max_rounds:
+            return f"{budget.max_rounds} rounds"
+        if this["core_hours"] >= budget.core_hours:
+            return f"budget of {budget.core_hours:g} core-hours spent"
+        if this["samples_total"] + spec.recipe.round_samples > budget.max_samples:
+            return f"budget of {budget.max_samples} samples spent"
+        recent = [r["selection_score"] for r in rounds]
+        if len(recent) >= 3 and max(recent[-2:]) <= max(recent[:-2]):
+            return "two rounds in a row without improvement"
+        return None
+
+
+class _CampaignFailed(Exception):
+    """A step cannot go on (a job or every training failed): the campaign fails with the reason."""

@@ -1,0 +1,94 @@
+"""Campaigns: a system plugin to a validated policy, unattended, through a real ``paampc serve``,
+surviving a ``kill -9`` mid-round with no shard or training done twice."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.helpers import free_port, serve, wait_up
+from workers.campaign import SELECTION, TEST, Evaluation, instance_thetas, targets_met
+from workers.systems import CampaignTargets, get_system
+
+
+def test_selection_and_test_instances_are_disjoint_and_reproducible():
+    system = get_system("cartpole")
+    selection, test = instance_thetas(system, 3, SELECTION, 20), instance_thetas(system, 3, TEST, 20)
+    assert not any(np.allclose(a, b) for a in selection for b in test)
+    np.testing.assert_array_equal(instance_thetas(system, 3, TEST, 5), test[:5])  # a prefix: more instances, same first
+
+
+def test_the_figures_and_the_targets():
+    evaluation = Evaluation((-1.0, -0.5, -0.2), (-0.9, -0.3, -0.2), (True, False, False), (True, True, False), -0.1)
+    figures = evaluation.figures()
+    assert figures["crash_free"] == pytest.approx(2 / 3) and figures["success_true"] == pytest.approx(2 / 3)
+    assert figures["gain"] == pytest.approx(0.1) and figures["gain_low"] <= 0.1 <= figures["gain_high"]
+    assert not targets_met(figures, CampaignTargets(crash_free=0.5, success_true=0.5, gain_above=0.05))
+    assert targets_met(figures, CampaignTargets(crash_free=0.5, success_true=0.5, gain_above=-1.0))
+    assert targets_met(figures, CampaignTargets(crash_free=0.5, success_true=0.5, gain_above=None))
+    assert not targets_met(figures, CampaignTargets(crash_free=0.9, success_true=0.5, gain_above=None))
+
+
+def _campaign(api: httpx.Client, campaign_id: str) -> dict:
+    res = api.get(f"/api/v1/campaigns/{campaign_id}")
+    assert res.status_code == 200, res.text
+    return res.json()
+
+
+def _until(api: httpx.Client, campaign_id: str, done, timeout: float) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        row = _campaign(api, campaign_id)
+        if done(row):
+            return row
+        time.sleep(0.5)
+    raise AssertionError(f"campaign {campaign_id} did not get there: {row}")
+
+
+@pytest.mark.slow
+def test_a_pointmass_campaign_reaches_its_targets_through_a_kill_9(tmp_path):
+    port = free_port()
+    base, db = f"http://127.0.0.1:{port}", f"sqlite:///{tmp_path / 'jobs.db'}"
+    proc = serve(tmp_path, port, db)
+    api = httpx.Client(base_url=base, timeout=30)
+    try:
+        wait_up(base, proc)
+        bad = api.post("/api/v1/campaigns", json={"system": "pointmass", "budget": {"max_rounds": 0}})
+        assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == "budget.max_rounds"
+        created = api.post("/api/v1/campaigns", json={"system": "pointmass", "seed": 2, "budget": {"max_rounds": 3}})
+        assert created.status_code == 201, created.text
+        campaign = created.json()
+        assert campaign["spec"]["recipe"]["first_samples"] == 400  # the plugin's recipe, filled in
+        assert campaign["spec"]["targets"]["gain_above"] is None  # and its targets
+        # the kill lands while round 0's trainings run: its job is done, its trainings recorded
+        mid = _until(api, campaign["id"], lambda c: c["step"] == "train" and "training_ids" in c["rounds"][0], 300)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        proc = serve(tmp_path, port, db)
+        wait_up(base, proc)
+        row = _until(api, campaign["id"], lambda c: c["state"] not in ("queued", "running"), 900)
+        assert row["state"] == "succeeded" and row["stop_reason"] == "targets met", row
+        first = row["rounds"][0]
+        assert first["training_ids"] == mid["rounds"][0]["training_ids"]  # the step resumed, made nothing new
+        test = row["rounds"][-1]["test"]
+        assert test["instances"] == 30 and test["crash_free"] >= 0.95 and test["success_true"] >= 0.9
+        assert row["best_model_id"] == row["rounds"][-1]["model_id"] and row["core_hours"] > 0
+        # what it made are ordinary resources: one job per round, k trainings per round, nothing twice
+        jobs = api.get("/api/v1/jobs").json()
+        trainings = api.get("/api/v1/trainings").json()
+        assert jobs["total"] == len(row["rounds"]) and trainings["total"] == 2 * len(row["rounds"])
+        for r in row["rounds"]:
+            dataset = api.get(f"/api/v1/datasets/{r['job_id']}").json()
+            assert dataset["rows"] == r["samples"]  # no shard committed twice
+        assert api.get(f"/api/v1/models/{row['best_model_id']}").status_code == 200
+        listed = api.get("/api/v1/campaigns").json()
+        assert [c["id"] for c in listed["items"]] == [campaign["id"]]
+        assert api.post(f"/api/v1/campaigns/{campaign['id']}/cancel").status_code == 409  # finished
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)

@@ -1,0 +1,121 @@
+"""What a campaign decides, with no records or files: its settings (targets, budget, recipe), the
+instance sets it selects and reports on, the closed-loop evaluation of a policy on a set, and the
+rule that ends it.
+
+A campaign turns a system plugin into a policy worth tuning in rounds: label states (round 0 along
+the expert's own task runs on random plants, later rounds along the current policy's: DAgger along
+the task), train k seeds on everything so far, pick one on the *selection* instances, report it on
+the *test* instances, which no choice ever sees (their seeds are disjoint by construction)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+
+from workers.model_card import ModelCard
+from workers.plant import Plant
+from workers.policy import AmpcPolicy
+from workers.settings import INT32_MAX, JsonInt, Settings
+from workers.systems import CampaignBudget, CampaignRecipe, CampaignTargets, System, get_system
+
+SELECTION, TEST = 1, 2
+"""The instance sets, as the middle entry of each instance's seed: never the same plant."""
+
+
+def instance_thetas(system: System, campaign_seed: int, which: int, n: int) -> np.ndarray:
+    """(n, n_theta) true parameters of the instances of set ``which`` (:data:`SELECTION` or
+    :data:`TEST`): instance i is drawn from the seed [campaign_seed, which, i]."""
+    return np.array([system.random_instance(np.random.default_rng([campaign_seed, which, i])) for i in range(n)])
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """A policy's whole task on each instance of a set, told θ_nom and told its true θ."""
+
+    reward_nominal: tuple[float, ...]
+    """Reward per instance, told θ_nom."""
+    reward_true: tuple[float, ...]
+    crashed_nominal: tuple[bool, ...]
+    succeeded_true: tuple[bool, ...]
+    nominal_plant_reward: float
+    """The task on the nominal plant, told θ_nom."""
+
+    def figures(self, seed: int = 0) -> dict[str, float]:
+        """Crash-free share told θ_nom, success told the true θ, the paired adaptation gain with its
+        95 % bootstrap interval (2,000 resamples of the instances), the nominal plant's reward."""
+        gain = np.asarray(self.reward_true) - np.asarray(self.reward_nominal)
+        rng = np.random.default_rng(seed)
+        means = gain[rng.integers(0, len(gain), size=(2000, len(gain)))].mean(axis=1)
+        return {
+            "instances": len(gain),
+            "crash_free": 1.0 - float(np.mean(self.crashed_nominal)),
+            "success_true": float(np.mean(self.succeeded_true)),
+            "mean_reward_nominal": float(np.mean(self.reward_nominal)),
+            "mean_reward_true": float(np.mean(self.reward_true)),
+            "gain": float(gain.mean()),
+            "gain_low": float(np.quantile(means, 0.025)),
+            "gain_high": float(np.quantile(means, 0.975)),
+            "nominal_plant_reward": self.nominal_plant_reward,
+        }
+
+
+def evaluate(card: ModelCard, thetas: np.ndarray) -> Evaluation:
+    """The system's whole task, noise-free, from its start, on each plant of ``thetas`` (n, n_theta)
+    and on the nominal plant, the policy told θ_nom and told each plant's true θ."""
+    system = get_system(card.system)
+    task, policy = system.task(), AmpcPolicy(card)
+
+    def run(theta_true: np.ndarray | None, told: np.ndarray | None):
+        plant = Plant(system, theta_true, control_dt=card.control_dt)
+        episode = task.run(plant, lambda s: policy(s, told), task.initial_state(), task.duration_s)
+        return task.outcome(episode), task.succeeded(episode)
+
+    nominal, _ = run(None, None)
+    told_nom = [run(theta, None) for theta in thetas]
+    told_true = [run(theta, theta) for theta in thetas]
+    return Evaluation(
+        tuple(o.reward for o, _ in told_nom),
+        tuple(o.reward for o, _ in told_true),
+        tuple(o.crashed for o, _ in told_nom),
+        tuple(ok for _, ok in told_true),
+        nominal.reward,
+    )
+
+
+def selection_score(figures: dict[str, float]) -> float:
+    """How the selection instances rank a model: crash-free share first, then the mean reward told
+    the true θ (in the task's reward units; a crash costs the task's failure reward there too)."""
+    return figures["crash_free"] + figures["success_true"] + 1e-3 * figures["mean_reward_true"]
+
+
+def targets_met(figures: dict[str, float], targets: CampaignTargets) -> bool:
+    return (
+        figures["crash_free"] >= targets.crash_free
+        and figures["success_true"] >= targets.success_true
+        and (targets.gain_above is None or figures["gain_low"] > targets.gain_above)
+    )
+
+
+class CampaignSpec(Settings):
+    """A campaign: the system, its seed, and the targets, budget and recipe it runs with (targets
+    and recipe left unset: the system's, :attr:`System.campaign_targets`, :attr:`System.campaign_recipe`)."""
+
+    system: str
+    """A registered system."""
+    seed: JsonInt = Field(0, ge=0, le=INT32_MAX)
+    """Seed of the synthesis jobs, and of the selection and test instances."""
+    targets: CampaignTargets | None = None
+    """When the policy is worth tuning; None: the system's."""
+    budget: CampaignBudget = CampaignBudget()
+    """What the campaign may spend."""
+    recipe: CampaignRecipe | None = None
+    """How each round labels and trains; None: the system's."""
+
+    def for_system(self) -> CampaignSpec:
+        """The spec with the system's targets and recipe where it leaves them unset."""
+        system = get_system(self.system)
+        return self.model_copy(
+            update={"targets": self.targets or system.campaign_targets, "recipe": self.recipe or system.campaign_recipe}
+        )
