@@ -367,6 +367,30 @@ class TuningClient:
         return self._http.request("POST", f"/studies/{self.study_id}/close")
 
 
+class CampaignClient:
+    """The campaigns of one service: start one, read where it is."""
+
+    def __init__(self, base_url: str, token: str | None = None, retry: RetryPolicy | None = None) -> None:
+        self._http = _Http(base_url, token, retry or RetryPolicy(), 30.0)
+
+    def start(self, body: dict[str, Any], idempotency_key: str | None = None) -> dict[str, Any]:
+        """Queue a campaign (``POST /campaigns``, the fields of CampaignCreate)."""
+        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else None
+        return self._http.request("POST", "/campaigns", body, headers=headers)
+
+    def get(self, campaign_id: str) -> dict[str, Any]:
+        return self._http.request("GET", f"/campaigns/{campaign_id}")
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> CampaignClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def _transport_reason(exc: httpx.TransportError) -> str:
     # httpx's timeouts often carry no text; a refused connection carries the OS's words
     if isinstance(exc, httpx.TimeoutException):

@@ -58,7 +58,7 @@ def add_settings_options(
 ) -> None:
     """One option per field of ``settings`` but ``exclude``; ``aliases``: field → an older flag
     that is accepted too."""
-    summary = plain(settings.__doc__ or "").split(":")[0].split(". ")[0]
+    summary = plain(settings.__doc__ or "").split(":")[0].split(". ")[0].rstrip(".")
     group = parser.add_argument_group(f"{settings.__name__}: {summary}")
     for name, info in settings.model_fields.items():
         if name in exclude:
@@ -77,12 +77,13 @@ def add_settings_options(
         group.add_argument(*flags, **kwargs)
 
 
-def settings_from_args(settings: type[S], args: argparse.Namespace, **fixed: Any) -> S:
-    """The settings the options of :func:`add_settings_options` give (``fixed``: fields the
-    command sets itself), or :class:`InvalidInputError` naming the flag and why."""
+def settings_from_args(settings: type[S], args: argparse.Namespace, defaults: S | None = None) -> S:
+    """The settings the options of :func:`add_settings_options` give over ``defaults`` (None: the
+    class's), or :class:`InvalidInputError` naming the flag and why."""
     given = {name: getattr(args, name) for name in settings.model_fields if getattr(args, name, None) is not None}
+    base = {} if defaults is None else defaults.model_dump()
     try:
-        return settings.model_validate({**given, **fixed})
+        return settings.model_validate({**base, **given})
     except ValidationError as exc:
         first = exc.errors()[0]
         name = str(first["loc"][0]) if first["loc"] else ""

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import httpx
@@ -89,6 +91,36 @@ def test_a_pointmass_campaign_reaches_its_targets_through_a_kill_9(tmp_path):
         listed = api.get("/api/v1/campaigns").json()
         assert [c["id"] for c in listed["items"]] == [campaign["id"]]
         assert api.post(f"/api/v1/campaigns/{campaign['id']}/cancel").status_code == 409  # finished
+        shown = subprocess.run(
+            [sys.executable, "-m", "api.cli", "campaign", "show", campaign["id"], "--url", base],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert shown.returncode == 0, shown.stderr
+        assert "round 0: expert task runs, 400 samples" in shown.stdout and "succeeded: targets met" in shown.stdout
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
+
+
+def test_a_campaign_flag_out_of_range_exits_2_before_any_request():
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "api.cli",
+            "campaign",
+            "start",
+            "--system",
+            "cartpole",
+            "--seeds",
+            "0",
+            "--url",
+            "http://127.0.0.1:9",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 2 and "--seeds: Input should be greater than or equal to 1" in res.stderr

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import sys
 
+from api.cli.campaign import cmd_campaign
 from api.cli.checks import one_line
 from api.cli.offline import cmd_robot_sim, cmd_solve, cmd_synth, cmd_train, cmd_training_view
 from api.cli.parser import build_parser
@@ -55,6 +56,7 @@ COMMANDS = {
     "token": cmd_token,
     "serve": cmd_serve,
     "training-service": cmd_training_service,
+    "campaign": cmd_campaign,
 }
 
 

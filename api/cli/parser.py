@@ -7,6 +7,7 @@ import argparse
 import math
 from pathlib import Path
 
+from api.cli.campaign import add_campaign_parser
 from api.options import add_settings_options
 from workers.job import Sampling
 from workers.systems import SolverOverrides, system_names
@@ -175,6 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     trainer.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of a local Ray instance")
     trainer.add_argument("--max-attempts", type=_positive_int, default=None, help="attempts per training (default 2)")
+
+    add_campaign_parser(sub)
 
     token = sub.add_parser("token", help="manage access tokens")
     token_sub = token.add_subparsers(dest="token_command", required=True, parser_class=_Parser)
