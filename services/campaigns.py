@@ -23,6 +23,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from services.background import BackgroundLoop
+from services.dataset_store import Dataset
 from services.idempotency import create_once, request_hash
 from services.job_store import JobStore
 from services.models import CampaignRow, RunState, ShardRow, TrainingRow, get_or_not_found, utcnow
@@ -165,6 +166,7 @@ class CampaignRunner:
             self._loop.wait(self.poll_s)
             return
         if row.cancel_requested:
+            self._cancel_work(row)
             self.store.save(row.id, state="cancelled", stop_reason="cancelled", finished_at=utcnow())
             return
         if row.state == "queued":
@@ -176,6 +178,17 @@ class CampaignRunner:
             return
         if waiting:
             self._loop.wait(self.poll_s)
+
+    def _cancel_work(self, row: CampaignRow) -> None:
+        """Cancel the round's job and trainings that are still queued or running (what finished stays)."""
+        this = row.rounds[row.round] if row.round < len(row.rounds) else {}
+        active = (RunState.QUEUED.value, RunState.RUNNING.value)
+        if this.get("job_id") and self.store.jobs.get_job(this["job_id"]).state in active:
+            job = self.store.jobs.request_cancel(this["job_id"])
+            Dataset(Path(job.dataset_uri)).mark_cancelled()  # the running shards stop between samples
+        for training_id in this.get("training_ids", []):
+            if self.store.trainings.get(training_id).state in active:
+                self.store.trainings.request_cancel(training_id)
 
     # -- the four steps; each returns True while it waits on something it started --------------
 

@@ -258,3 +258,32 @@ def test_model_and_study_pages(server, browser):
     browser.get(f"{base}/#/studies")
     wait_until(browser, lambda d: study["id"] in d.find_element(By.ID, "view").text, 30, "the studies list")
     browser.save_screenshot(str(ARTIFACTS / "dashboard-studies.png"))
+
+
+def test_campaign_pages_start_show_and_cancel_one(server, browser):
+    base, service, admin = server
+    sign_in(browser, base, admin)
+    browser.get(f"{base}/#/campaigns")
+    form = wait_until(browser, lambda d: d.find_element(By.ID, "campaign-form"), 30, "the campaign form")
+    Select(form.find_element(By.NAME, "system")).select_by_value("pointmass")
+    rounds = form.find_element(By.NAME, "max_rounds")
+    rounds.clear()
+    rounds.send_keys("2")
+    form.find_element(By.CSS_SELECTOR, "button[type=submit]").click()
+    wait_until(browser, lambda d: "/campaigns/" in d.current_url and header_state(d) in ("queued", "running"), 30, "it")
+    campaign_id = browser.current_url.rsplit("/", 1)[1]
+    assert service.campaigns.get(campaign_id).spec["budget"]["max_rounds"] == 2  # what the form sent
+    wait_until(
+        browser, lambda d: d.find_elements(By.CSS_SELECTOR, "#rounds-table tbody tr[data-round='0']"), 60, "round 0"
+    )
+    browser.save_screenshot(str(ARTIFACTS / "dashboard-campaign.png"))
+    browser.find_element(By.ID, "cancel-campaign").click()
+    wait_until(browser, lambda d: header_state(d) == "cancelled", 60, "the cancellation")
+    assert browser.find_element(By.ID, "study-on-best").get_attribute("disabled") is not None  # no model yet
+    browser.get(f"{base}/#/campaigns")
+    wait_until(
+        browser,
+        lambda d: d.find_elements(By.CSS_SELECTOR, f"#campaigns-table tr[data-campaign='{campaign_id}']"),
+        30,
+        "the list",
+    )

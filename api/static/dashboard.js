@@ -300,6 +300,69 @@ pages.study = (id) => ({
   },
 });
 
+// A campaign's page: per round what it labelled, trained and chose, and the test figures against
+// the core-hours spent so far; a study on the best model is one click.
+pages.campaigns = () => ({
+  controls: async () => {
+    const systems = await api("/systems");
+    const form = h("form", { class: "inline", id: "campaign-form" },
+      h("label", {}, "system", h("select", { name: "system" }, systems.map((s) => h("option", { value: s.system }, s.system)))),
+      h("label", {}, "seed", h("input", { name: "seed", type: "number", min: 0, value: 0 })),
+      h("label", {}, "rounds", h("input", { name: "max_rounds", type: "number", min: 1, value: 6 })),
+      h("label", {}, "core-hours", h("input", { name: "core_hours", type: "number", min: 0.01, step: "any", value: 5 })),
+      h("button", { type: "submit" }, "Start campaign"));
+    form.addEventListener("submit", async (ev) => {
+      ev.preventDefault();
+      const f = new FormData(form);
+      const c = await act(() => api("/campaigns", { method: "POST", json: {
+        system: f.get("system"), seed: +f.get("seed"), budget: { max_rounds: +f.get("max_rounds"), core_hours: +f.get("core_hours") },
+      } }));
+      if (c) location.hash = `#/campaigns/${c.id}`;
+    });
+    return h("div", {}, h("h2", {}, "Campaigns"), form);
+  },
+  view: async () => {
+    const page = await api("/campaigns?limit=100");
+    return table(["campaign", "system", "state", "round", "step", "best model", "core-h", "created"], page.items.map((c) => h("tr", { dataset: { campaign: c.id } },
+      h("td", {}, link(`#/campaigns/${c.id}`, c.id)), h("td", {}, c.system), h("td", {}, badge(c.state)), h("td", { class: "num" }, c.round),
+      h("td", {}, ACTIVE.has(c.state) ? c.step : "–"), h("td", {}, c.best_model_id ? link(`#/models/${c.best_model_id}`, c.best_model_id) : "–"),
+      h("td", { class: "num" }, num(c.core_hours)), h("td", {}, when(c.created_at)))), { id: "campaigns-table" });
+  },
+});
+
+pages.campaign = (id) => ({
+  view: async () => {
+    const c = await api(`/campaigns/${id}`);
+    const tested = c.rounds.filter((r) => r.test);
+    const at = (key) => tested.map((r) => [r.core_hours, r.test[key]]);
+    const charts = tested.length ? [Charts.lines("test instances against core-hours", "core-hours", [
+      { label: "crash-free told θ_nom", color: "#16a34a", dots: true, points: at("crash_free") },
+      { label: "success told the true θ", color: "#2563eb", dots: true, points: at("success_true") }])] : [];
+    const cancel = h("button", { class: "danger", id: "cancel-campaign", disabled: !ACTIVE.has(c.state), onclick: () => act(() => api(`/campaigns/${id}/cancel`, { method: "POST" })) }, "Cancel");
+    const study = h("button", { id: "study-on-best", disabled: !c.best_model_id, onclick: async () => {
+      const s = await act(() => api("/studies", { method: "POST", json: { system: c.system, model_id: c.best_model_id } }));
+      if (s) location.hash = `#/studies/${s.id}`;
+    } }, "Open a study on the best model");
+    return h("div", {},
+      h("h2", {}, `Campaign ${c.id} `, badge(c.state), " ", cancel, " ", study),
+      h("div", { class: "cards" }, card("system", c.system), card("round", c.round), card("step", ACTIVE.has(c.state) ? c.step : "–"),
+        card("core-hours", `${num(c.core_hours)} of ${num(c.spec.budget.core_hours)}`),
+        card("best model", c.best_model_id ? link(`#/models/${c.best_model_id}`, c.best_model_id) : "–"),
+        card("ended", c.stop_reason || c.error || "–")),
+      h("div", { class: "charts", id: "campaign-charts" }, charts),
+      h("h3", {}, "Rounds"),
+      table(["round", "labelled", "samples", "job", "trainings", "model", "crash-free", "success (true θ)", "gain [95 %]", "core-h"],
+        c.rounds.map((r) => h("tr", { dataset: { round: r.round } },
+          h("td", { class: "num" }, r.round), h("td", {}, r.kind || "–"), h("td", { class: "num" }, r.samples ?? "–"),
+          h("td", {}, r.job_id ? link(`#/jobs/${r.job_id}`, r.job_id) : "–"), h("td", {}, (r.training_ids || []).join(", ") || "–"),
+          h("td", {}, r.model_id ? link(`#/models/${r.model_id}`, r.model_id) : "–"),
+          h("td", { class: "num" }, r.test ? `${num(100 * r.test.crash_free)} %` : "–"),
+          h("td", { class: "num" }, r.test ? `${num(100 * r.test.success_true)} %` : "–"),
+          h("td", { class: "num" }, r.test ? `${num(r.test.gain)} [${num(r.test.gain_low)}, ${num(r.test.gain_high)}]` : "–"),
+          h("td", { class: "num" }, r.core_hours !== undefined ? num(r.core_hours) : "–"))), { id: "rounds-table" }));
+  },
+});
+
 // -- router and polling ---------------------------------------------------------------------
 
 let current = { key: null, page: null, timer: null, seq: 0 };
@@ -339,7 +402,7 @@ function handle(err, fromAction = false) {
 
 function route() {
   const [name, id] = (location.hash.replace(/^#\/?/, "") || "jobs").split("/");
-  const single = { jobs: "job", datasets: "dataset", models: "model", studies: "study" };
+  const single = { jobs: "job", datasets: "dataset", models: "model", campaigns: "campaign", studies: "study" };
   const key = id ? single[name] : name;
   return pages[key] ? { key: `${key}/${id || ""}`, nav: name, make: () => pages[key](decodeURIComponent(id || "")) } : null;
 }
