@@ -3,6 +3,7 @@ registered systems, responses filled from rows, the page envelope, the problem b
 
 from __future__ import annotations
 
+import re
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, Self, TypeVar
 
@@ -29,6 +30,37 @@ class Strict(BaseModel):
     that what the schema says is what is accepted."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
+
+
+_CONTROL_IN_LABEL = "\\x00-\\x1f\\x7f-\\x9f"
+_CONTROL_IN_TEXT = "\\x00-\\x08\\x0b\\x0c\\x0e-\\x1f\\x7f-\\x9f"
+
+
+def _without_control(forbidden: str, allowed: str) -> AfterValidator:
+    # PostgreSQL cannot store NUL in text (a 500 where SQLite took it), and the other control
+    # characters are invisible in a log, a table or a CSV cell: refused where the input enters
+    found = re.compile(f"[{forbidden}]")
+
+    def check(value: str) -> str:
+        if (hit := found.search(value)) is not None:
+            raise ValueError(f"control character U+{ord(hit.group()):04X} at {hit.start()}; {allowed}")
+        return value
+
+    return AfterValidator(check)
+
+
+Label = Annotated[
+    str,
+    _without_control(_CONTROL_IN_LABEL, "ids and names take no control characters (U+0000-U+001F, U+007F-U+009F)"),
+    Field(json_schema_extra={"pattern": f"^[^{_CONTROL_IN_LABEL}]*$"}),
+]
+"""A name or id a client chooses (client_id, a robot, a request id): printable, on one line."""
+Text = Annotated[
+    str,
+    _without_control(_CONTROL_IN_TEXT, "text takes no control characters but tab, line feed and carriage return"),
+    Field(json_schema_extra={"pattern": f"^[^{_CONTROL_IN_TEXT}]*$"}),
+]
+"""Free text for people (a failure reason): a Label that may also hold tabs and line breaks."""
 
 
 def registered_system(name: str) -> str:

@@ -31,8 +31,9 @@ from workers.systems import SolverOverrides, get_system
 class Region(Strict):
     """Box of initial states, one entry per state of the system, in its units."""
 
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
     lower: list[float] = Field(description="lower corner")
-    upper: list[float] = Field(description="upper corner, strictly above lower")
+    upper: list[float] = Field(description="upper corner, strictly above lower, upper - lower finite")
 
     @model_validator(mode="after")
     def _ordered(self) -> Region:
@@ -41,6 +42,9 @@ class Region(Strict):
         for i, (lo, hi) in enumerate(zip(self.lower, self.upper, strict=True)):
             if not lo < hi:
                 raise ValueError(f"entry {i}: lower {lo} must be below upper {hi}")
+            # a state is sampled as lower + u (upper - lower): an infinite width fails every shard
+            if not math.isfinite(hi - lo):
+                raise ValueError(f"entry {i}: upper - lower must be finite; {hi:g} - {lo:g} overflows")
         return self
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
 from pydantic import (
@@ -17,9 +18,11 @@ from pydantic import (
 from api.schemas.common import (
     ID_PATTERN,
     FromRow,
+    Label,
     Strategy,
     Strict,
     SystemName,
+    Text,
     UtcDatetime,
     registered_system,
 )
@@ -35,10 +38,17 @@ class StudyParameter(Strict):
     """One tuned parameter of a study: its search range and where the search starts."""
 
     model_config = ConfigDict(allow_inf_nan=False)
-    name: str = Field(description="an MPC parameter of the system", examples=["M"])
+    name: Label = Field(max_length=64, description="an MPC parameter of the system", examples=["M"])
     lower: float = Field(description="lower bound, below upper")
-    upper: float
+    upper: float = Field(description="upper bound; upper - lower is finite")
     initial: float | None = Field(None, description="first trial's value; default θ_nom (always set in a response)")
+
+    @model_validator(mode="after")
+    def _finite_width(self) -> StudyParameter:
+        # θ is lower + x (upper - lower) for x in the unit cube: an infinite width gives robots a null θ
+        if not math.isfinite(self.upper - self.lower):
+            raise ValueError(f"upper - lower must be finite; {self.upper:g} - {self.lower:g} overflows")
+        return self
 
 
 class StudyCreate(TurboOptions, Strict):
@@ -95,7 +105,7 @@ class StudyCreate(TurboOptions, Strict):
 
 MAX_BATCH = 64
 """Most robots one ask may be for (services.tuning.MAX_BATCH)."""
-RobotId = Annotated[str, Field(min_length=1, max_length=200, description="a robot of the asking client")]
+RobotId = Annotated[Label, Field(min_length=1, max_length=200, description="a robot of the asking client")]
 RobotList = Annotated[list[RobotId], Field(min_length=1, max_length=MAX_BATCH, json_schema_extra={"uniqueItems": True})]
 
 
@@ -109,7 +119,7 @@ class AskIn(Strict):
     taken before), distinct from each other and from every pending trial; a Sobol study gives
     consecutive Sobol points."""
 
-    client_id: str = Field(
+    client_id: Label = Field(
         min_length=1,
         max_length=200,
         description="who asks: one robot, or the client of the robots named in robots",
@@ -153,7 +163,7 @@ class AskIn(Strict):
 
 
 RequestId = Annotated[
-    str | None, Field(None, max_length=200, description="fixed before the first try: a repeat with it is a no-op")
+    Label | None, Field(None, max_length=200, description="fixed before the first try: a repeat with it is a no-op")
 ]
 
 
@@ -176,7 +186,7 @@ class TellFailed(Strict):
         return failed
 
     failed: StrictBool = Field(json_schema_extra={"const": True}, description="true: the episode crashed")
-    reason: str | None = Field(None, max_length=2000, description="what happened, for people")
+    reason: Text | None = Field(None, max_length=2000, description="what happened, for people")
     request_id: RequestId = None
 
 
@@ -279,7 +289,7 @@ class StudyOut(FromRow):
 # -- trials told by hand (POST /studies/{id}/trials) ----------------------------------------------
 
 ThetaIn = Annotated[
-    dict[Annotated[str, Field(min_length=1, max_length=64)], float],
+    dict[Annotated[Label, Field(min_length=1, max_length=64)], float],
     Field(
         min_length=1,
         max_length=64,
@@ -288,7 +298,7 @@ ThetaIn = Annotated[
     ),
 ]
 ManualClientId = Annotated[
-    str, Field(min_length=1, max_length=200, description="who ran the episode, shown as the trial's client")
+    Label, Field(min_length=1, max_length=200, description="who ran the episode, shown as the trial's client")
 ]
 
 
