@@ -99,9 +99,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         if not env.auth:
             log.warning("running open, without authentication, for a single user on %s", env.host)
         app = create_app(service=service, auth_required=env.auth)
-        # the access log (a line per request, uvicorn.access) at info; uvicorn's own chatter at warning
+        # the access log (a line per request, uvicorn.access) at info, uvicorn's own chatter at
+        # warning, both through the handler above (stderr). Set here, not by uvicorn: its
+        # log_level would set uvicorn.access to warning too, and its log_config the handlers.
+        logging.getLogger("uvicorn").setLevel(logging.WARNING)
         logging.getLogger("uvicorn.access").setLevel(logging.INFO)
-        uvicorn.run(app, host=env.host, port=env.port, log_level="warning", access_log=env.access_log)
+        uvicorn.run(app, host=env.host, port=env.port, log_config=None, log_level=None, access_log=env.access_log)
     except KeyboardInterrupt:  # uvicorn re-raises the captured Ctrl-C after its graceful shutdown
         pass
     finally:
