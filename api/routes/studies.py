@@ -137,8 +137,9 @@ def ask(study_id: Id, body: AskIn, eng: Engine) -> AskOut:
 
 @robot_router.post("/{study_id}/trials/{trial_id}/tell", response_model=TrialOut, responses=problems(404, 409))
 def tell(study_id: Id, trial_id: Number, body: TellIn, eng: Engine) -> TrialOut:
-    """Record the episode's reward or crash; a repeat (same request id or value) is a no-op,
-    a different value for a told trial, or a tell long after its lease ran out, gives 409."""
+    """Record the episode's reward or crash; a repeat (same request id or value) is a no-op.
+    A different value for a told trial gives 409, and so does a tell later than lease_s +
+    grace_s after the trial's last ask, or on a closed study (its best stays what it was)."""
     failed = isinstance(body, TellFailed)
     reward = None if failed else body.reward
     t = eng.tell(study_id, trial_id, reward, failed, body.reason if failed else None, body.request_id)
@@ -195,7 +196,8 @@ def list_trials(study_id: Id, eng: Engine, limit: Limit = 50, offset: Offset = 0
 )
 def get_trials_csv(study_id: Id, eng: Engine) -> str:
     """Every trial as CSV: id, status, reward, client, one column per parameter, failure reason,
-    robot."""
+    robot. A text cell a client chose that a spreadsheet would read as a formula (starting with
+    =, +, -, @, tab or carriage return) starts with a single quote (OWASP's CSV injection rule)."""
     study = eng.get_study(study_id)
     names = [p["name"] for p in study.parameters]
     buf = io.StringIO()
@@ -204,5 +206,15 @@ def get_trials_csv(study_id: Id, eng: Engine) -> str:
     w.writerow(["trial_id", "status", "reward", "client_id", *names, "failure_reason", "robot_id"])
     for t in eng.trials(study_id):
         theta = (t.theta[n] for n in names)
-        w.writerow([t.number, t.status, t.reward, t.client_id, *theta, t.failure_reason or "", t.robot_id])
+        client, reason, robot = (_cell(text) for text in (t.client_id, t.failure_reason or "", t.robot_id))
+        w.writerow([t.number, t.status, t.reward, client, *theta, reason, robot])
     return buf.getvalue()
+
+
+FORMULA_LEADS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def _cell(text: str) -> str:
+    # only the cells of clients' text: the numbers written here are no formulas, and a quote
+    # before a negative reward would make it text
+    return "'" + text if text.startswith(FORMULA_LEADS) else text
