@@ -345,15 +345,19 @@ class TuningEngine:
                     trial.status,
                     f"it was told {trial.reward} already; a different value is refused",
                 )
+            if study.state != "open":
+                raise ConflictError("study", study_id, study.state, "a closed study takes no more rewards")
+            # one rule, whoever else asked meanwhile (an ask abandons expired trials, a tell does
+            # not): a trial takes its reward until lease_s + grace_s after its last ask
+            expired_at = as_utc(trial.leased_until or trial.finished_at or utcnow())
+            if utcnow() > expired_at + timedelta(seconds=study.grace_s):
+                raise ConflictError(
+                    "trial",
+                    f"{study_id}/{number}",
+                    trial.status,
+                    f"its lease expired more than {study.grace_s:g} s ago",
+                )
             if trial.status == ABANDONED:
-                expired_at = as_utc(trial.leased_until or trial.finished_at or utcnow())
-                if utcnow() > expired_at + timedelta(seconds=study.grace_s):
-                    raise ConflictError(
-                        "trial",
-                        f"{study_id}/{number}",
-                        trial.status,
-                        f"its lease expired more than {study.grace_s:g} s ago",
-                    )
                 study.n_abandoned -= 1
             trial.status, trial.reward, trial.failure_reason = status, value, reason if failed else None
             trial.request_id, trial.finished_at, trial.leased_until = request_id, utcnow(), None
