@@ -12,7 +12,7 @@ from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
 import workers
-from api.auth import install_body_limit, require_admin, require_study_token
+from api.auth import install_auth_first, install_body_limit, require_admin, require_study_token
 from api.errors import install_error_handlers, problems
 from api.metrics import install_metrics
 from api.routes import datasets, jobs, meta, models, studies, trainings
@@ -63,7 +63,8 @@ def create_app(
     api = APIRouter(prefix="/api/v1", responses=problems(413, 500))
     api.include_router(meta.open_router)
     guarded = [(resource.router, require_admin) for resource in (jobs, datasets, trainings, models, studies, meta)]
-    for router, requirement in [*guarded, (studies.robot_router, require_study_token)]:
+    protected = [*guarded, (studies.robot_router, require_study_token)]
+    for router, requirement in protected:
         if auth_required:
             scope = "admin" if requirement is require_admin else "robot"
             api.include_router(
@@ -72,6 +73,8 @@ def create_app(
         else:
             api.include_router(router)
     app.include_router(api)
+    if auth_required:
+        install_auth_first(app, {r.endpoint: need for router, need in protected for r in router.routes})
 
     # the dashboard: static files, no build step; it reads the same /api/v1 as every client
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")

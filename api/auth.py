@@ -10,14 +10,17 @@ changes nothing.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated
 
 from fastapi import Depends, FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from api.errors import problem_response
+from api.errors import domain_response, problem_response
 from services.models import TokenRow
-from workers.errors import AuthenticationError, PermissionDeniedError
+from workers.errors import AuthenticationError, PaampcError, PermissionDeniedError
 
 bearer = HTTPBearer(
     auto_error=False,
@@ -50,6 +53,34 @@ def require_study_token(request: Request, credentials: Credentials) -> None:
     study = request.path_params["study_id"]
     if row.scope != "admin" and row.study_id != study:
         raise PermissionDeniedError("robot", f"is bound to study {row.study_id}, not {study}")
+
+
+Requirement = Callable[[Request, HTTPAuthorizationCredentials | None], None]
+
+
+def install_auth_first(app: FastAPI, requirements: dict[Callable, Requirement]) -> None:
+    """A body that cannot be read answered only after its operation's token check
+    (``requirements``: endpoint → its security dependency). FastAPI parses the body before it
+    solves any dependency, so a malformed one was answered 422 to a caller without a token."""
+    unreadable = {
+        RequestValidationError: lambda exc: any(e["type"] == "json_invalid" for e in exc.errors()),
+        StarletteHTTPException: lambda exc: exc.status_code == 400,  # FastAPI's "error parsing the body"
+    }
+    for kind, applies in unreadable.items():
+        app.add_exception_handler(kind, _checked_first(app.exception_handlers[kind], applies, requirements))
+
+
+def _checked_first(answer, applies: Callable[[Exception], bool], requirements: dict[Callable, Requirement]):
+    async def handler(request: Request, exc: Exception):
+        requirement = requirements.get(request.scope.get("endpoint"))
+        if requirement is not None and applies(exc):
+            try:
+                requirement(request, await bearer(request))
+            except PaampcError as refused:
+                return domain_response(refused)
+        return await answer(request, exc)
+
+    return handler
 
 
 def install_body_limit(app: FastAPI, max_bytes: int) -> None:

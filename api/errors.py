@@ -42,6 +42,15 @@ KINDS: dict[int, tuple[str, str, str]] = {
 }
 """status → (problem kind, title, what the status means in this API)."""
 
+MAX_LISTED_ERRORS = 20
+"""Invalid fields an answer names; the detail counts the rest (a 1 MiB body can hold 60,000)."""
+MAX_ECHO_CHARS = 200
+"""Longest field name or reason an answer repeats (both may quote the input); detail: ten times this."""
+
+
+def _clip(text: str, limit: int = MAX_ECHO_CHARS) -> str:
+    return text if len(text) <= limit else f"{text[: limit - 1]}…"
+
 
 def problem_response(
     status: int,
@@ -51,13 +60,16 @@ def problem_response(
     plain_http: bool = False,
 ) -> JSONResponse:
     """The problem answer for ``status``. ``plain_http``: a status that only means what HTTP
-    says (an unknown path, a method not allowed), typed about:blank as RFC 9457 has it."""
+    says (an unknown path, a method not allowed), typed about:blank as RFC 9457 has it. What
+    repeats the input is bounded: MAX_LISTED_ERRORS errors, each part MAX_ECHO_CHARS long."""
     if plain_http or status not in KINDS:
         kind, title = "about:blank", HTTPStatus(status).phrase
     else:
         slug, title, _ = KINDS[status]
         kind = f"urn:paampc:problem:{slug}"
-    body = Problem(type=kind, title=title, status=status, detail=detail, errors=errors or [])
+    listed = [FieldError(field=_clip(e.field), reason=_clip(e.reason)) for e in (errors or [])[:MAX_LISTED_ERRORS]]
+    detail = _clip(detail, 10 * MAX_ECHO_CHARS)
+    body = Problem(type=kind, title=title, status=status, detail=detail, errors=listed)
     return JSONResponse(body.model_dump(), status_code=status, headers=headers, media_type=PROBLEM_MEDIA_TYPE)
 
 
@@ -86,7 +98,17 @@ def _allowed_methods(request: Request) -> list[str]:
     ]
 
 
-def _domain(exc: PaampcError) -> JSONResponse:
+def _invalid(error: dict[str, Any]) -> FieldError:
+    if error["type"] == "json_invalid":
+        # FastAPI's loc is ("body", character offset): the body as a whole is refused, where
+        return FieldError(
+            field="", reason=f"the body is not valid JSON: {error['ctx']['error']} at character {error['loc'][-1]}"
+        )
+    return FieldError(field=_field(tuple(error["loc"])), reason=error["msg"])
+
+
+def domain_response(exc: PaampcError) -> JSONResponse:
+    """The answer to a domain error (workers.errors), wherever it is caught."""
     if isinstance(exc, InvalidInputError):
         return problem_response(422, str(exc), [FieldError(field=exc.field, reason=exc.reason)])
     if isinstance(exc, NotFoundError):
@@ -106,13 +128,15 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = [FieldError(field=_field(tuple(e["loc"])), reason=e["msg"]) for e in exc.errors()]
+        found = exc.errors()
+        errors = [_invalid(e) for e in found[:MAX_LISTED_ERRORS]]
         summary = "; ".join(f"{e.field}: {e.reason}" if e.field else e.reason for e in errors)
-        return problem_response(422, f"invalid input: {summary}", errors)
+        more = f" (and {len(found) - len(errors)} more)" if len(found) > len(errors) else ""
+        return problem_response(422, f"invalid input: {_clip(summary, 5 * MAX_ECHO_CHARS)}{more}", errors)
 
     @app.exception_handler(PaampcError)
     async def _paampc(_: Request, exc: PaampcError) -> JSONResponse:
-        return _domain(exc)
+        return domain_response(exc)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
