@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
@@ -164,6 +165,39 @@ def replay(values: list[float], dim: int, settings: TurboSettings) -> TurboState
     return state
 
 
+MAX_GP_POINTS = 256
+"""Most observations a step's GP is fitted on: beyond, those nearest the region's centre (a
+local GP on the trust region's neighbourhood; a fit on 1,000 points costs seconds, and TuRBO's
+region has shrunk well inside them by then). Studies below it are modelled on every point."""
+MAX_CHOLESKY = 10_000
+"""GPyTorch's linear algebra is exact (Cholesky) up to this many observations; its default (800)
+turns to conjugate gradients and Lanczos above, seconds per likelihood evaluation at 1,000."""
+
+
+def _exact_linear_algebra() -> None:
+    """Raise GPyTorch's Cholesky threshold to MAX_CHOLESKY, once and process-wide (its settings
+    are class attributes, not per thread: a context manager in one thread would end another's)."""
+    import gpytorch
+    import linear_operator
+
+    for setting in {gpytorch.settings.max_cholesky_size, linear_operator.settings.max_cholesky_size}:
+        if setting.value() < MAX_CHOLESKY:
+            setting._set_value(MAX_CHOLESKY)
+
+
+def _nearest(x, centre, k: int):
+    """Mask of the ``k`` rows of ``x`` nearest ``centre`` (all rows if there are no more; ties
+    by order)."""
+    import torch
+
+    mask = torch.ones(len(x), dtype=torch.bool)
+    if len(x) > k:
+        order = torch.argsort(((x - centre) ** 2).sum(-1), stable=True)
+        mask[:] = False
+        mask[order[:k]] = True
+    return mask
+
+
 def _fit_gp(x, y, settings: TurboSettings):
     from botorch.exceptions.errors import ModelFittingError
     from botorch.fit import fit_gpytorch_mll
@@ -227,6 +261,7 @@ def turbo_suggest_batch(
     import torch
     from torch.quasirandom import SobolEngine
 
+    _exact_linear_algebra()
     dim = state.dim
     gen = torch.Generator().manual_seed(seed)
     xt = torch.as_tensor(np.asarray(x, dtype=float).reshape(-1, dim), dtype=torch.float64)
@@ -265,6 +300,9 @@ def turbo_suggest_batch(
     weights = torch.ones(dim, dtype=torch.float64)
     model = constraint = None
     if len(xt) >= 2:
+        # a local GP: past MAX_GP_POINTS observations, the ones nearest the centre
+        local = _nearest(xt, centre, MAX_GP_POINTS)
+        modelled = modelled & local
         model = _fit_gp(xt[modelled], yt[modelled], settings)
         if settings.centre == "mean":
             with torch.no_grad():
@@ -279,7 +317,7 @@ def turbo_suggest_batch(
             model = model.condition_on_observations(pt, believed)
         if settings.crashes == "constraint" and bool(crashed.any()):
             # c(x) ≤ 0 is feasible: +1 where it crashed, −1 where it ran
-            constraint = _fit_gp(xt, (2.0 * crashed.double() - 1.0).reshape(-1, 1), settings)
+            constraint = _fit_gp(xt[local], (2.0 * crashed[local].double() - 1.0).reshape(-1, 1), settings)
     lb = torch.clamp(centre - weights * state.length / 2, 0.0, 1.0)
     ub = torch.clamp(centre + weights * state.length / 2, 0.0, 1.0)
     n_cand = max(settings.candidates(dim), rest)
@@ -295,24 +333,69 @@ def turbo_suggest_batch(
     return torch.cat([design, cand[picks]]).numpy()
 
 
-def _posterior_samples(model, cand, z):
-    """Samples (q, N) of the latent function at ``cand`` (N, d), joint over the N candidates,
-    from standard normals ``z`` (q, N): mean + L z with L the Cholesky factor of the posterior
-    covariance. Exact (GPyTorch would take a randomised low-rank root beyond 800 candidates)."""
+PATH_FEATURES = 1024
+"""Random Fourier features of a posterior sample path's prior part (BoTorch's default)."""
+CANDIDATE_CHUNK = 1000
+"""Candidates a sample path is evaluated on at once: bounds the cross-covariance block
+(chunk × observations) a step holds in memory, whatever the number of candidates."""
+_FEATURE_RNG = threading.Lock()
+"""BoTorch draws a kernel's random features from the global torch RNG: seeded per path under
+this lock (and restored after), so concurrent suggestions stay reproducible."""
+
+
+def _sample_paths(model, feature_seed: int, seeds: list[int]):
+    """One posterior sample path of ``model``'s latent function per seed (pathwise, Matheron's
+    rule: a random-feature prior path plus the exact update by the observations; BoTorch's
+    ``draw_matheron_paths``), callable on (N, d) points, giving (len(seeds), N) on the outcome
+    scale. Path j depends on ``feature_seed`` (the random features, shared) and seeds[j]
+    alone, so the first paths of a larger batch are those of a smaller one."""
     import torch
+    from botorch.sampling.pathwise import draw_kernel_feature_paths, draw_matheron_paths, gaussian_update
+    from botorch.sampling.pathwise.features import gen_kernel_features
+    from linear_operator.operators import ZeroLinearOperator
+    from linear_operator.utils.cholesky import psd_safe_cholesky
+
+    gens = [torch.Generator().manual_seed(s) for s in seeds]
+
+    def features(**kwargs):
+        with _FEATURE_RNG, torch.random.fork_rng(devices=[]):
+            torch.manual_seed(feature_seed)
+            return gen_kernel_features(**kwargs)
+
+    def weights(shape: torch.Size) -> torch.Tensor:  # (q, features): each path's from its own generator
+        return torch.stack([torch.randn(shape[-1], generator=g, dtype=torch.float64) for g in gens])
+
+    def update(model, sample_values, target_values):
+        (points,) = model.train_inputs
+        noise = model.likelihood.noise_covar(shape=points.shape[:-1])
+        eps = torch.stack([torch.randn(len(points), generator=g, dtype=torch.float64) for g in gens])
+        eps = eps * noise.diagonal().clamp(min=0).sqrt()
+        scale_tril = psd_safe_cholesky((model.covar_module(points) + noise).to_dense())
+        return gaussian_update(
+            model,
+            sample_values=sample_values + eps,
+            target_values=target_values,
+            noise_covariance=ZeroLinearOperator(len(points), len(points), dtype=points.dtype),
+            scale_tril=scale_tril,
+        )
+
+    def prior(model, sample_shape):
+        return draw_kernel_feature_paths(
+            model,
+            sample_shape=sample_shape,
+            num_features=PATH_FEATURES,
+            map_generator=features,
+            weight_generator=weights,
+        )
 
     with torch.no_grad():
-        post = model.posterior(cand)
-        mean = post.mean.reshape(-1)
-        cov = post.distribution.covariance_matrix.reshape(len(cand), len(cand))
-    scale = float(cov.diagonal().mean().clamp(min=1e-30))
-    eye = torch.eye(len(cand), dtype=cov.dtype)
-    for jitter in (1e-10, 1e-8, 1e-6, 1e-4):  # near-duplicate candidates make it near-singular
-        chol, info = torch.linalg.cholesky_ex(cov + jitter * scale * eye)
-        if int(info) == 0:
-            return mean + z @ chol.T
-    vals, vecs = torch.linalg.eigh(cov)
-    return mean + z @ (vecs * vals.clamp(min=0).sqrt()).T
+        paths = draw_matheron_paths(model, torch.Size([len(seeds)]), prior_sampler=prior, update_strategy=update)
+
+    def evaluate(x: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return torch.cat([paths(chunk).reshape(len(seeds), -1) for chunk in x.split(CANDIDATE_CHUNK)], dim=1)
+
+    return evaluate
 
 
 def _thompson(model, constraint, cand, q: int, gen) -> list[int]:
@@ -323,11 +406,11 @@ def _thompson(model, constraint, cand, q: int, gen) -> list[int]:
     import torch
 
     n = len(cand)
-    # sample by sample (reward, then constraint), so the first samples of a larger batch are
-    # those of a smaller one
-    z = torch.randn(q, 1 if constraint is None else 2, n, dtype=torch.float64, generator=gen)
-    f = _posterior_samples(model, cand, z[:, 0])
-    c = None if constraint is None else _posterior_samples(constraint, cand, z[:, 1])
+    # a seed per sample path (reward, then constraint), so the first samples of a larger batch
+    # are those of a smaller one
+    seeds = torch.randint(0, 2**62, (q + 1, 2), generator=gen).tolist()
+    f = _sample_paths(model, seeds[0][0], [s[0] for s in seeds[1:]])(cand)
+    c = None if constraint is None else _sample_paths(constraint, seeds[0][1], [s[1] for s in seeds[1:]])(cand)
     taken = torch.zeros(n, dtype=torch.bool)
     picks: list[int] = []
     for j in range(q):
