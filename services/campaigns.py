@@ -26,13 +26,14 @@ from services.background import BackgroundLoop
 from services.dataset_store import Dataset
 from services.idempotency import create_once, request_hash
 from services.job_store import JobStore
-from services.models import CampaignRow, RunState, ShardRow, TrainingRow, get_or_not_found, utcnow
+from services.models import CampaignRow, RunState, ShardRow, TrainingRow, get_or_not_found, next_seq, utcnow
 from services.training_service import TrainingStore
 from workers.campaign import (
     SELECTION,
     TEST,
     CampaignSpec,
     evaluate,
+    expert_nominal_reward,
     instance_thetas,
     selection_score,
     targets_met,
@@ -61,6 +62,15 @@ def run_evaluation(model_dir: str, seed: int, which: int, n: int) -> dict[str, A
 evaluation_task = ray.remote(num_cpus=1, max_retries=1)(run_evaluation)
 
 
+def run_expert(system: str) -> dict[str, Any]:
+    """Body of the expert's task: its nominal-plant reward and the seconds it took."""
+    t0 = time.perf_counter()
+    return {"expert_nominal_reward": expert_nominal_reward(system), "seconds": time.perf_counter() - t0}
+
+
+expert_task = ray.remote(num_cpus=1, max_retries=1)(run_expert)
+
+
 class CampaignStore:
     """Campaigns in the job store's database."""
 
@@ -86,7 +96,7 @@ class CampaignStore:
                 idempotency_key=key,
                 request_hash=digest,
                 created_at=utcnow(),
-                seq=(s.scalar(select(func.max(CampaignRow.seq))) or 0) + 1,
+                seq=next_seq(s, CampaignRow),
             )
             s.add(row)
             return row
@@ -236,7 +246,12 @@ class CampaignRunner:
             ids = []
             for seed in range(recipe.seeds):
                 settings = TrainingSettings(
-                    seed=seed, epochs=recipe.epochs, batch_size=recipe.batch_size, validation_instances=0
+                    seed=seed,
+                    epochs=recipe.epochs,
+                    batch_size=recipe.batch_size,
+                    sobolev_weight=recipe.sobolev_weight,
+                    sensitivity_smoothness=recipe.sensitivity_smoothness,
+                    validation_instances=0,
                 )
                 key = f"campaign-{row.id}-{row.round}-seed{seed}"
                 training, _ = self.store.trainings.create(
@@ -275,6 +290,19 @@ class CampaignRunner:
             for k in keys:
                 self._evaluations.pop(k, None)
 
+    def _expert(self, row: CampaignRow, spec: CampaignSpec) -> dict | None:
+        """The expert's nominal-plant reward (once a campaign, in round 0's test), None while it runs."""
+        key = (row.id, 0, "expert", "")
+        if key not in self._evaluations:
+            self._evaluations[key] = expert_task.remote(spec.system)
+        done, _ = ray.wait([self._evaluations[key]], timeout=self.poll_s)
+        if not done:
+            return None
+        try:
+            return ray.get(self._evaluations.pop(key))
+        except RayError as exc:
+            raise _CampaignFailed(f"the expert's nominal episode failed: {exc}") from None
+
     def _select(self, row: CampaignRow, spec: CampaignSpec) -> bool:
         rounds = self._rounds(row)
         this = rounds[row.round]
@@ -295,11 +323,15 @@ class CampaignRunner:
     def _test(self, row: CampaignRow, spec: CampaignSpec) -> bool:
         rounds = self._rounds(row)
         this = rounds[row.round]
+        if "expert" not in rounds[0] and (expert := self._expert(row, spec)) is not None:
+            rounds[0]["expert"] = expert
+            row = self.store.save(row.id, rounds=rounds)
         figures = self._evaluate(row, spec, TEST, [this["model_id"]])
-        if figures is None:
+        if figures is None or "expert" not in rounds[0]:
             return True
-        this["test"] = figures[0]
-        this["evaluation_seconds"] += figures[0]["seconds"]
+        expert = rounds[0]["expert"]
+        this["test"] = {**figures[0], "expert_nominal_reward": expert["expert_nominal_reward"]}
+        this["evaluation_seconds"] += figures[0]["seconds"] + (expert["seconds"] if row.round == 0 else 0.0)
         previous = [r["selection_score"] for r in rounds[: row.round]]
         improved = not previous or this["selection_score"] > max(previous)
         best = this["model_id"] if improved else row.best_model_id

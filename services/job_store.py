@@ -17,7 +17,7 @@ from sqlalchemy import Engine, Integer, Text, cast, create_engine, event, func, 
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.idempotency import create_once, request_hash
-from services.models import JobRow, JobState, ShardRow, ShardState, get_or_not_found, utcnow
+from services.models import JobRow, JobState, ShardRow, ShardState, get_or_not_found, next_seq, utcnow
 from workers.errors import ConflictError, NotFoundError
 from workers.job import JobSpec
 
@@ -93,7 +93,7 @@ class JobStore:
 
         def build(s: Session) -> JobRow:
             job_id = uuid.uuid4().hex[:16]
-            seq = (s.scalar(select(func.max(JobRow.seq))) or 0) + 1
+            seq = next_seq(s, JobRow)
             job = JobRow(
                 id=job_id,
                 **JobRow.spec_columns(spec),

@@ -7,7 +7,7 @@ from datetime import UTC, datetime
 from enum import StrEnum
 from typing import ClassVar, TypeVar
 
-from sqlalchemy import JSON, DateTime, ForeignKey, Integer, String, Text, UniqueConstraint, false
+from sqlalchemy import JSON, DateTime, ForeignKey, Integer, String, Text, UniqueConstraint, false, func, select
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
 from workers.errors import NotFoundError
@@ -49,6 +49,11 @@ def get_or_not_found(s: Session, table: type[RowT], key: str, what: str, for_upd
     if row is None:
         raise NotFoundError(what, key)
     return row
+
+
+def next_seq(s: Session, table: type[Base]) -> int:
+    """The list position of a new record of ``table`` (its ``seq`` column: newest first in lists)."""
+    return (s.scalar(select(func.max(table.seq))) or 0) + 1  # type: ignore[attr-defined]
 
 
 JOB_SPEC_COLUMNS = (

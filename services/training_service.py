@@ -32,6 +32,7 @@ from services.models import (
     TrainingRow,
     TrainingState,
     get_or_not_found,
+    next_seq,
     utcnow,
 )
 from workers.errors import ConflictError, InvalidInputError
@@ -123,7 +124,7 @@ class TrainingStore:
                 request_hash=digest,
                 cancel_requested=False,
                 created_at=utcnow(),
-                seq=(s.scalar(select(func.max(TrainingRow.seq))) or 0) + 1,
+                seq=next_seq(s, TrainingRow),
             )
             s.add(row)
             return row

@@ -15,6 +15,8 @@ import numpy as np
 from pydantic import Field
 
 from workers.model_card import ModelCard
+from workers.mpc import MpcPolicy
+from workers.ocp import ParametricOcp
 from workers.plant import Plant
 from workers.policy import AmpcPolicy
 from workers.settings import INT32_MAX, JsonInt, Settings
@@ -84,6 +86,16 @@ def evaluate(card: ModelCard, thetas: np.ndarray) -> Evaluation:
     )
 
 
+def expert_nominal_reward(system_name: str) -> float:
+    """The expert's (the MPC's, every OCP interval) reward through the whole task on the nominal
+    plant, from the task's start: what the policy's nominal reward is measured against."""
+    system = get_system(system_name)
+    ocp = ParametricOcp(system)
+    task = system.task()
+    episode = task.run(Plant(system, control_dt=ocp.settings.dt), MpcPolicy(ocp), task.initial_state(), task.duration_s)
+    return task.outcome(episode).reward
+
+
 def selection_score(figures: dict[str, float]) -> float:
     """How the selection instances rank a model: crash-free share first, then the mean reward told
     the true θ (in the task's reward units; a crash costs the task's failure reward there too)."""
@@ -95,6 +107,10 @@ def targets_met(figures: dict[str, float], targets: CampaignTargets) -> bool:
         figures["crash_free"] >= targets.crash_free
         and figures["success_true"] >= targets.success_true
         and (targets.gain_above is None or figures["gain_low"] > targets.gain_above)
+        and (
+            targets.nominal_margin is None
+            or figures["nominal_plant_reward"] >= figures["expert_nominal_reward"] - targets.nominal_margin
+        )
     )
 
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from workers.systems import (
     BenchmarkSizes,
+    CampaignTargets,
     Episode,
     EpisodeNoise,
     EpisodeOutcome,
@@ -89,6 +90,8 @@ class Cartpole(System):
         measurement_std=(1e-4, 1.5e-3, 0.01, 0.03),
         input_std=(0.2,),
     )
+    # issue 23's targets: the swing-up succeeds told the true θ on 90 of 100 plants, and adapts
+    campaign_targets = CampaignTargets(crash_free=0.0, success_true=0.9, gain_above=0.0)
     benchmark = BenchmarkSizes(
         samples=80,
         fd_samples=60,

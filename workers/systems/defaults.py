@@ -83,6 +83,9 @@ class CampaignTargets(Settings):
     """The adaptation gain (told the true θ minus told θ_nom, paired per instance) must have its
     95 % bootstrap interval's lower end above this; None: no target on it (a system whose task
     does not depend on θ enough to show one)."""
+    nominal_margin: float | None = None
+    """The policy's reward on the nominal plant, told θ_nom, must be at least the expert's minus
+    this (in the task's reward units); None: no target on it."""
 
 
 class CampaignBudget(Settings):
@@ -113,6 +116,10 @@ class CampaignRecipe(Settings):
     """Upper bound on each training's epochs per network (early stopping)."""
     batch_size: JsonInt = Field(512, ge=1, le=1_000_000)
     """Each training's batch size."""
+    sobolev_weight: float = Field(0.0, ge=0.0, le=1e3)
+    """Each training's Sobolev weight (TrainingSettings.sobolev_weight)."""
+    sensitivity_smoothness: float = Field(0.0, ge=0.0, le=1e3)
+    """Each training's smoothness of G̃'s correction (TrainingSettings.sensitivity_smoothness)."""
     selection_instances: JsonInt = Field(20, ge=1, le=1000)
     """Random plants that pick among the seeds."""
     test_instances: JsonInt = Field(100, ge=1, le=1000)

@@ -26,6 +26,8 @@ import scipy.linalg as sla
 
 from workers.systems import (
     BenchmarkSizes,
+    CampaignRecipe,
+    CampaignTargets,
     Episode,
     EpisodeNoise,
     EpisodeOutcome,
@@ -314,6 +316,19 @@ class Wheelbot(System):
         input_std=(5e-3, 5e-3),
     )
     # a sample takes seconds: small phases
+    # issue 23's targets for the robot: up on 95 of 100 plants told θ_nom, the expert's nominal reward
+    # within 0.05, an adaptation whose interval lies above 0; the recipe of the shipped model's data
+    # (task runs, Sobolev 0.1, smoothness 1) at the sizes that fit 5 core-hours
+    campaign_targets = CampaignTargets(crash_free=0.95, success_true=0.0, gain_above=0.0, nominal_margin=0.05)
+    campaign_recipe = CampaignRecipe(
+        first_samples=6000,
+        round_samples=3000,
+        shard_size=100,
+        epochs=200,
+        batch_size=128,
+        sobolev_weight=0.1,
+        sensitivity_smoothness=1.0,
+    )
     benchmark = BenchmarkSizes(
         samples=8,
         fd_samples=4,
