@@ -143,6 +143,9 @@ def test_image_runs_as_its_user_with_torch_for_the_cpu(mounted):
 
 
 def test_every_compose_command_and_healthcheck_exists_in_the_image(mounted):
+    # no ENTRYPOINT: a service's command runs as it is written, in place of the image's CMD
+    assert not mounted["config"].get("Entrypoint"), mounted["config"].get("Entrypoint")
+    assert _which(mounted, mounted["config"]["Cmd"][0])
     services = _image_services()
     assert set(services) == {"ray-head", "ray-worker", "api", "training"}
     for name, svc in services.items():
@@ -231,3 +234,43 @@ def test_training_healthcheck_runs_in_the_image_against_postgresql(mounted):
     test = _compose()["services"]["training"]["healthcheck"]["test"]
     done = mounted["run"](test[1:], {"PAAMPC_DATABASE_URL": url})
     assert done.returncode == 0, done.stderr
+
+
+def _kube_pods() -> list[dict]:
+    pods = []
+    for name in ("raycluster.yaml", "paampc.yaml"):
+        for doc in yaml.safe_load_all((ROOT / "deploy" / "kuberay" / name).read_text()):
+            if doc and doc["kind"] == "RayCluster":
+                spec = doc["spec"]
+                pods += [spec["headGroupSpec"]["template"]["spec"]]
+                pods += [g["template"]["spec"] for g in spec["workerGroupSpecs"]]
+            elif doc and doc["kind"] == "Deployment":
+                pods.append(doc["spec"]["template"]["spec"])
+    return pods
+
+
+def test_kuberay_pods_run_what_the_image_holds_as_its_user(mounted):
+    """The KubeRay pods: their commands (KubeRay itself runs `ray start` in the Ray pods) exist
+    and parse in the image, their PAAMPC_* variables are read, /data is the image's volume, and
+    they run as the image's user with the volume group-writable for it (a fresh PVC is root's)."""
+    pods = _kube_pods()
+    assert len(pods) == 4
+    code = "import sys; from api.cli import build_parser; build_parser().parse_args(sys.argv[1:])"
+    fields = mounted["run"](
+        ["python", "-c", "from api.settings import EnvSettings; print(*EnvSettings.model_fields)"]
+    ).stdout.split()
+    assert fields
+    for pod in pods:
+        assert pod["securityContext"]["runAsUser"] == mounted["uid"]
+        assert pod["securityContext"]["fsGroup"] == mounted["uid"]  # the user's own group (useradd)
+        for c in pod["containers"]:
+            argv = c.get("command", ["ray"])
+            assert _which(mounted, argv[0]), f"{c['name']}: {argv[0]} is not in the image"
+            if argv[0] == "paampc":
+                done = mounted["run"](["python", "-c", code, *argv[1:]])
+                assert done.returncode == 0, f"{c['name']}: {done.stderr}"
+            for e in c.get("env", []):
+                if e["name"].startswith("PAAMPC_"):
+                    assert e["name"].removeprefix("PAAMPC_").lower() in fields, e["name"]
+            for m in c.get("volumeMounts", []):
+                assert m["mountPath"] in mounted["config"]["Volumes"]

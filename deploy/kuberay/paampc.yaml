@@ -24,6 +24,8 @@ spec:
     metadata:
       labels: {app: paampc-api}
     spec:
+      # the image's user (uid 10001); fsGroup makes the empty volume writable for it
+      securityContext: {runAsUser: 10001, runAsGroup: 10001, runAsNonRoot: true, fsGroup: 10001}
       containers:
         - name: api
           image: registry.example.com/paampc:0.1.0
@@ -73,6 +75,7 @@ spec:
     metadata:
       labels: {app: paampc-training}
     spec:
+      securityContext: {runAsUser: 10001, runAsGroup: 10001, runAsNonRoot: true, fsGroup: 10001}
       containers:
         - name: training
           image: registry.example.com/paampc:0.1.0

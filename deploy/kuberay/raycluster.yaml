@@ -13,6 +13,8 @@ spec:
       dashboard-host: "0.0.0.0"
     template:
       spec:
+        # the image's user (uid 10001); fsGroup makes the empty volume writable for it
+        securityContext: {runAsUser: 10001, runAsGroup: 10001, runAsNonRoot: true, fsGroup: 10001}
         containers:
           - name: ray-head
             image: registry.example.com/paampc:0.1.0
@@ -35,6 +37,7 @@ spec:
       rayStartParams: {}
       template:
         spec:
+          securityContext: {runAsUser: 10001, runAsGroup: 10001, runAsNonRoot: true, fsGroup: 10001}
           containers:
             - name: ray-worker
               image: registry.example.com/paampc:0.1.0
