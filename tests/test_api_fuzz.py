@@ -1,7 +1,8 @@
 """The served OpenAPI document, fuzzed: schemathesis (every check, a bounded number of examples per
 operation, the stateful phase following the document's links create → get/cancel and ask → tell)
-against a real `paampc serve`, with auth off and on. Zero failures: every answer matches what the
-document says of it, every schema-valid request is accepted, every invalid one refused.
+against a real `paampc serve`, with auth off and on; the stateful phase reaches ask, tell and
+addTrial of a study it created. Zero failures: every answer matches what the document says of
+it, every schema-valid request is accepted, every invalid one refused.
 
 Work the fuzzer starts cannot fill the machine: one shard at a time (--max-in-flight 1), one Ray
 CPU, no training runner (trainings it queues stay queued), and the service is killed at the end."""
@@ -15,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from tests.helpers import ROOT, free_port, wait_up
 
@@ -79,6 +81,10 @@ def test_schemathesis_finds_no_failure(served, tmp_path):
             "--workers",
             "1",
             "--no-shrink",
+            "--report",
+            "vcr",
+            "--report-vcr-path",
+            str(tmp_path / "cassette.yaml"),
             *headers,
         ],
         cwd=tmp_path,
@@ -88,3 +94,12 @@ def test_schemathesis_finds_no_failure(served, tmp_path):
     )
     assert res.returncode == 0, res.stdout[-8000:] + res.stderr[-2000:]
     assert "✅ Stateful" in res.stdout, "the stateful phase (links create → get, ask → tell) ran and passed"
+    # it went on from a created study to its ask, tell and addTrial (the links of createStudy and ask)
+    cassette = yaml.safe_load((tmp_path / "cassette.yaml").read_text())["http_interactions"]
+    stateful = {
+        (i["request"]["uri"].rsplit("/", 1)[-1], i["response"]["status"]["code"])
+        for i in cassette
+        if i["phase"]["name"] == "stateful" and i["request"]["method"] == "POST"
+    }
+    assert {("ask", "200"), ("tell", "200")} <= stateful, sorted(stateful)
+    assert any(op == "trials" for op, _ in stateful), sorted(stateful)
