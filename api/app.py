@@ -15,7 +15,7 @@ import workers
 from api.auth import install_auth_first, install_body_limit, require_admin, require_study_token
 from api.errors import install_error_handlers, problems
 from api.metrics import install_metrics
-from api.routes import datasets, jobs, meta, models, studies, trainings
+from api.routes import campaigns, datasets, jobs, meta, models, studies, trainings
 from services.service import ServiceSettings, SynthesisService
 
 STATIC_DIR = Path(__file__).parent / "static"
@@ -62,7 +62,9 @@ def create_app(
     # every operation may meet the body limit and a fault; with auth on, a refused token
     api = APIRouter(prefix="/api/v1", responses=problems(413, 500))
     api.include_router(meta.open_router)
-    guarded = [(resource.router, require_admin) for resource in (jobs, datasets, trainings, models, studies, meta)]
+    guarded = [
+        (resource.router, require_admin) for resource in (jobs, datasets, trainings, models, campaigns, studies, meta)
+    ]
     protected = [*guarded, (studies.robot_router, require_study_token)]
     for router, requirement in protected:
         if auth_required:
