@@ -25,6 +25,7 @@ from workers.errors import (
     NotFoundError,
     PaampcError,
     PermissionDeniedError,
+    ServiceBusyError,
 )
 
 log = logging.getLogger("paampc.api")
@@ -39,6 +40,7 @@ KINDS: dict[int, tuple[str, str, str]] = {
     413: ("too-large", "Request body too large", "the request body is above the service's limit"),
     422: ("invalid-input", "Invalid input", "an input failed validation; errors names each field and why"),
     500: ("internal", "Internal error", "a fault of the service; the request may be retried"),
+    503: ("busy", "Service busy", "the service's queue for this work is full; retry after Retry-After seconds"),
 }
 """status → (problem kind, title, what the status means in this API)."""
 
@@ -119,6 +121,8 @@ def domain_response(exc: PaampcError) -> JSONResponse:
         return problem_response(403, str(exc))
     if isinstance(exc, ConflictError):
         return problem_response(409, str(exc))
+    if isinstance(exc, ServiceBusyError):
+        return problem_response(503, str(exc), headers={"Retry-After": str(exc.retry_after_s)})
     log.error("unmapped %s answered 500: %s", type(exc).__name__, exc)
     return problem_response(500, str(exc))
 

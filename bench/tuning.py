@@ -4,16 +4,29 @@ TuRBO step (GP fit + Thompson sampling on Sobol candidates) for d = 5 and d = 11
 1,000 observations; over real HTTP (uvicorn on loopback), tell latency, GET /studies/{id}, and
 ask latency once the background precomputation has caught up (the normal case: a robot takes
 seconds to run an episode) and when it has not (ask right after tell: one TuRBO step), for
-d = 5 cartpole and d = 11 Mini Wheelbot studies. Targets (issue 13): ask p50 <= 20 ms and
-GET <= 50 ms at 1,000 trials, d = 11.
+d = 5 cartpole and d = 11 Mini Wheelbot studies. Targets (issues 13 and 24): ask p50 <= 20 ms
+and GET <= 50 ms at 1,000 trials, d = 11; one step <= 0.15 s at 100 trials and <= 0.3 s at
+1,000; an ask right after a tell <= 0.5 s at 1,000 trials.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/tuning.py [--trials 20,100,300,1000]
+
+With ``--baseline DIR`` (a checkout of older code: ``git worktree add DIR REV``) every
+measurement runs on that code and on this one alternately, each in a fresh process, and the
+ratios after/before are printed:
+
+    git worktree add /tmp/turbo-base REV
+    OMP_NUM_THREADS=1 .venv/bin/python bench/tuning.py --baseline /tmp/turbo-base \
+        --trials 100,1000 --systems wheelbot --rounds 3
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import socket
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -30,6 +43,8 @@ from services.service import ServiceSettings, SynthesisService
 from services.suggestions import COMPLETED, turbo_settings
 from workers.systems import get_system
 from workers.turbo import TurboSettings, replay, turbo_suggest
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _objective(x: np.ndarray) -> np.ndarray:
@@ -139,35 +154,98 @@ def http_latencies(n: int, system: str = "cartpole", rounds: int = 8) -> dict[st
     }
 
 
+def _measure(spec: str) -> dict:
+    """One measurement by name: ``step:D:N`` (one TuRBO step, d = D, N observations) or
+    ``http:SYSTEM:N:ROUNDS`` (the HTTP latencies of a study of N trials)."""
+    kind, *args = spec.split(":")
+    if kind == "step":
+        return {"step_s": turbo_step_time(int(args[0]), int(args[1]))}
+    return http_latencies(int(args[1]), args[0], rounds=int(args[2]))
+
+
+def _measure_with(code: str | None, spec: str) -> dict:
+    """The measurement in a fresh process on the code at ``code`` (a checkout; None: this one)."""
+    env = dict(os.environ)
+    if code is not None:
+        env["PYTHONPATH"] = code
+    out = subprocess.run(
+        [sys.executable, __file__, "--measure", spec], env=env, cwd=code or ROOT, capture_output=True, text=True
+    )
+    if out.returncode:
+        raise RuntimeError(f"{spec} on {code or 'this checkout'} failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _report(system_or_dim: str, n: int, r: dict, step_s: float | None) -> str:
+    steps = f" ({r['cold_ask_p50'] / 1e3 / step_s:.2f} TuRBO steps)" if step_s else ""
+    return (
+        f"{system_or_dim}, {n:4d} trials: ask p50 {r['ask_p50']:.1f} ms p99 {r['ask_p99']:.1f} ms (precomputed); "
+        f"ask right after a tell p50 {r['cold_ask_p50']:.0f} ms{steps}; tell p50 {r['tell_p50']:.1f} ms "
+        f"p99 {r['tell_p99']:.1f} ms; GET study p50 {r['get_p50']:.1f} ms, a page of 50 trials {r['page_p50']:.1f} ms"
+    )
+
+
+def compare(baseline: str, sizes: list[int], systems: list[str], rounds: int) -> None:
+    """Every measurement on the baseline checkout and on this one, alternately, each in a fresh
+    process (the machine's load falls on both alike)."""
+    for system in systems:
+        dim = get_system(system).n_theta
+        for n in sizes:
+            old = _measure_with(baseline, f"step:{dim}:{n}")["step_s"]
+            new = _measure_with(None, f"step:{dim}:{n}")["step_s"]
+            print(
+                f"TuRBO step, d = {dim:2d}, {n:4d} observations: before {old:.3f} s, after {new:.3f} s, "
+                f"after/before {new / old:.3f}",
+                flush=True,
+            )
+        for n in sizes:
+            old = _measure_with(baseline, f"http:{system}:{n}:{rounds}")
+            new = _measure_with(None, f"http:{system}:{n}:{rounds}")
+            print("before: " + _report(system, n, old, None), flush=True)
+            print("after:  " + _report(system, n, new, None), flush=True)
+            print(
+                f"ask right after a tell, after/before {new['cold_ask_p50'] / old['cold_ask_p50']:.3f}; "
+                f"ask p50 after/before {new['ask_p50'] / old['ask_p50']:.2f}",
+                flush=True,
+            )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", default="20,100,300,1000", help="comma-separated study sizes")
-    sizes = [int(n) for n in ap.parse_args().trials.split(",")]
+    ap.add_argument("--systems", default="cartpole,wheelbot", help="comma-separated systems of the HTTP studies")
+    ap.add_argument("--rounds", type=int, default=8, help="ask/tell rounds per HTTP study")
+    ap.add_argument("--baseline", help="a checkout of the code to compare with (git worktree add DIR REV)")
+    ap.add_argument("--measure", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    sizes = [int(n) for n in args.trials.split(",")]
+    systems = args.systems.split(",")
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # torch.jit notices from gpytorch
     warnings.filterwarnings("ignore", category=UserWarning)
     warnings.filterwarnings("ignore", message="A not p.d., added jitter")  # GP Cholesky jitter notices
-    print("== TuRBO step (GP fit + 5000-candidate Thompson sample), median of 3 ==")
+    if args.measure:
+        print(json.dumps(_measure(args.measure)))
+        return
+    if args.baseline:
+        compare(args.baseline, sizes, systems, args.rounds)
+        return
+    print("== TuRBO step (GP fit + Thompson sample on the candidates), median of 3 ==")
     step_s = {}
-    for dim in (5, 11):
+    for dim in sorted({get_system(system).n_theta for system in systems}):
         for n in sizes:
             step_s[dim, n] = turbo_step_time(dim, n)
-            print(f"d = {dim:2d}, {n:4d} observations: {step_s[dim, n]:.2f} s", flush=True)
-    for system in ("cartpole", "wheelbot"):
+            print(f"d = {dim:2d}, {n:4d} observations: {step_s[dim, n]:.3f} s", flush=True)
+    for system in systems:
         dim = get_system(system).n_theta
-        print(f"== HTTP ask/tell, d = {dim} {system} study (8 rounds each) ==")
+        print(f"== HTTP ask/tell, d = {dim} {system} study ({args.rounds} rounds each) ==")
         for n in sizes:
-            r = http_latencies(n, system)
-            print(
-                f"{n:4d} trials: ask p50 {r['ask_p50']:.1f} ms p99 {r['ask_p99']:.1f} ms (precomputed); "
-                f"ask right after a tell p50 {r['cold_ask_p50']:.0f} ms "
-                f"({r['cold_ask_p50'] / 1e3 / step_s[dim, n]:.2f} TuRBO steps); tell p50 {r['tell_p50']:.1f} ms "
-                f"p99 {r['tell_p99']:.1f} ms; GET study p50 {r['get_p50']:.1f} ms, "
-                f"a page of 50 trials {r['page_p50']:.1f} ms",
-                flush=True,
-            )
+            r = http_latencies(n, system, rounds=args.rounds)
+            print(_report(system, n, r, step_s[dim, n]), flush=True)
     print(
         f"ratios to the targets at {sizes[-1]} trials, d = {dim}: ask p50 / 20 ms = {r['ask_p50'] / 20:.2f}, "
-        f"GET / 50 ms = {r['get_p50'] / 50:.2f} (targets at 1,000 trials: <= 1)"
+        f"GET / 50 ms = {r['get_p50'] / 50:.2f}, ask right after a tell / 500 ms = {r['cold_ask_p50'] / 500:.2f}, "
+        f"one step / {'0.3' if sizes[-1] >= 1000 else '0.15'} s = "
+        f"{step_s[dim, sizes[-1]] / (0.3 if sizes[-1] >= 1000 else 0.15):.2f} (targets: <= 1)"
     )
 
 

@@ -2,15 +2,20 @@
 the background after every change so that an ask only looks them up.
 
 A robot takes seconds to run an episode, a TuRBO step (GP fit and Thompson sampling) a fraction
-of that to seconds, so after a tell the next θ is usually ready before the robot asks; an ask
-that comes sooner waits for the computation under way instead of starting a second one.
+of a second, so after a tell the next θ is usually ready before the robot asks; an ask that
+comes sooner waits for the computation under way instead of starting a second one. Every
+computation runs on a bounded pool with a bounded queue, so parallel asks of many studies hold
+a fixed number of GP fits in memory, and a full queue refuses the ask (503, Retry-After).
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -18,6 +23,7 @@ from sqlalchemy.orm import Session
 
 from services.background import BackgroundLoop
 from services.models import StudyRow, TrialRow
+from workers.errors import ServiceBusyError
 from workers.turbo import TurboSettings, replay, sobol_batch, turbo_suggest_batch
 
 log = logging.getLogger("paampc.tuning")
@@ -73,28 +79,79 @@ def suggest(study: StudyRow, trials: list[TrialRow], k: int = 1) -> np.ndarray:
     return np.vstack([*first, rest])
 
 
+POOL_WORKERS = 2
+"""Suggestion computations at once, across all studies (threads ``paampc-suggest-<i>``): each
+holds a GP fit and its sample paths, so this bounds the memory they take whatever the number of
+studies and robots asking."""
+POOL_QUEUE = 32
+"""Computations that may wait for a worker; an ask that needs one more is refused with
+:class:`~workers.errors.ServiceBusyError` (HTTP 503 with Retry-After)."""
+RETRY_AFTER_S = 2
+"""What a refused ask is told to wait before asking again."""
+
+
+def _trim_heap() -> None:
+    """Give the C heap's free pages back to the system (glibc's malloc_trim), once no computation
+    runs: a step's tensors are freed into the allocator's arenas, which otherwise keep them."""
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: nothing to trim this way
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
+class _Flight:
+    """One suggestion computation: the next ``k`` points of a study at ``version``."""
+
+    def __init__(self, study_id: str, version: int, k: int, run: Callable[[], np.ndarray], shared: bool) -> None:
+        self.study_id, self.version, self.k, self.run, self.shared = study_id, version, k, run, shared
+        self.done = False
+        self.result: np.ndarray | None = None
+        self.error: BaseException | None = None
+
+
 class SuggestionCache:
-    """Per study, the next suggestions at its current version, kept by a background thread.
+    """Per study, the next suggestions at its current version, computed by a bounded pool.
 
     ``read(study_id)`` gives (study, trials) from the store in one transaction; the cache holds
-    (version, (k, d) points) per study, k the size of the study's last batch ask."""
+    (version, (k, d) points) per study, k the size of the study's last batch ask. Every
+    computation runs on one of ``workers`` threads, at most ``queue`` waiting for one; the
+    computation of a study at a version is shared by every ask that needs it (and by the
+    precompute after a change), so concurrent asks of one study cost one step."""
 
-    def __init__(self, read: Callable[[Session, str], tuple[StudyRow, list[TrialRow]]], session) -> None:
+    def __init__(
+        self,
+        read: Callable[[Session, str], tuple[StudyRow, list[TrialRow]]],
+        session,
+        workers: int | None = None,
+        queue: int | None = None,
+    ) -> None:
+        """``workers``, ``queue``: default POOL_WORKERS, POOL_QUEUE."""
+        workers = POOL_WORKERS if workers is None else workers
         self._read, self._session = read, session
         self._cache: dict[str, tuple[int, np.ndarray]] = {}
         self._batch: dict[str, int] = {}
         """study → new trials its last ask made: how many the precompute prepares."""
-        self._running: set[str] = set()
-        """Studies the background thread is computing for now."""
-        # no lock around a computation: every suggestion draws from a torch.Generator of its
-        # own (workers.turbo), so the background thread and a request may compute at once
         self._work = threading.Condition()
+        self._queue: deque[str | _Flight] = deque()
+        """Waiting work: a study id (precompute it as it is when a worker takes it) or a flight."""
+        self._queue_max = POOL_QUEUE if queue is None else queue
         self._dirty: set[str] = set()
-        self._loop = BackgroundLoop("tuning", self._precompute_next, log, join_timeout_s=10)
-        self._loop.start()
+        """Studies with a precompute in the queue."""
+        self._flights: dict[str, _Flight] = {}
+        """study → its shared computation, queued or running."""
+        self._busy = 0
+        """Workers computing now."""
+        self._stopping = False
+        self._loops = [
+            BackgroundLoop(f"suggest-{i}", self._work_next, log, join_timeout_s=10) for i in range(max(1, workers))
+        ]
+        for loop in self._loops:
+            loop.start()
 
     def close(self) -> None:
-        self._loop.stop(wake=self._wake)
+        with self._work:
+            self._stopping = True
+            self._work.notify_all()
+        for loop in self._loops:
+            loop.stop(wake=self._wake)
 
     def _wake(self) -> None:
         with self._work:
@@ -102,12 +159,31 @@ class SuggestionCache:
 
     def changed(self, study_id: str, batch: int | None = None) -> None:
         """The study changed (its version moved on): prepare its next suggestions, ``batch`` of them
-        if given (an ask made that many), else as many as last time."""
+        if given (an ask made that many), else as many as last time. With the queue full, the
+        next ask computes them instead."""
         with self._work:
             if batch is not None:
                 self._batch[study_id] = batch
+            if study_id in self._dirty or self._stopping:
+                return  # the queued precompute reads the study as it is when it runs
+            if len(self._queue) >= self._queue_max:
+                log.info("suggestion queue full; study %s is computed when it is asked", study_id)
+                return
             self._dirty.add(study_id)
+            self._queue.append(study_id)
             self._work.notify_all()
+
+    def _coming(self, study: StudyRow, k: int) -> bool:
+        """Whether suggestions for the study are queued or being computed (lock held)."""
+        if self._stopping or (k > self._batch.get(study.id, 1) and study.id not in self._flights):
+            return False
+        return study.id in self._dirty or study.id in self._flights
+
+    def _cached(self, study: StudyRow, k: int) -> np.ndarray | None:
+        cached = self._cache.get(study.id)
+        if cached is not None and cached[0] == study.version and len(cached[1]) >= k:
+            return cached[1][:k]
+        return None
 
     def get(self, study: StudyRow, k: int, wait_s: float = 0.0) -> np.ndarray | None:
         """The next ``k`` suggestions of ``study`` at its version, (k, d), if computed or (within
@@ -115,56 +191,119 @@ class SuggestionCache:
         deadline = time.monotonic() + wait_s
         with self._work:
             while True:
-                cached = self._cache.get(study.id)
-                if cached is not None and cached[0] == study.version and len(cached[1]) >= k:
-                    return cached[1][:k]
-                # queued or under way: the background computes for the newest version it reads
-                coming = not self._loop.stopping and (study.id in self._dirty or study.id in self._running)
+                found = self._cached(study, k)
+                if found is not None:
+                    return found
                 left = deadline - time.monotonic()
-                if not coming or k > self._batch.get(study.id, 1) or left <= 0:
+                if not self._coming(study, k) or left <= 0:
                     return None
                 self._work.wait(left)
 
+    def compute(self, study: StudyRow, trials: Callable[[], list[TrialRow]], k: int, shared: bool = True) -> np.ndarray:
+        """The next ``k`` suggestions of ``study`` as it is in the caller's transaction: the cached
+        ones, else those of the computation under way for its version, else a new computation on
+        the pool (``trials()`` read here, in the caller's transaction). ``shared`` False: the
+        caller's pending set is not the version's (a lease just expired): computed for it alone,
+        neither joined nor cached. Raises ServiceBusyError when the pool's queue is full."""
+        with self._work:
+            flight = self._joinable(study, k) if shared else None
+            if shared and flight is None and (found := self._cached(study, k)) is not None:
+                return found
+        if flight is None:
+            rows = trials()
+            with self._work:
+                flight = self._joinable(study, k) if shared else None
+                if flight is None:
+                    flight = _Flight(study.id, study.version, k, lambda: suggest(study, rows, k), shared)
+                    if self._stopping:  # closing: no worker takes it
+                        self._run(flight)
+                    else:
+                        if len(self._queue) >= self._queue_max:
+                            raise ServiceBusyError("suggestion computations", self._queue_max, RETRY_AFTER_S)
+                        self._queue.append(flight)
+                        if shared:
+                            self._flights[study.id] = flight
+                        self._work.notify_all()
+        with self._work:
+            while not flight.done:
+                self._work.wait()
+        if flight.error is not None:
+            raise flight.error
+        return flight.result[:k]  # type: ignore[index]
+
+    def _joinable(self, study: StudyRow, k: int) -> _Flight | None:
+        """The study's shared computation for its version and at least k points (lock held)."""
+        flight = self._flights.get(study.id)
+        if flight is not None and flight.version == study.version and flight.k >= k and flight.error is None:
+            return flight
+        return None
+
+    def _run(self, flight: _Flight) -> None:
+        """Compute the flight here, cache its result if shared, wake who waits for it."""
+        try:
+            flight.result = flight.run()
+        except Exception as exc:  # handed to every waiter
+            flight.error = exc
+        with self._work:
+            flight.done = True
+            if flight.shared and flight.error is None:
+                # a slower computation for an older version does not replace a newer one
+                current = self._cache.get(flight.study_id)
+                if current is None or current[0] <= flight.version:
+                    self._cache[flight.study_id] = (flight.version, flight.result)
+            if self._flights.get(flight.study_id) is flight:
+                del self._flights[flight.study_id]
+            self._work.notify_all()
+
     def precompute(self, study_id: str) -> None:
-        """Compute and cache the suggestions the next ask will get."""
+        """Compute and cache the suggestions the next ask will get (here, in this thread)."""
         k = self._batch.get(study_id, 1)
         with self._session() as s:
             study, trials = self._read(s, study_id)
-            if study.state != "open" or self.get(study, k) is not None:
-                return
-            xs = suggest(study, trials, k)
-        with self._work:
-            # a slower computation for an older version does not replace a newer one
-            current = self._cache.get(study_id)
-            if current is None or current[0] <= study.version:
-                self._cache[study_id] = (study.version, xs)
-            self._work.notify_all()
+            with self._work:
+                if study.state != "open" or self._cached(study, k) is not None or self._joinable(study, k):
+                    return  # ready, or another computes it
+                flight = _Flight(study.id, study.version, k, lambda: suggest(study, trials, k), True)
+                self._flights[study.id] = flight
+            self._run(flight)
+        if flight.error is not None:
+            raise flight.error
 
     def wait_idle(self, timeout: float = 30.0) -> bool:
-        """True once no precomputation is queued (tests and benchmarks)."""
+        """True once no computation is queued or running (tests and benchmarks)."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            with self._work:
-                if not self._dirty and not self._running:
-                    return True
-            time.sleep(0.01)
-        return False
+        with self._work:
+            while self._queue or self._busy or self._flights:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._work.wait(left)
+        return True
 
-    def _precompute_next(self) -> None:
-        """Wait for a changed study (or :meth:`close`) and precompute its suggestions."""
+    def _work_next(self) -> None:
+        """One worker's step: wait for queued work (or :meth:`close`) and do it."""
         with self._work:
             # the stop flag is read under the lock that close's wake takes: no lost wake-up
-            while not self._dirty and not self._loop.stopping:
+            while not self._queue and not self._stopping:
                 self._work.wait()
-            if self._loop.stopping:
+            if self._stopping:
                 return
-            study_id = self._dirty.pop()
-            self._running.add(study_id)
+            task = self._queue.popleft()
+            self._busy += 1
+            if isinstance(task, str):
+                self._dirty.discard(task)
         try:
-            self.precompute(study_id)
+            if isinstance(task, str):
+                self.precompute(task)
+            else:
+                self._run(task)
         except Exception:
-            log.exception("precomputing the next suggestion of study %s failed", study_id)
+            study_id = task if isinstance(task, str) else task.study_id
+            log.exception("computing the next suggestion of study %s failed", study_id)
         finally:
             with self._work:
-                self._running.discard(study_id)
+                self._busy -= 1
+                idle = not self._queue and not self._busy
                 self._work.notify_all()
+            if idle:
+                _trim_heap()

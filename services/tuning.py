@@ -32,7 +32,7 @@ from sqlalchemy.orm.exc import StaleDataError
 
 from services.idempotency import create_once, request_hash
 from services.job_store import JobStore, as_utc
-from services.models import StudyRow, TrialRow, get_or_not_found, utcnow
+from services.models import StudyRow, TrialRow, get_or_not_found, next_seq, utcnow
 from services.suggestions import (
     ABANDONED,
     COMPLETED,
@@ -40,7 +40,6 @@ from services.suggestions import (
     PENDING,
     SuggestionCache,
     from_unit,
-    suggest,
     to_unit,
     turbo_settings,
 )
@@ -151,7 +150,7 @@ class TuningEngine:
                 idempotency_key=key,
                 request_hash=digest,
                 created_at=utcnow(),
-                seq=(s.scalar(select(func.max(StudyRow.seq))) or 0) + 1,
+                seq=next_seq(s, StudyRow),
                 n_trials=0,
                 n_told=0,
                 n_failed=0,
@@ -289,10 +288,10 @@ class TuningEngine:
                     raise StaleDataError(f"trial {t.number} of study {study_id} left pending in another process")
             new = [r for r in robots if r not in mine]
             if new:
-                # an expired lease changed the pending set the cached suggestion was made for
-                xs = None if expired else self.suggestions.get(study, len(new))
-                if xs is None:
-                    xs = suggest(study, self._all_trials(s, study_id), len(new))
+                # computed once per version on the bounded pool (an expired lease changed the
+                # pending set the version's suggestion was made for: computed for this ask alone)
+                trials = lambda: self._all_trials(s, study_id)  # noqa: E731
+                xs = self.suggestions.compute(study, trials, len(new), shared=not expired)
                 for j, (robot, x) in enumerate(zip(new, np.clip(np.asarray(xs, dtype=float), 0.0, 1.0), strict=True)):
                     mine[robot] = TrialRow(
                         study_id=study_id,

@@ -252,3 +252,20 @@ def test_turbo_settings_of_a_study_are_the_requests_and_steer_its_engine(client)
     assert client.post("/api/v1/studies", json={"system": "cartpole", "crashes": "ignore"}).status_code == 422
     above_default = client.post("/api/v1/studies", json={"system": "cartpole", "noise_min": 0.5})
     assert above_default.status_code == 422 and "noise_max" in above_default.text
+
+
+def test_pathwise_samples_are_reproducible_past_the_local_gp_and_with_the_constraint(monkeypatch):
+    import workers.turbo as turbo
+
+    monkeypatch.setattr(turbo, "MAX_GP_POINTS", 8)  # 14 observations: a local GP on the 8 nearest
+    rng = np.random.default_rng(0)
+    x = rng.uniform(size=(14, 2))
+    crashed = x[:, 0] > 0.5
+    y = np.where(crashed, -1.0, x[:, 0])
+    st = TurboSettings(length_init=1.6, n_init=0, crashes="constraint")
+    state = replay(list(y), 2, st)
+    args = (x, y, np.zeros((0, 2)), state, st, 5)
+    batch = turbo.turbo_suggest_batch(*args, 3, failed=crashed)
+    np.testing.assert_array_equal(turbo.turbo_suggest_batch(*args, 3, failed=crashed), batch)
+    np.testing.assert_array_equal(turbo.turbo_suggest_batch(*args, 1, failed=crashed), batch[:1])
+    assert len({tuple(p) for p in batch}) == 3 and np.all((batch >= 0) & (batch <= 1))

@@ -153,3 +153,21 @@ class ServiceUnavailableError(PaampcError):
         self.service = service
         self.url = url
         self.reason = reason
+
+
+class ServiceBusyError(PaampcError):
+    """The service has as much of some work queued as it takes: asked again after
+    ``retry_after_s`` it may have room (HTTP 503 with Retry-After).
+
+    Attributes:
+        what: the work that is queued (``"suggestion computations"``); limit: how many may
+        wait; retry_after_s: seconds to wait before asking again.
+    """
+
+    retryable = True
+
+    def __init__(self, what: str, limit: int, retry_after_s: int) -> None:
+        super().__init__(f"the service is busy: {limit} {what} are queued already; retry in {retry_after_s} s")
+        self.what = what
+        self.limit = limit
+        self.retry_after_s = retry_after_s
