@@ -1,4 +1,6 @@
 # paampc on a Ray cluster with PostgreSQL, from one image:
+#   bash deploy/build-image.sh              # where no registry answers (else compose builds it);
+#                                           # deploy/README.md#building-the-image
 #   cp deploy/env/paampc.env.example .env   # then set POSTGRES_PASSWORD in it
 #   docker compose up --scale ray-worker=4
 #   docker compose exec api paampc token create --scope admin   # PAAMPC_DATABASE_URL is set there
