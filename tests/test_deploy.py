@@ -148,7 +148,8 @@ def test_ray_cluster_launcher_config_parses():
 def test_image_installs_pinned_dependencies_before_the_code_and_runs_as_a_user():
     lines = [line for line in (ROOT / "deploy" / "Dockerfile").read_text().splitlines() if line.strip()]
     steps = [line.split()[0] for line in lines if not line.startswith(("#", " "))]
-    assert steps[0] == "FROM" and steps[-1] == "CMD"
+    # ARG BASE may precede the one FROM (deploy/build-image.sh passes a base bootstrapped here)
+    assert steps[: steps.index("FROM")] in ([], ["ARG"]) and steps.count("FROM") == 1 and steps[-1] == "CMD"
     first_code = next(i for i, line in enumerate(lines) if line.startswith("COPY workers"))
     deps = next(i for i, line in enumerate(lines) if "-r /tmp/requirements.txt" in line)
     assert deps < first_code, "dependencies are installed before the code is copied"
