@@ -171,9 +171,12 @@ def _measure_with(code: str | None, spec: str) -> dict:
     out = subprocess.run(
         [sys.executable, __file__, "--measure", spec], env=env, cwd=code or ROOT, capture_output=True, text=True
     )
-    if out.returncode:
+    lines = out.stdout.strip().splitlines()
+    if not lines or not lines[-1].startswith("{"):
         raise RuntimeError(f"{spec} on {code or 'this checkout'} failed:\n{out.stderr[-2000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    if out.returncode:  # measured, then died on the way out (a step still running at exit)
+        print(f"({spec} on {code or 'this checkout'} exited with {out.returncode} after measuring)", flush=True)
+    return json.loads(lines[-1])
 
 
 def _report(system_or_dim: str, n: int, r: dict, step_s: float | None) -> str:

@@ -139,7 +139,7 @@ def test_a_sobol_batch_is_consecutive_sobol_points(client):
         ({"q": 3, "robots": ["a", "b"]}, "robots", "q = 3 needs 3 robots, not 2"),
         ({"robots": ["a", "b", "a"]}, "robots", "named twice: a"),
         ({"robots": []}, "robots", "at least 1 item"),
-        ({"robots": [""]}, "robots.0", "at least 1 character"),
+        ({"robots": [""]}, "robots.0", "at least 1"),  # a character (the id's own rule) or an item
         ({"robots": [f"r{i}" for i in range(65)]}, "q", "less than or equal to 64"),
     ],
 )
