@@ -12,11 +12,7 @@ import pyarrow.compute as pc
 import pytest
 
 from services.dataset_store import Dataset
-from tests.helpers import ROOT, free_port, fresh_postgres_database, serve, wait_up
-
-# tests/test_system_plugins.py still imports ROOT and these three from here, under these names
-__all__ = ["ROOT", "_free_port", "_serve", "_wait_up"]
-_free_port, _serve, _wait_up = free_port, serve, wait_up
+from tests.helpers import free_port, fresh_postgres_database, serve, wait_up
 
 
 @pytest.mark.slow

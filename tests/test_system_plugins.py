@@ -19,9 +19,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.test_api_jobs import wait_for
-from tests.test_api_trainings import wait_training
-from tests.test_serve_restart import ROOT, _free_port, _serve, _wait_up
+from tests.helpers import ROOT, free_port, serve, wait_for, wait_training, wait_up
 from workers.errors import SystemRegistrationError
 from workers.systems import (
     BenchmarkSizes,
@@ -135,11 +133,11 @@ def test_the_outside_system_imports_only_the_plugin_api():
 
 @pytest.mark.slow
 def test_an_outside_system_goes_through_the_whole_pipeline(tmp_path):
-    port = _free_port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
-    proc = _serve(tmp_path, port, f"sqlite:///{tmp_path / 'jobs.db'}")
+    proc = serve(tmp_path, port, f"sqlite:///{tmp_path / 'jobs.db'}")
     try:
-        _wait_up(base, proc)
+        wait_up(base, proc)
         api = httpx.Client(base_url=base, timeout=30)
         systems = api.get("/api/v1/systems").json()
         names = [s["system"] for s in systems]
