@@ -9,7 +9,7 @@ from fastapi.testclient import TestClient
 from api.app import create_app
 from services.service import ServiceSettings, SynthesisService
 
-LISTS = ["/api/v1/jobs", "/api/v1/models", "/api/v1/studies", "/api/v1/trainings"]
+LISTS = ["/api/v1/campaigns", "/api/v1/jobs", "/api/v1/models", "/api/v1/studies", "/api/v1/trainings"]
 NESTED_LISTS = ["/api/v1/jobs/{job_id}/shards", "/api/v1/studies/{study_id}/trials"]
 """Lists below one record (its id in the path)."""
 ENVELOPE = {"items", "total", "limit", "offset"}
