@@ -38,7 +38,7 @@ from workers.campaign import (
     selection_score,
     targets_met,
 )
-from workers.errors import ConflictError
+from workers.errors import ConflictError, PaampcError
 from workers.job import JobSpec
 from workers.model_card import load_model_card
 from workers.systems import get_system
@@ -363,5 +363,5 @@ class CampaignRunner:
         return None
 
 
-class _CampaignFailed(Exception):
+class _CampaignFailed(PaampcError):
     """A step cannot go on (a job or every training failed): the campaign fails with the reason."""
