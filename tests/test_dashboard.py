@@ -262,8 +262,10 @@ def test_model_and_study_pages(server, browser):
 
 def test_campaign_pages_start_show_and_cancel_one(server, browser):
     base, service, admin = server
-    sign_in(browser, base, admin)
     browser.get(f"{base}/#/campaigns")
+    # signed in whatever ran before in this browser (the page keeps the token for the tab)
+    browser.execute_script("sessionStorage.setItem('paampc-token', arguments[0])", admin)
+    browser.refresh()
     form = wait_until(browser, lambda d: d.find_element(By.ID, "campaign-form"), 30, "the campaign form")
     Select(form.find_element(By.NAME, "system")).select_by_value("pointmass")
     rounds = form.find_element(By.NAME, "max_rounds")
