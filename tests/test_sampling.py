@@ -49,14 +49,14 @@ def test_runs_follow_the_plant_under_the_driving_input(mode):
 
 def test_policy_sampling_needs_a_model_of_the_same_system(tmp_path):
     with pytest.raises(InvalidInputError) as err:
-        JobSpec("cartpole", 4, 2, sampling="policy").validate()
+        JobSpec("cartpole", 4, shard_size=2, sampling="policy").validate()
     assert err.value.field == "policy_model"
     with pytest.raises(InvalidInputError, match="cannot read a model"):
-        JobSpec("cartpole", 4, 2, sampling="policy", policy_model=str(tmp_path)).validate()
+        JobSpec("cartpole", 4, shard_size=2, sampling="policy", policy_model=str(tmp_path)).validate()
     with pytest.raises(InvalidInputError, match="cartpole model, not wheelbot"):
-        JobSpec("wheelbot", 4, 2, sampling="policy", policy_model=str(CARTPOLE_MODEL)).validate()
+        JobSpec("wheelbot", 4, shard_size=2, sampling="policy", policy_model=str(CARTPOLE_MODEL)).validate()
     with pytest.raises(InvalidInputError, match="only with sampling policy or task"):
-        JobSpec("cartpole", 4, 2, policy_model=str(CARTPOLE_MODEL)).validate()
+        JobSpec("cartpole", 4, shard_size=2, policy_model=str(CARTPOLE_MODEL)).validate()
 
 
 def test_warm_started_runs_continue_each_solve_from_the_one_before():
