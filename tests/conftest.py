@@ -63,6 +63,21 @@ def database_url(request, tmp_path):
     return fresh_postgres_database(f"paampc_test_{os.getpid()}")
 
 
+@pytest.fixture
+def client(tmp_path, database_url):
+    """A scheduler-less service over each backend, through the app in process (a module's own
+    ``client`` fixture takes its place there)."""
+    from fastapi.testclient import TestClient
+
+    from api.app import create_app
+    from services.service import ServiceSettings, SynthesisService
+
+    service = SynthesisService(ServiceSettings(data_dir=tmp_path, database_url=database_url), start_scheduler=False)
+    with TestClient(create_app(service=service), base_url="http://127.0.0.1") as c:
+        yield c
+    service.close()
+
+
 @pytest.fixture(scope="session")
 def served(tmp_path_factory, ray_address) -> Iterator[str]:
     """The base URL of one `paampc serve` on PostgreSQL (no training runner, one shard at a time,

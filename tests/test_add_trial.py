@@ -7,18 +7,7 @@ from __future__ import annotations
 import pytest
 from fastapi.testclient import TestClient
 
-from api.app import create_app
-from services.service import ServiceSettings, SynthesisService
-
 PARAMETERS = [{"name": "M", "lower": 0.3, "upper": 0.7, "initial": 0.5}, {"name": "m_add", "lower": 0.0, "upper": 0.2}]
-
-
-@pytest.fixture
-def client(tmp_path, database_url):
-    service = SynthesisService(ServiceSettings(data_dir=tmp_path, database_url=database_url), start_scheduler=False)
-    with TestClient(create_app(service=service), base_url="http://127.0.0.1") as c:
-        yield c
-    service.close()
 
 
 def _study(client: TestClient) -> str:

@@ -24,14 +24,6 @@ from tests.helpers import ROOT, free_port, wait_up
 PARAMETERS = [{"name": "M", "lower": 0.3, "upper": 0.7, "initial": 0.5}, {"name": "m_add", "lower": 0.0, "upper": 0.2}]
 
 
-@pytest.fixture
-def client(tmp_path, database_url):
-    service = SynthesisService(ServiceSettings(data_dir=tmp_path, database_url=database_url), start_scheduler=False)
-    with TestClient(create_app(service=service), base_url="http://127.0.0.1") as c:
-        yield c
-    service.close()
-
-
 def _study(client: TestClient, **over) -> str:
     res = client.post("/api/v1/studies", json={"system": "cartpole", "seed": 3, "parameters": PARAMETERS, **over})
     assert res.status_code == 201, res.text
