@@ -6,6 +6,10 @@ slacks, and, with collocation of degree d, the interior stage states of every in
 block row-major by node). With Radau points the last stage sits at the end of the interval, so
 it is the next node state X_{k+1} itself and only d − 1 stages per interval are extra variables.
 The RK4 discretisation has no Z block. Parameter vector p = [x0 (nx) | θ (n_theta)].
+
+This layout is the one every solution is stored and differentiated in. A structure-exploiting
+solver (``OcpSettings.solver`` fatrop) solves the same NLP in stage order (:class:`StagewiseNlp`,
+lifted with collocation), and its solution is mapped back to this layout.
 """
 
 from __future__ import annotations
@@ -200,48 +204,20 @@ class ParametricOcp:
         x = ca.reshape(w[lay.x_slice], sys.nx, n + 1)
         u = ca.reshape(w[lay.u_slice], sys.nu, n)
         s = ca.reshape(w[lay.s_slice], lay.n_soft, n) if lay.n_soft else None
-        x0, th = p[: sys.nx], p[sys.nx :]
-
-        g = [x[:, 0] - x0]
-        if st.integrator == "collocation":
-            res = collocation_residual(sys, st.dt, int(st.collocation_degree))
-            z = ca.reshape(w[lay.c_slice], sys.nx, n * lay.n_stages)
-            for k in range(n):
-                stages = ca.horzcat(z[:, k * lay.n_stages : (k + 1) * lay.n_stages], x[:, k + 1])
-                g.append(res(x[:, k], stages, u[:, k], th))
-            n_dyn = n * (lay.n_stages + 1) * sys.nx
-        else:
-            x_next = self.step.map(n)(x[:, :n], u, ca.repmat(th, 1, n))
-            g.append(ca.vec(x[:, 1:] - x_next))
-            n_dyn = n * sys.nx
-        lbg = [np.zeros(sys.nx), np.zeros(n_dyn)]
-        ubg = [np.zeros(sys.nx), np.zeros(n_dyn)]
-        cost = 0
-        for k in range(n):
-            cost += sys.stage_cost(x[:, k], u[:, k])
-        cost += sys.terminal_cost(x[:, n])
-        for j, lim in enumerate(sys.soft_limits):
-            # |x_i,k| ≤ L + s_k at nodes 1..N (node 0 is fixed by p)
-            xi = x[lim.state_index, 1:].T
-            sj = s[j, :].T
-            g += [xi - sj, -xi - sj]
-            lbg += [np.full(n, -np.inf)] * 2
-            limits = np.full(n, lim.limit)
-            if lim.terminal_limit is not None:
-                limits[-1] = lim.terminal_limit
-            ubg += [limits] * 2
-            cost += st.slack_l1 * ca.sum1(sj) + st.slack_l2 * ca.sumsqr(sj)
-
-        if st.bound_residual:
-            # linear rows u_k + K x_k = r_k, one per node 0..N−1 (node 0: x_0 = p fixes u_fb)
-            gain, limit = residual_band(sys)
-            g.append(ca.vec(u + ca.mtimes(gain, x[:, :n])))
-            lbg.append(np.tile(-limit, n))
-            ubg.append(np.tile(limit, n))
+        z = ca.reshape(w[lay.c_slice], sys.nx, n * lay.n_stages) if lay.n_stages else None
+        rows = self._constraint_rows(x, u, s, z, x[:, 1:], p)
+        # the original order: initial state | dynamics of every interval | per soft limit, its
+        # upper rows of nodes 1..N then its lower rows | the residual band of nodes 0..N−1
+        order = [("init", 0)] + [("dyn", k) for k in range(n)]
+        order += [("soft", j, sign, k) for j in range(lay.n_soft) for sign in (1, -1) for k in range(1, n + 1)]
+        order += [("band", k) for k in range(n) if ("band", k) in rows]
+        g, lbg, ubg = (ca.vertcat(*[rows[key][0] for key in order]), *self._bounds_of(rows, order))
+        self.row_keys = order
+        """The constraint group of each block of g, in g's order (see :meth:`_constraint_rows`)."""
 
         self.w_sym, self.p_sym = w, p
-        self.f_expr, self.g_expr = cost, ca.vertcat(*g)
-        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        self.f_expr, self.g_expr = self._cost(x, u, s), g
+        self.lbg, self.ubg = lbg, ubg
         lbw = np.full(lay.n_w, -np.inf)
         ubw = np.full(lay.n_w, np.inf)
         lbw[lay.u_slice] = np.tile(sys.u_min, n)
@@ -249,6 +225,69 @@ class ParametricOcp:
         lbw[lay.s_slice] = 0.0
         self.lbw, self.ubw = lbw, ubw
         self.n_g = self.g_expr.shape[0]
+
+    def _cost(self, x: ca.SX, u: ca.SX, s: ca.SX | None) -> ca.SX:
+        """The objective: stage costs, terminal cost, the slacks' L1 and L2 penalties."""
+        sys, st = self.system, self.settings
+        n = st.horizon
+        cost = 0
+        for k in range(n):
+            cost += sys.stage_cost(x[:, k], u[:, k])
+        cost += sys.terminal_cost(x[:, n])
+        for j in range(self.layout.n_soft):
+            cost += st.slack_l1 * ca.sum1(s[j, :].T) + st.slack_l2 * ca.sumsqr(s[j, :])
+        return cost
+
+    def _constraint_rows(
+        self, x: ca.SX, u: ca.SX, s: ca.SX | None, z: ca.SX | None, ends: ca.SX, p: ca.SX
+    ) -> dict[tuple, tuple[ca.SX, np.ndarray, np.ndarray]]:
+        """Every constraint block {key: (expr, lower, upper)} from the decision blocks x (nx, N+1),
+        u (nu, N), s (n_soft, N), z (nx, N·n_stages) and ``ends`` (nx, N), the state at the end of
+        each interval as the collocation equations see it (x_{k+1} itself, or its lifted copy e_k).
+
+        Keys: ("init", 0) x_0 − x0 = 0; ("dyn", k) interval k's dynamics (RK4: x_{k+1} − F(x_k,
+        u_k); collocation: its d·nx equations); ("soft", j, ±1, k) ±x_i,k − s_{k−1} ≤ limit of soft
+        limit j at node k = 1..N; ("band", k) u_k + K x_k within the residual band."""
+        sys, st, lay = self.system, self.settings, self.layout
+        n, nx = st.horizon, sys.nx
+        x0, th = p[:nx], p[nx:]
+        zero = np.zeros(nx)
+        rows: dict[tuple, tuple[ca.SX, np.ndarray, np.ndarray]] = {("init", 0): (x[:, 0] - x0, zero, zero)}
+        if st.integrator == "collocation":
+            res = collocation_residual(sys, st.dt, int(st.collocation_degree))
+            m = lay.n_stages
+            for k in range(n):
+                stages = ca.horzcat(z[:, k * m : (k + 1) * m], ends[:, k]) if m else ends[:, k]
+                eq = np.zeros((m + 1) * nx)
+                rows[("dyn", k)] = (res(x[:, k], stages, u[:, k], th), eq, eq)
+        else:
+            x_next = self.step.map(n)(x[:, :n], u, ca.repmat(th, 1, n))
+            for k in range(n):
+                rows[("dyn", k)] = (x[:, k + 1] - x_next[:, k], zero, zero)
+        for j, lim in enumerate(sys.soft_limits):
+            for k in range(1, n + 1):
+                limit = lim.terminal_limit if (k == n and lim.terminal_limit is not None) else lim.limit
+                xi, sj = x[lim.state_index, k], s[j, k - 1]
+                for sign in (1, -1):
+                    rows[("soft", j, sign, k)] = (sign * xi - sj, np.array([-np.inf]), np.array([limit]))
+        if st.bound_residual:
+            # linear rows u_k + K x_k = r_k, one per node 0..N−1 (node 0: x_0 = p fixes u_fb)
+            gain, limit = residual_band(sys)
+            for k in range(n):
+                rows[("band", k)] = (u[:, k] + ca.mtimes(gain, x[:, k]), -limit, limit)
+        return rows
+
+    @staticmethod
+    def _bounds_of(rows: dict, order: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            np.concatenate([np.ravel(rows[key][1]) for key in order]),
+            np.concatenate([np.ravel(rows[key][2]) for key in order]),
+        )
+
+    @cached_property
+    def stagewise(self) -> StagewiseNlp:
+        """The same NLP in stage order for a structure-exploiting solver (FATROP)."""
+        return StagewiseNlp(self)
 
     def _ipopt_options(self, warm: bool) -> dict[str, object]:
         opts: dict[str, object] = {
@@ -279,13 +318,44 @@ class ParametricOcp:
 
     @cached_property
     def solver(self) -> ca.Function:
-        """IPOPT from a cold start (used for the multi-start)."""
+        """IPOPT from a cold start (the multi-start's with ``solver`` ipopt, the fallback with fatrop)."""
         return ca.nlpsol("ocp", "ipopt", self._nlp(), self._ipopt_options(warm=False))
 
     @cached_property
     def warm_solver(self) -> ca.Function:
         """IPOPT warm-started from a primal-dual point (finite-difference re-solves, closed loop)."""
         return ca.nlpsol("ocp_warm", "ipopt", self._nlp(), self._ipopt_options(warm=True))
+
+    def _fatrop_options(self, warm: bool) -> dict[str, object]:
+        st = self.settings
+        fatrop: dict[str, object] = {
+            "tol": st.ipopt_tol,
+            "max_iter": st.max_iter,
+            "print_level": 0,
+            # no early exit at FATROP's looser acceptable level: the active set must be clear
+            "acceptable_iter": st.max_iter + 1,
+        }
+        if warm:
+            # CasADi hands FATROP the primal start only; with its default barrier and bound push
+            # a warm start moves far off it (issue 27: 33–41 % success, with these 100 %)
+            fatrop.update({"mu_init": 1e-6, "bound_push": 1e-9, "bound_frac": 1e-9})
+        return {
+            "structure_detection": "auto",
+            "equality": self.stagewise.equality,
+            "fatrop": fatrop,
+            "print_time": False,
+            "error_on_fail": False,
+        }
+
+    @cached_property
+    def fatrop_solver(self) -> ca.Function:
+        """FATROP on :attr:`stagewise` from a cold primal start."""
+        return ca.nlpsol("ocp_fatrop", "fatrop", self.stagewise.nlp(), self._fatrop_options(warm=False))
+
+    @cached_property
+    def fatrop_warm_solver(self) -> ca.Function:
+        """FATROP on :attr:`stagewise` warm-started from a primal point (small barrier and bound push)."""
+        return ca.nlpsol("ocp_fatrop_warm", "fatrop", self.stagewise.nlp(), self._fatrop_options(warm=True))
 
     @cached_property
     def derivatives(self) -> ca.Function:
@@ -344,3 +414,129 @@ class ParametricOcp:
 
     def parameter_vector(self, x0: np.ndarray, theta: np.ndarray) -> np.ndarray:
         return np.concatenate([np.asarray(x0, dtype=float), np.asarray(theta, dtype=float)])
+
+
+class StagewiseNlp:
+    """The OCP's NLP with its variables and constraints in stage order, the form a
+    structure-exploiting OCP solver (FATROP, ``structure_detection`` auto) accepts, and the maps
+    between it and :class:`ParametricOcp`'s layout.
+
+    Stage k = (x_k, u_k, s_{k−1}, z_k, e_k): the node state, then the stage's "controls": the
+    input, the slacks of node k (k ≥ 1), the interior collocation stages of interval k and, with
+    collocation, e_k, a copy of the interval's last Radau point. The Radau equations read the end
+    of the interval as e_k and the dynamics of stage k close the gap, x_{k+1} − e_k = 0 (the
+    solver needs every stage's coupling to the next in that explicit form; the wheelbot: 1,450
+    → 2,050 variables). RK4 needs no lift: its dynamics are x_{k+1} − F(x_k, u_k). The
+    constraints of stage k are [dynamics_k; path_k], path_k = [the collocation equations of
+    interval k; x_0 − x0 at stage 0; node k's soft limits; its residual band].
+
+    At a KKT point e_k = x_{k+1}, and the multipliers of the Radau equations and of every other
+    row are those of the same rows of the original NLP (the gap rows' multipliers are the Radau
+    rows' derivative w.r.t. e_k, which the original folds into x_{k+1}'s stationarity): dropping
+    e_k and the gap rows maps a stage-order primal-dual solution onto the original layout
+    exactly, and the sensitivities are computed from that (:mod:`workers.sensitivity`),
+    whichever solver found it.
+    """
+
+    def __init__(self, ocp: ParametricOcp) -> None:
+        self.ocp = ocp
+        sys, st, lay = ocp.system, ocp.settings, ocp.layout
+        n, nx, nu, ns, m = st.horizon, sys.nx, sys.nu, lay.n_soft, lay.n_stages
+        self.lifted = st.integrator == "collocation"
+        w_pos = np.zeros(lay.n_w, dtype=int)
+        e_pos = np.zeros((n, nx), dtype=int)
+        stage_sizes = []
+        pos = 0
+
+        def take(start: int, count: int) -> None:
+            nonlocal pos
+            w_pos[start : start + count] = np.arange(pos, pos + count)
+            pos += count
+
+        for k in range(n + 1):
+            first = pos
+            take(lay.x_slice.start + k * nx, nx)
+            if k < n:
+                take(lay.u_slice.start + k * nu, nu)
+            if k >= 1 and ns:
+                take(lay.s_slice.start + (k - 1) * ns, ns)
+            if k < n and m:
+                take(lay.c_slice.start + k * m * nx, m * nx)
+            if k < n and self.lifted:
+                e_pos[k] = np.arange(pos, pos + nx)
+                pos += nx
+            stage_sizes.append(pos - first)
+        self.n_w = pos
+        self.w_pos = w_pos
+        """Position in the stage-order vector of each entry of the original w."""
+        self.e_pos = e_pos.ravel() if self.lifted else np.zeros(0, dtype=int)
+        """Positions of the lifted copies e_k (N·nx, node-major; empty without collocation)."""
+        self.stage_sizes = stage_sizes
+
+        ws = ca.SX.sym("ws", self.n_w)
+        view = ws[w_pos.tolist()]
+        x = ca.reshape(view[lay.x_slice], nx, n + 1)
+        u = ca.reshape(view[lay.u_slice], nu, n)
+        s = ca.reshape(view[lay.s_slice], ns, n) if ns else None
+        z = ca.reshape(view[lay.c_slice], nx, n * m) if m else None
+        e = ca.reshape(ws[self.e_pos.tolist()], nx, n) if self.lifted else None
+        p = ocp.p_sym
+        rows = ocp._constraint_rows(x, u, s, z, e if self.lifted else x[:, 1:], p)
+        if self.lifted:
+            zero = np.zeros(nx)
+            for k in range(n):
+                rows[("lift", k)] = (x[:, k + 1] - e[:, k], zero, zero)
+        order: list[tuple] = []
+        for k in range(n + 1):
+            if k < n:
+                order.append(("lift", k) if self.lifted else ("dyn", k))
+                if self.lifted:
+                    order.append(("dyn", k))
+            if k == 0:
+                order.append(("init", 0))
+            order += [("soft", j, sign, k) for j in range(ns) for sign in (1, -1) if k >= 1]
+            if ("band", k) in rows:
+                order.append(("band", k))
+        offsets, at = {}, 0
+        for key in order:
+            offsets[key] = at
+            at += rows[key][0].shape[0]
+        g_pos = [np.arange(offsets[key], offsets[key] + rows[key][0].shape[0]) for key in ocp.row_keys]
+        self.g_pos = np.concatenate(g_pos)
+        """Row of the stage-order g of each row of the original g."""
+        self.w_sym = ws
+        self.g_expr = ca.vertcat(*[rows[key][0] for key in order])
+        self.f_expr = ocp._cost(x, u, s)
+        self.lbg, self.ubg = ocp._bounds_of(rows, order)
+        self.n_g = self.g_expr.shape[0]
+
+    @property
+    def equality(self) -> list[bool]:
+        """Which rows of the stage-order g are equalities (FATROP's ``equality`` option)."""
+        return (self.lbg == self.ubg).tolist()
+
+    def nlp(self) -> dict[str, ca.SX]:
+        return {"x": self.w_sym, "p": self.ocp.p_sym, "f": self.f_expr, "g": self.g_expr}
+
+    def to_stage(self, w: np.ndarray) -> np.ndarray:
+        """A primal point of the original layout in stage order (e_k = x_{k+1})."""
+        w = np.asarray(w, dtype=float).ravel()
+        ws = np.zeros(self.n_w)
+        ws[self.w_pos] = w
+        if self.lifted:
+            ws[self.e_pos] = w[self.ocp.layout.x_slice][self.ocp.system.nx :]
+        return ws
+
+    def bounds(self) -> dict[str, np.ndarray]:
+        """lbx, ubx, lbg, ubg in stage order from the OCP's current bounds (the copies e_k are free,
+        the gap rows equalities)."""
+        lbx, ubx = np.full(self.n_w, -np.inf), np.full(self.n_w, np.inf)
+        lbx[self.w_pos], ubx[self.w_pos] = self.ocp.lbw, self.ocp.ubw
+        lbg, ubg = self.lbg.copy(), self.ubg.copy()
+        lbg[self.g_pos], ubg[self.g_pos] = self.ocp.lbg, self.ocp.ubg
+        return {"lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
+
+    def from_stage(self, ws: np.ndarray, lam_g: np.ndarray, lam_x: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(w, lam_g, lam_x) in the original layout from a stage-order primal-dual point."""
+        ws, lam_g, lam_x = (np.asarray(a, dtype=float).ravel() for a in (ws, lam_g, lam_x))
+        return ws[self.w_pos], lam_g[self.g_pos], lam_x[self.w_pos]

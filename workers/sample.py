@@ -70,6 +70,9 @@ class SampleResult:
     multistart_cost: float | None = None
     """On a checked continued sample: the cost the full multi-start reaches from the same state,
     to count how often the continuation ends in a worse local optimum."""
+    solver: str = "ipopt"
+    """The NLP solver that found the kept solution (``ipopt`` or ``fatrop``; ``ipopt`` where the
+    OCP's solver is fatrop and IPOPT's fallback found it)."""
 
     @property
     def fd_agrees(self) -> bool:
@@ -103,7 +106,8 @@ def solve_sample(
     try:
         sol = solve_ocp(ocp, x0, theta, seed=seed)
     except Exception as exc:  # any solver crash is a per-sample status, not a shard failure
-        return SampleResult(x0, SampleStatus.FAILED, "exception", error=f"{type(exc).__name__}: {exc}")
+        error = f"{type(exc).__name__}: {exc}"
+        return SampleResult(x0, SampleStatus.FAILED, "exception", error=error, solver=ocp.settings.solver)
     return label_solution(ocp, sol, check_fd)
 
 
@@ -124,7 +128,8 @@ def solve_sample_continued(
         if not continued:
             sol = solve_ocp(ocp, x0, theta, seed=seed)
     except Exception as exc:  # any solver crash is a per-sample status, not a shard failure
-        return SampleResult(x0, SampleStatus.FAILED, "exception", error=f"{type(exc).__name__}: {exc}"), None
+        error = f"{type(exc).__name__}: {exc}"
+        return SampleResult(x0, SampleStatus.FAILED, "exception", error=error, solver=ocp.settings.solver), None
     sample = label_solution(ocp, sol, check_fd)  # type: ignore[arg-type]
     sample.continued = continued
     if check_fd:
@@ -148,7 +153,9 @@ def label_solution(ocp: ParametricOcp, sol: OcpSolution, check_fd: bool = False)
     if not sol.converged:
         statuses = {r.return_status for r in sol.starts}
         status = SampleStatus.INFEASIBLE if statuses == {"Infeasible_Problem_Detected"} else SampleStatus.FAILED
-        return SampleResult(x0, status, sol.return_status, sol.iterations, sol.starts_used, sol.solve_time_s)
+        return SampleResult(
+            x0, status, sol.return_status, sol.iterations, sol.starts_used, sol.solve_time_s, solver=sol.solver
+        )
     t0 = time.perf_counter()
     sens = compute_sensitivities(ocp, sol)
     sens_time = time.perf_counter() - t0
@@ -173,6 +180,7 @@ def label_solution(ocp: ParametricOcp, sol: OcpSolution, check_fd: bool = False)
         x_opt=xs.copy(),
         du_dtheta=sens.du_dtheta if sens.regular else None,
         du0_dx0=sens.du_dx0[0].copy() if sens.regular else None,
+        solver=sol.solver,
     )
     if check_fd and result.du_dtheta is not None:
         result.fd_checked = True

@@ -27,11 +27,12 @@ from workers.sample import SampleResult, SampleStatus, sample_rng, solve_sample_
 from workers.systems import get_system
 from workers.task_sampling import task_samples
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Version of the sample-row layout below; stored in the schema metadata. 2 added the flat
 first-step columns (u0, du0_dtheta, du0_dx0) and ``fd_x0_max_rel_error``; readers derive u0 and
 du0_dtheta of version-1 datasets from the first step of u_opt and du_dtheta. 3 added
-``continued`` and ``multistart_cost`` (task sampling's continued solves and their check)."""
+``continued`` and ``multistart_cost`` (task sampling's continued solves and their check). 4 added
+``solver``, the NLP solver that found each row's solution (IPOPT in every older dataset)."""
 
 
 @dataclass
@@ -92,6 +93,7 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         pa.field("cost", f64),
         pa.field("status", pa.string(), nullable=False),
         pa.field("ipopt_status", pa.string(), nullable=False),
+        pa.field("solver", pa.string(), nullable=False),
         pa.field("iterations", pa.int32(), nullable=False),
         pa.field("starts_used", pa.int32(), nullable=False),
         pa.field("solve_time_s", f64, nullable=False),
@@ -116,6 +118,7 @@ def arrow_schema(ocp: ParametricOcp, spec: ShardSpec) -> pa.Schema:
         "dt": ocp.settings.dt,
         "horizon": n,
         "solver_options": ocp.settings.as_dict(),
+        "solver": ocp.settings.solver,
         "region": {"lower": list(region.lower), "upper": list(region.upper)},
         "sampling": {
             "mode": job.sampling,

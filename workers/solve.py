@@ -1,4 +1,9 @@
-"""Multi-start solution of the parametric OCP with IPOPT."""
+"""Multi-start solution of the parametric OCP with IPOPT or FATROP (``OcpSettings.solver``).
+
+Every NLP call goes through :func:`call_nlp`: with ``solver`` fatrop it solves the stage-order
+NLP (:class:`workers.ocp.StagewiseNlp`) and maps the primal-dual solution back to the OCP's
+layout; where FATROP does not converge, IPOPT solves the same call from the same start (the
+fallback), and the result names the solver that found it."""
 
 from __future__ import annotations
 
@@ -10,8 +15,10 @@ import numpy as np
 from workers.ocp import ParametricOcp
 
 SUCCESS_STATUSES = frozenset({"Solve_Succeeded"})
-"""IPOPT return statuses accepted as a converged local optimum (``Solved_To_Acceptable_Level``
-is not: its loose tolerance would corrupt the active set the sensitivities are read from)."""
+"""Return statuses accepted as a converged local optimum (``Solved_To_Acceptable_Level``
+is not: its loose tolerance would corrupt the active set the sensitivities are read from). A
+FATROP success is recorded as ``Solve_Succeeded`` too, a FATROP failure as ``fatrop_`` and its
+return flag."""
 
 
 @dataclass
@@ -23,6 +30,10 @@ class StartRecord:
     iterations: int
     cost: float
     solve_time_s: float
+    solver: str = "ipopt"
+    """The solver of the start's last NLP call (ipopt after a FATROP fallback)."""
+    fallbacks: int = 0
+    """NLP calls of the start in which FATROP failed and IPOPT solved instead."""
 
 
 @dataclass
@@ -45,10 +56,38 @@ class OcpSolution:
     """Wall time of all starts together [s]."""
     starts_used: int
     starts: list[StartRecord] = field(default_factory=list)
+    solver: str = "ipopt"
+    """The solver that found this solution (``ipopt`` where ``fatrop`` fell back)."""
 
     @property
     def converged(self) -> bool:
         return self.return_status in SUCCESS_STATUSES
+
+    @property
+    def fallbacks(self) -> int:
+        """NLP calls of all starts in which FATROP failed and IPOPT solved instead."""
+        return sum(r.fallbacks for r in self.starts)
+
+
+@dataclass
+class NlpResult:
+    """One NLP call's primal-dual solution in the OCP's layout, and how it was found."""
+
+    w: np.ndarray
+    lam_g: np.ndarray
+    lam_x: np.ndarray
+    cost: float
+    status: str
+    iterations: int
+    time_s: float
+    solver: str
+    fallbacks: int = 0
+    stats: dict = field(default_factory=dict)
+    """The last solver's own statistics (timers, counts)."""
+
+    @property
+    def converged(self) -> bool:
+        return self.status in SUCCESS_STATUSES
 
 
 def call_solver(solver, ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam_g0=None, lam_x0=None):
@@ -64,23 +103,79 @@ def call_solver(solver, ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam_g
     return out, stats, elapsed
 
 
-def solve_along(ocp: ParametricOcp, x0: np.ndarray, path: list[np.ndarray], w0: np.ndarray):
+def _ipopt(ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam=None, warm: bool = False) -> NlpResult:
+    solver = ocp.warm_solver if warm else ocp.solver
+    out, stats, elapsed = call_solver(solver, ocp, p, w0, *(lam if lam is not None else (None, None)))
+    return NlpResult(
+        np.asarray(out["x"]).ravel(),
+        np.asarray(out["lam_g"]).ravel(),
+        np.asarray(out["lam_x"]).ravel(),
+        float(out["f"]),
+        str(stats.get("return_status", "unknown")),
+        int(stats.get("iter_count", -1)),
+        elapsed,
+        "ipopt",
+        stats=stats,
+    )
+
+
+def _fatrop(ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, warm: bool = False) -> NlpResult:
+    """One FATROP call on the stage-order NLP (a primal start only: CasADi passes FATROP no
+    multipliers), its solution mapped back to the OCP's layout."""
+    nlp = ocp.stagewise
+    solver = ocp.fatrop_warm_solver if warm else ocp.fatrop_solver
+    t0 = time.perf_counter()
+    out = solver(x0=nlp.to_stage(w0), p=p, **nlp.bounds())
+    elapsed = time.perf_counter() - t0
+    stats = solver.stats()
+    w, lam_g, lam_x = nlp.from_stage(out["x"], out["lam_g"], out["lam_x"])
+    cost = float(out["f"])
+    ok = bool(stats.get("success")) and np.isfinite(cost) and np.all(np.isfinite(w))
+    flag = stats.get("fatrop", {}).get("return_flag", stats.get("return_status"))
+    status = "Solve_Succeeded" if ok else f"fatrop_{flag}"
+    return NlpResult(w, lam_g, lam_x, cost, status, int(stats.get("iter_count", -1)), elapsed, "fatrop", stats=stats)
+
+
+def call_nlp(
+    ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam=None, warm: bool = False, fallback: bool = True
+) -> NlpResult:
+    """One NLP call at p from the primal start w0 (and, warm, the multipliers lam = (lam_g,
+    lam_x), which IPOPT uses) with the OCP's solver; a FATROP call that fails is repeated by IPOPT
+    from the same start (unless ``fallback`` is False: bench/solvers.py), its iterations and time
+    added to the result."""
+    if ocp.settings.solver == "fatrop":
+        try:
+            first = _fatrop(ocp, p, w0, warm)
+        except RuntimeError as exc:  # a structure FATROP rejects, an evaluation error
+            zeros_g, zeros_w = np.zeros(ocp.n_g), np.zeros(ocp.layout.n_w)
+            first = NlpResult(w0, zeros_g, zeros_w, float("nan"), f"fatrop_{exc}"[:80], 0, 0.0, "fatrop")
+        if first.converged or not fallback:
+            return first
+        fallback = _ipopt(ocp, p, w0, lam, warm)
+        fallback.iterations += max(first.iterations, 0)
+        fallback.time_s += first.time_s
+        fallback.fallbacks = 1
+        return fallback
+    return _ipopt(ocp, p, w0, lam, warm)
+
+
+def solve_along(
+    ocp: ParametricOcp, x0: np.ndarray, path: list[np.ndarray], w0: np.ndarray, fallback: bool = True
+) -> NlpResult:
     """Cold solve at path[0] from the primal start w0, then warm-started solves along the rest
     of the path (a homotopy whose last θ is the one wanted); stops at the first failure.
 
-    Returns (outputs, stats, iterations of all solves, wall time [s]) of the last solve made.
-    """
-    out, stats, elapsed = call_solver(ocp.solver, ocp, ocp.parameter_vector(x0, path[0]), w0)
-    iterations = int(stats.get("iter_count", -1))
+    Returns the last solve made, with the iterations, time and fallbacks of all of them."""
+    res = call_nlp(ocp, ocp.parameter_vector(x0, path[0]), w0, fallback=fallback)
+    iterations, elapsed, fallbacks = res.iterations, res.time_s, res.fallbacks
     for theta_k in path[1:]:
-        if stats.get("return_status") not in SUCCESS_STATUSES:
+        if not res.converged:
             break
-        lam_g, lam_x = np.asarray(out["lam_g"]).ravel(), np.asarray(out["lam_x"]).ravel()
-        w_k = np.asarray(out["x"]).ravel()
-        out, stats, dt_k = call_solver(ocp.warm_solver, ocp, ocp.parameter_vector(x0, theta_k), w_k, lam_g, lam_x)
-        iterations += int(stats.get("iter_count", -1))
-        elapsed += dt_k
-    return out, stats, iterations, elapsed
+        lam = (res.lam_g, res.lam_x)
+        res = call_nlp(ocp, ocp.parameter_vector(x0, theta_k), res.w, lam, warm=True, fallback=fallback)
+        iterations, elapsed, fallbacks = iterations + res.iterations, elapsed + res.time_s, fallbacks + res.fallbacks
+    res.iterations, res.time_s, res.fallbacks = iterations, elapsed, fallbacks
+    return res
 
 
 def solve_ocp(
@@ -105,39 +200,38 @@ def solve_ocp(
         np.asarray(x0), rng, max_starts, lambda x, u: np.asarray(ocp.step(x, u, nominal)).ravel()
     )
     records: list[StartRecord] = []
-    best = None
+    best: NlpResult | None = None
+    last: NlpResult | None = None
     t_all = time.perf_counter()
     path = ocp.system.homotopy(theta)
     for i, (u_guess, x_guess) in enumerate(guesses):
         w0 = ocp.initial_point(x0, u_guess, path[0], x_guess)
-        out, stats, iterations, elapsed = solve_along(ocp, x0, path, w0)
-        status = str(stats.get("return_status", "unknown"))
-        cost = float(out["f"])
-        records.append(StartRecord(i, status, iterations, cost, elapsed))
-        if status in SUCCESS_STATUSES and np.isfinite(cost) and (best is None or cost < best[0]):
-            best = (cost, out, stats, status)
+        last = solve_along(ocp, x0, path, w0)
+        record = StartRecord(i, last.status, last.iterations, last.cost, last.time_s, last.solver, last.fallbacks)
+        records.append(record)
+        if last.converged and np.isfinite(last.cost) and (best is None or last.cost < best.cost):
+            best = last
         if best is not None:
             ok_costs = [r.cost for r in records if r.return_status in SUCCESS_STATUSES]
-            agreeing = sum(abs(c - best[0]) <= st.agree_tol * max(1.0, abs(best[0])) for c in ok_costs)
+            agreeing = sum(abs(c - best.cost) <= st.agree_tol * max(1.0, abs(best.cost)) for c in ok_costs)
             if agreeing >= st.min_agreeing:
                 break
     total = time.perf_counter() - t_all
     # without a converged start keep the last start's point, so the failure can be inspected
-    cost, out, status = (
-        (best[0], best[1], best[3]) if best is not None else (records[-1].cost, out, records[-1].return_status)
-    )
+    kept = best if best is not None else last
     return OcpSolution(
         np.asarray(x0, float),
         np.asarray(theta, float),
-        np.asarray(out["x"]).ravel(),
-        np.asarray(out["lam_g"]).ravel(),
-        np.asarray(out["lam_x"]).ravel(),
-        cost,
-        status,
+        kept.w,  # type: ignore[union-attr]
+        kept.lam_g,  # type: ignore[union-attr]
+        kept.lam_x,  # type: ignore[union-attr]
+        kept.cost,  # type: ignore[union-attr]
+        kept.status,  # type: ignore[union-attr]
         sum(r.iterations for r in records),
         total,
         len(records),
         records,
+        kept.solver,  # type: ignore[union-attr]
     )
 
 
@@ -187,42 +281,40 @@ def solve_continued(ocp: ParametricOcp, x0: np.ndarray, theta: np.ndarray, previ
     p = ocp.parameter_vector(x0, theta)
     # primal-dual first: on a turn of a mismatched plant it takes ~17 IPOPT iterations where the
     # primal start alone takes ~70 (0.2 against 1.6 s per step on the wheelbot)
-    out, stats, elapsed = call_solver(ocp.warm_solver, ocp, p, w0, *shifted_multipliers(ocp, previous))
-    iterations = int(stats.get("iter_count", -1))
-    if stats.get("return_status") not in SUCCESS_STATUSES:
-        out, stats, dt_cold = call_solver(ocp.solver, ocp, p, w0)
-        iterations, elapsed = iterations + int(stats.get("iter_count", -1)), elapsed + dt_cold
+    res = call_nlp(ocp, p, w0, shifted_multipliers(ocp, previous), warm=True)
+    iterations, elapsed, fallbacks = res.iterations, res.time_s, res.fallbacks
+    if not res.converged:
+        res = call_nlp(ocp, p, w0)
+        iterations, elapsed, fallbacks = iterations + res.iterations, elapsed + res.time_s, fallbacks + res.fallbacks
     path = ocp.system.homotopy(theta)
-    if stats.get("return_status") not in SUCCESS_STATUSES and len(path) > 1:
-        out, stats, more, dt_path = solve_along(ocp, x0, path, w0)
-        iterations, elapsed = iterations + more, elapsed + dt_path
-    return _one_start(x0, theta, out, stats, iterations, elapsed)
+    if not res.converged and len(path) > 1:
+        res = solve_along(ocp, x0, path, w0)
+        iterations, elapsed, fallbacks = iterations + res.iterations, elapsed + res.time_s, fallbacks + res.fallbacks
+    res.iterations, res.time_s, res.fallbacks = iterations, elapsed, fallbacks
+    return _one_start(x0, theta, res)
 
 
 def resolve_warm(ocp: ParametricOcp, base: OcpSolution, theta: np.ndarray, x0: np.ndarray | None = None) -> OcpSolution:
     """Re-solve from a neighbouring solution's primal-dual point at a new θ (and x0)."""
     x0 = base.x0 if x0 is None else np.asarray(x0, float)
-    p = ocp.parameter_vector(x0, theta)
-    out, stats, elapsed = call_solver(ocp.warm_solver, ocp, p, base.w, base.lam_g, base.lam_x)
-    return _one_start(x0, theta, out, stats, int(stats.get("iter_count", -1)), elapsed)
+    res = call_nlp(ocp, ocp.parameter_vector(x0, theta), base.w, (base.lam_g, base.lam_x), warm=True)
+    return _one_start(x0, theta, res)
 
 
-def _one_start(
-    x0: np.ndarray, theta: np.ndarray, out: dict, stats: dict, iterations: int, elapsed: float
-) -> OcpSolution:
-    """The solution of a single IPOPT start (or chain of warm-started solves) from its outputs."""
-    status = str(stats.get("return_status", "unknown"))
-    rec = StartRecord(-1, status, iterations, float(out["f"]), elapsed)
+def _one_start(x0: np.ndarray, theta: np.ndarray, res: NlpResult) -> OcpSolution:
+    """The solution of a single start (or chain of warm-started solves) from its last call."""
+    rec = StartRecord(-1, res.status, res.iterations, res.cost, res.time_s, res.solver, res.fallbacks)
     return OcpSolution(
         x0,
         np.asarray(theta, float),
-        np.asarray(out["x"]).ravel(),
-        np.asarray(out["lam_g"]).ravel(),
-        np.asarray(out["lam_x"]).ravel(),
-        rec.cost,
-        status,
-        iterations,
-        elapsed,
+        res.w,
+        res.lam_g,
+        res.lam_x,
+        res.cost,
+        res.status,
+        res.iterations,
+        res.time_s,
         1,
         [rec],
+        res.solver,
     )

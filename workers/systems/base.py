@@ -92,10 +92,17 @@ class OcpSettings(Settings):
     """Weight of the L1 penalty on soft state-limit violations (exact penalty)."""
     slack_l2: float = Field(1e4, ge=0)
     """Weight of the quadratic penalty on soft state-limit violations."""
+    solver: Literal["ipopt", "fatrop"] = "ipopt"
+    """The NLP solver. ``ipopt``: IPOPT with MUMPS on the OCP as laid out. ``fatrop``: FATROP, an
+    interior-point solver that exploits the OCP's stage structure, on the same NLP in stage order
+    (with collocation, the last Radau point lifted to a copy; warm starts from the primal point with
+    a small barrier); its solution is mapped back, so the sensitivities do not depend on the solver.
+    Where FATROP does not converge, IPOPT repeats that call from the same start, and every sample
+    records the solver that found it. ``ipopt_tol`` and ``max_iter`` apply to both."""
     ipopt_tol: float = Field(1e-10, ge=1e-14, le=1e-6)
-    """IPOPT's ``tol``: tight, because sensitivities read the active set off the solution."""
+    """IPOPT's ``tol`` (FATROP's too): tight, because sensitivities read the active set off the solution."""
     max_iter: JsonInt = Field(400, ge=5, le=5000)
-    """IPOPT's ``max_iter`` per start."""
+    """IPOPT's ``max_iter`` per start (FATROP's too)."""
     max_wall_time: float = Field(60.0, gt=0)
     """IPOPT's ``max_wall_time`` per start [s]: a solve that hangs ends as a failed start
     (status ``Maximum_WallTime_Exceeded``, recorded with the sample) instead of holding its worker."""
