@@ -4,9 +4,10 @@ printed per round: samples (by kind), core-hours, and the test figures; at the e
     .venv/bin/python bench/campaign.py --system cartpole [--seed 0] [--max-rounds 6] [--core-hours 5]
     .venv/bin/python bench/campaign.py --system pointmass --plugins tests/plugins
 
-The recipe and targets are the system's own (workers.systems; --first-samples etc. override
-them, as `paampc campaign start` does). The service keeps its data in a fresh temporary directory
-unless --data-dir names one (a campaign there resumes).
+The recipe and targets are the system's own (workers.systems); --first-sampling, --first-samples
+and every other field of CampaignRecipe and CampaignTargets override them, as in `paampc campaign
+start`. The service keeps its data in a fresh temporary directory unless --data-dir names one (a
+campaign there resumes).
 """
 
 from __future__ import annotations
@@ -27,13 +28,17 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-rounds", type=int, default=6)
     ap.add_argument("--core-hours", type=float, default=5.0)
-    ap.add_argument("--first-samples", type=int, default=None)
-    ap.add_argument("--round-samples", type=int, default=None)
-    ap.add_argument("--test-instances", type=int, default=None)
     ap.add_argument("--workers", type=int, default=2, help="CPUs of the service's local Ray")
     ap.add_argument("--data-dir", type=Path, default=None)
     ap.add_argument("--plugins", type=Path, default=None, help="a directory of system plugins to put on the path")
     ap.add_argument("--timeout-min", type=float, default=300.0)
+    # the recipe's and the targets' flags, as `paampc campaign start` has them
+    sys.path.insert(0, str(ROOT))
+    from api.options import add_settings_options, settings_from_args
+    from workers.systems import CampaignRecipe, CampaignTargets
+
+    add_settings_options(ap, CampaignRecipe)
+    add_settings_options(ap, CampaignTargets)
     args = ap.parse_args()
     if args.plugins is not None:
         import os
@@ -48,10 +53,8 @@ def main() -> int:
     from workers.systems import get_system
 
     system = get_system(args.system)
-    recipe = system.campaign_recipe.model_dump()
-    for name in ("first_samples", "round_samples", "test_instances"):
-        if getattr(args, name) is not None:
-            recipe[name] = getattr(args, name)
+    recipe = settings_from_args(CampaignRecipe, args, system.campaign_recipe).model_dump()
+    targets = settings_from_args(CampaignTargets, args, system.campaign_targets).model_dump()
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="paampc-campaign-"))
     service = SynthesisService(ServiceSettings(data_dir=data_dir, num_cpus=args.workers, max_in_flight=args.workers))
     body = {
@@ -59,11 +62,14 @@ def main() -> int:
         "seed": args.seed,
         "budget": {"max_rounds": args.max_rounds, "core_hours": args.core_hours},
         "recipe": recipe,
+        "targets": targets,
     }
     t0 = time.perf_counter()
     with TestClient(create_app(service=service)) as client:
         res = client.post("/api/v1/campaigns", json=body, headers={"Idempotency-Key": f"bench-{args.seed}"})
-        res.raise_for_status()
+        if res.status_code >= 400:
+            print(f"the service refused the campaign: {res.status_code} {res.text}", file=sys.stderr)
+            return 2
         campaign_id, printed, row = res.json()["id"], 0, res.json()
         print(f"campaign {campaign_id} in {data_dir}", file=sys.stderr, flush=True)
         while time.perf_counter() - t0 < 60 * args.timeout_min:
@@ -75,7 +81,8 @@ def main() -> int:
                         {
                             "round": r["round"],
                             "kind": r["kind"],
-                            "samples": r["samples"],
+                            "samples": r["samples_by_kind"],
+                            "probe": {k: v for k, v in r.get("probe", {}).items() if k != "failed_plants"},
                             "samples_total": r["samples_total"],
                             "core_hours": r["core_hours"],
                             "wall_s": time.perf_counter() - t0,

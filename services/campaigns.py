@@ -29,6 +29,7 @@ from services.job_store import JobStore
 from services.models import CampaignRow, RunState, ShardRow, TrainingRow, get_or_not_found, next_seq, utcnow
 from services.training_service import TrainingStore
 from workers.campaign import (
+    PROBE,
     SELECTION,
     TEST,
     CampaignSpec,
@@ -41,7 +42,9 @@ from workers.campaign import (
 from workers.errors import ConflictError, PaampcError
 from workers.job import JobSpec
 from workers.model_card import load_model_card
+from workers.settings import INT32_MAX
 from workers.systems import get_system
+from workers.systems.defaults import DRIVEN
 from workers.training import TrainingSettings
 
 log = logging.getLogger("paampc.campaigns")
@@ -50,13 +53,18 @@ ACTIVE = ("queued", "running")
 FINISHED = ("succeeded", "stopped", "failed", "cancelled")
 
 
-def run_evaluation(model_dir: str, seed: int, which: int, n: int) -> dict[str, Any]:
-    """Body of an evaluation task: the model on the n instances of set ``which``; its figures and
-    the seconds it took (counted in the campaign's core-hours)."""
+def run_evaluation(model_dir: str, seed: int, which: int, n: int, round: int | None = None) -> dict[str, Any]:
+    """Body of an evaluation task: the model on the n instances of set ``which`` (a probe's: of
+    ``round``); its figures, the seconds it took (counted in the campaign's core-hours), and for a
+    probe the true θ of the plants where it did worst (:meth:`Evaluation.failures`)."""
     t0 = time.perf_counter()
     card = load_model_card(model_dir)
-    figures = evaluate(card, instance_thetas(get_system(card.system), seed, which, n)).figures(seed)
-    return {**figures, "seconds": time.perf_counter() - t0}
+    thetas = instance_thetas(get_system(card.system), seed, which, n, round)
+    evaluation = evaluate(card, thetas)
+    out = evaluation.figures(seed)
+    if which == PROBE:
+        out["failed_plants"] = [thetas[i].tolist() for i in evaluation.failures()]
+    return {**out, "seconds": time.perf_counter() - t0}
 
 
 evaluation_task = ray.remote(num_cpus=1, max_retries=1)(run_evaluation)
@@ -139,7 +147,7 @@ class CampaignStore:
 
     def spent_core_hours(self, row: CampaignRow) -> float:
         """Core-hours of the campaign's shards (their last attempts), trainings and evaluations."""
-        job_ids = [r["job_id"] for r in row.rounds if r.get("job_id")]
+        job_ids = [j for r in row.rounds for j in r.get("job_ids", [])]
         training_ids = [t for r in row.rounds for t in r.get("training_ids", [])]
         seconds = sum(r.get("evaluation_seconds", 0.0) for r in row.rounds)
         with self.session() as s:
@@ -193,9 +201,10 @@ class CampaignRunner:
         """Cancel the round's job and trainings that are still queued or running (what finished stays)."""
         this = row.rounds[row.round] if row.round < len(row.rounds) else {}
         active = (RunState.QUEUED.value, RunState.RUNNING.value)
-        if this.get("job_id") and self.store.jobs.get_job(this["job_id"]).state in active:
-            job = self.store.jobs.request_cancel(this["job_id"])
-            Dataset(Path(job.dataset_uri)).mark_cancelled()  # the running shards stop between samples
+        for job_id in this.get("job_ids", []):
+            if self.store.jobs.get_job(job_id).state in active:
+                job = self.store.jobs.request_cancel(job_id)
+                Dataset(Path(job.dataset_uri)).mark_cancelled()  # the running shards stop between samples
         for training_id in this.get("training_ids", []):
             if self.store.trainings.get(training_id).state in active:
                 self.store.trainings.request_cancel(training_id)
@@ -211,37 +220,56 @@ class CampaignRunner:
     def _label(self, row: CampaignRow, spec: CampaignSpec) -> bool:
         rounds, recipe = self._rounds(row), spec.recipe
         this = rounds[row.round]
-        if "job_id" not in this:
-            policy = None if row.best_model_id is None else self.store.trainings.get_model(row.best_model_id).path
-            job = JobSpec(
-                spec.system,
-                recipe.first_samples if row.round == 0 else recipe.round_samples,
-                shard_size=recipe.shard_size,
-                seed=spec.seed * 1000 + row.round,
-                check_fraction=0.0,
-                sampling="task",
-                rollout_steps=recipe.rollout_steps,
-                policy_model=policy,
-            )
-            created, _ = self.store.jobs.create_job(job, str(self.dataset_root), f"campaign-{row.id}-{row.round}-label")
-            this |= {
-                "job_id": created.id,
-                "kind": "expert task runs" if policy is None else "policy task runs (DAgger)",
-            }
+        if "job_ids" not in this:
+            later = row.round > 0
+            kinds = recipe.round_sampling if later else recipe.first_sampling
+            sizes = recipe.round_samples if later else recipe.first_samples
+            focus: list[list[float]] = []
+            if later and "task" in kinds and recipe.probe_instances and recipe.focus_share > 0:
+                if "probe" not in this:
+                    probe = self._evaluate(row, spec, PROBE, [row.best_model_id], round=row.round)
+                    if probe is None:
+                        return True
+                    this["probe"] = {
+                        k: probe[0][k] for k in ("instances", "crash_free", "success_true", "failed_plants")
+                    }
+                    this["evaluation_seconds"] = this.get("evaluation_seconds", 0.0) + probe[0]["seconds"]
+                    self.store.save(row.id, rounds=rounds)
+                focus = this["probe"]["failed_plants"]
+            policy = self.store.trainings.get_model(row.best_model_id).path if later else None
+            job_ids = []
+            for i, (kind, samples) in enumerate(zip(kinds, sizes, strict=True)):
+                job = JobSpec(
+                    spec.system,
+                    samples,
+                    shard_size=recipe.shard_size,
+                    seed=int(np.random.default_rng([spec.seed, row.round, i]).integers(INT32_MAX)),
+                    check_fraction=0.0,
+                    sampling=kind,
+                    rollout_steps=recipe.rollout_steps if kind == "task" else recipe.run_steps,
+                    policy_model=policy if kind in DRIVEN else None,
+                    focus_plants=tuple(map(tuple, focus)) if kind == "task" else (),
+                    focus_share=recipe.focus_share if kind == "task" and focus else 0.0,
+                )
+                key = f"campaign-{row.id}-{row.round}-label-{i}"
+                job_ids.append(self.store.jobs.create_job(job, str(self.dataset_root), key)[0].id)
+            this |= {"job_ids": job_ids, "kind": " + ".join(_kind_name(k, later) for k in kinds)}
             self.store.save(row.id, rounds=rounds)
-        job = self.store.jobs.get_job(this["job_id"])
-        if job.state in (RunState.QUEUED.value, RunState.RUNNING.value):
+        jobs = [self.store.jobs.get_job(j) for j in this["job_ids"]]
+        if any(job.state in (RunState.QUEUED.value, RunState.RUNNING.value) for job in jobs):
             return True
-        if job.state != RunState.SUCCEEDED.value:
-            raise _CampaignFailed(f"round {row.round}: synthesis job {job.id} {job.state}: {job.error}")
-        this["samples"] = job.samples
+        for job in jobs:
+            if job.state != RunState.SUCCEEDED.value:
+                raise _CampaignFailed(f"round {row.round}: synthesis job {job.id} {job.state}: {job.error}")
+        this["samples_by_kind"] = {job.sampling: job.samples for job in jobs}
+        this["samples"] = sum(job.samples for job in jobs)
         self.store.save(row.id, rounds=rounds, step="train")
         return False
 
     def _train(self, row: CampaignRow, spec: CampaignSpec) -> bool:
         rounds, recipe = self._rounds(row), spec.recipe
         this = rounds[row.round]
-        datasets = [r["job_id"] for r in rounds[: row.round + 1]]
+        datasets = [j for r in rounds[: row.round + 1] for j in r["job_ids"]]
         if "training_ids" not in this:
             ids = []
             for seed in range(recipe.seeds):
@@ -270,14 +298,18 @@ class CampaignRunner:
         self.store.save(row.id, rounds=rounds, step="select")
         return False
 
-    def _evaluate(self, row: CampaignRow, spec: CampaignSpec, which: int, models: list[str]) -> list[dict] | None:
-        """The figures of ``models`` on instance set ``which``, None while any is still running."""
-        n = spec.recipe.selection_instances if which == SELECTION else spec.recipe.test_instances
+    def _evaluate(
+        self, row: CampaignRow, spec: CampaignSpec, which: int, models: list[str], round: int | None = None
+    ) -> list[dict] | None:
+        """The figures of ``models`` on instance set ``which`` (a probe's: of ``round``), None while
+        any is still running."""
+        recipe = spec.recipe
+        n = {SELECTION: recipe.selection_instances, TEST: recipe.test_instances, PROBE: recipe.probe_instances}[which]
         keys = [(row.id, row.round, str(which), m) for m in models]
         for key, model in zip(keys, models, strict=True):
             if key not in self._evaluations:
                 path = self.store.trainings.get_model(model).path
-                self._evaluations[key] = evaluation_task.remote(path, spec.seed, which, n)
+                self._evaluations[key] = evaluation_task.remote(path, spec.seed, which, n, round)
         refs = [self._evaluations[k] for k in keys]
         done, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s)
         if len(done) < len(refs):
@@ -355,12 +387,23 @@ class CampaignRunner:
             return f"{budget.max_rounds} rounds"
         if this["core_hours"] >= budget.core_hours:
             return f"budget of {budget.core_hours:g} core-hours spent"
-        if this["samples_total"] + spec.recipe.round_samples > budget.max_samples:
+        if this["samples_total"] + sum(spec.recipe.round_samples) > budget.max_samples:
             return f"budget of {budget.max_samples} samples spent"
         recent = [r["selection_score"] for r in rounds]
         if len(recent) >= 3 and max(recent[-2:]) <= max(recent[:-2]):
             return "two rounds in a row without improvement"
         return None
+
+
+def _kind_name(sampling: str, later: bool) -> str:
+    """What a round's job labels, in words (the dashboard's and the CLI's)."""
+    driver = "policy" if later and sampling in DRIVEN else "expert"
+    return {
+        "task": f"{driver} task runs" + (" (DAgger)" if driver == "policy" else ""),
+        "policy": "policy runs from random states (DAgger)",
+        "closed_loop": "expert runs from random states",
+        "uniform": "uniform states",
+    }[sampling]
 
 
 class _CampaignFailed(PaampcError):

@@ -66,6 +66,8 @@ JOB_SPEC_COLUMNS = (
     "rollout_steps",
     "policy_model",
     "warm_start",
+    "focus_plants",
+    "focus_share",
     "region",
     "options",
 )
@@ -86,6 +88,9 @@ class JobRow(Base):
     policy_model: Mapped[str | None] = mapped_column(Text, nullable=True)
     """policy sampling: path of the driving model's directory."""
     warm_start: Mapped[bool] = mapped_column(default=False, server_default=false())
+    focus_plants: Mapped[list] = mapped_column(JSON, default=list, server_default="[]")
+    """task sampling: true θ of the plants a share (focus_share) of the episodes run on."""
+    focus_share: Mapped[float] = mapped_column(default=0.0, server_default="0")
     region: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     options: Mapped[dict] = mapped_column(JSON, default=dict)
     priority: Mapped[int] = mapped_column(Integer, default=0)
@@ -116,6 +121,8 @@ class JobRow(Base):
             "rollout_steps": spec.rollout_steps,
             "policy_model": spec.policy_model,
             "warm_start": spec.warm_start,
+            "focus_plants": [list(theta) for theta in spec.focus_plants],
+            "focus_share": spec.focus_share,
             "region": None if spec.region is None else {"lower": list(spec.region[0]), "upper": list(spec.region[1])},
             "options": dict(spec.solver_options),
         }

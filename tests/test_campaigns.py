@@ -15,7 +15,7 @@ import pytest
 
 from tests.helpers import free_port, serve, wait_up
 from workers.campaign import SELECTION, TEST, Evaluation, instance_thetas, targets_met
-from workers.systems import CampaignTargets, get_system
+from workers.systems import CampaignRecipe, CampaignTargets, get_system
 
 
 def test_selection_and_test_instances_are_disjoint_and_reproducible():
@@ -34,6 +34,22 @@ def test_the_figures_and_the_targets():
     assert targets_met(figures, CampaignTargets(crash_free=0.5, success_true=0.5, gain_above=-1.0))
     assert targets_met(figures, CampaignTargets(crash_free=0.5, success_true=0.5, gain_above=None))
     assert not targets_met(figures, CampaignTargets(crash_free=0.9, success_true=0.5, gain_above=None))
+
+
+def test_the_failures_a_probe_finds_are_the_crashes_the_misses_and_the_worst_quarter():
+    rewards = (0.9, 0.8, 0.1, 0.7, 0.95, 0.85, 0.6, 0.75)
+    crashed = (False, True, False, False, False, False, False, False)
+    succeeded = (True, True, False, True, True, True, True, True)
+    evaluation = Evaluation(rewards, rewards, crashed, succeeded, 0.9)
+    # instance 1 crashed, 2 missed the task (and has the worst reward), 6 is in the worst quarter
+    assert evaluation.failures() == [1, 2, 6]
+
+
+def test_recipe_sizes_go_with_their_kinds():
+    with pytest.raises(ValueError, match="first_samples needs one size for each of first_sampling"):
+        CampaignRecipe(first_sampling=["uniform", "closed_loop"], first_samples=[100])
+    with pytest.raises(ValueError, match="policy runs need a trained model"):
+        CampaignRecipe(first_sampling=["policy"], first_samples=[100])
 
 
 def _campaign(api: httpx.Client, campaign_id: str) -> dict:
@@ -65,7 +81,7 @@ def test_a_pointmass_campaign_reaches_its_targets_through_a_kill_9(tmp_path):
         created = api.post("/api/v1/campaigns", json={"system": "pointmass", "seed": 2, "budget": {"max_rounds": 3}})
         assert created.status_code == 201, created.text
         campaign = created.json()
-        assert campaign["spec"]["recipe"]["first_samples"] == 400  # the plugin's recipe, filled in
+        assert campaign["spec"]["recipe"]["first_samples"] == [400]  # the plugin's recipe, filled in
         assert campaign["spec"]["targets"]["gain_above"] is None  # and its targets
         # the kill lands while round 0's trainings run: its job is done, its trainings recorded
         mid = _until(api, campaign["id"], lambda c: c["step"] == "train" and "training_ids" in c["rounds"][0], 300)
@@ -80,13 +96,16 @@ def test_a_pointmass_campaign_reaches_its_targets_through_a_kill_9(tmp_path):
         test = row["rounds"][-1]["test"]
         assert test["instances"] == 30 and test["crash_free"] >= 0.95 and test["success_true"] >= 0.9
         assert row["best_model_id"] == row["rounds"][-1]["model_id"] and row["core_hours"] > 0
-        # what it made are ordinary resources: one job per round, k trainings per round, nothing twice
+        # what it made are ordinary resources: a job per kind of the round's sampling (round 0: the
+        # plugin's task runs and uniform states), k trainings per round, nothing twice
         jobs = api.get("/api/v1/jobs").json()
         trainings = api.get("/api/v1/trainings").json()
-        assert jobs["total"] == len(row["rounds"]) and trainings["total"] == 2 * len(row["rounds"])
+        assert first["samples_by_kind"] == {"task": 300, "uniform": 100}
+        assert jobs["total"] == sum(len(r["job_ids"]) for r in row["rounds"])
+        assert trainings["total"] == 2 * len(row["rounds"])
         for r in row["rounds"]:
-            dataset = api.get(f"/api/v1/datasets/{r['job_id']}").json()
-            assert dataset["rows"] == r["samples"]  # no shard committed twice
+            rows = [api.get(f"/api/v1/datasets/{j}").json()["rows"] for j in r["job_ids"]]
+            assert sum(rows) == r["samples"]  # no shard committed twice
         assert api.get(f"/api/v1/models/{row['best_model_id']}").status_code == 200
         listed = api.get("/api/v1/campaigns").json()
         assert [c["id"] for c in listed["items"]] == [campaign["id"]]
@@ -98,7 +117,10 @@ def test_a_pointmass_campaign_reaches_its_targets_through_a_kill_9(tmp_path):
             timeout=60,
         )
         assert shown.returncode == 0, shown.stderr
-        assert "round 0: expert task runs, 400 samples" in shown.stdout and "succeeded: targets met" in shown.stdout
+        assert (
+            "round 0: expert task runs + uniform states, 400 samples" in shown.stdout
+            and "succeeded: targets met" in shown.stdout
+        )
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)

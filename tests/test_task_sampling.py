@@ -139,3 +139,31 @@ def test_short_episodes_start_just_before_a_setpoint_change():
         assert np.all(np.abs(yaw_error[first : first + lead]) < 0.1)  # settled at the old setpoint
         # the step (the setpoint holds up to the change itself): a 90° yaw error
         assert abs(abs(yaw_error[first + lead + 1]) - np.pi / 2) < 0.1
+
+
+def test_focused_episodes_run_on_the_given_plants():
+    """A campaign's later round runs a share of its task episodes on the plants where its last model
+    failed: with the whole share on one plant, the rows are the expert's states on that plant."""
+    system, ocp = get_system("cartpole"), cached_ocp("cartpole")
+    focus = tuple(float(v) for v in system.random_instance(np.random.default_rng(99)))
+    spec = JobSpec(
+        "cartpole", 6, shard_size=6, seed=3, sampling="task", check_fraction=0.0, focus_plants=(focus,), focus_share=1.0
+    )
+    spec.validate()
+    table, _ = run_shard(spec.shard("f", 0))
+    rng = sample_rng(spec.seed, 0)
+    rng.random(), rng.integers(1)  # the focus draw, the plant's index
+    expert = MpcPolicy(ocp, seed=int(rng.integers(0, 2**31 - 1)))
+    rng.integers(0, 2**63 - 1)
+    seen: list[np.ndarray] = []
+
+    def recording(state: np.ndarray) -> np.ndarray:
+        seen.append(state.copy())
+        return expert(state)
+
+    plant = Plant(system, np.array(focus))
+    system.task().run(plant, recording, duration_s=6 * ocp.settings.dt, noise=system.episode_noise, rng=rng)
+    np.testing.assert_allclose(table.column("x0").combine_chunks().to_numpy_ndarray(), np.array(seen), atol=1e-9)
+    with pytest.raises(InvalidInputError, match="5 parameters") as err:
+        JobSpec("cartpole", 4, sampling="task", focus_plants=((1.0, 2.0),), focus_share=0.5).validate()
+    assert err.value.field == "focus_plants"

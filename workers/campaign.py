@@ -22,14 +22,18 @@ from workers.policy import AmpcPolicy
 from workers.settings import INT32_MAX, JsonInt, Settings
 from workers.systems import CampaignBudget, CampaignRecipe, CampaignTargets, System, get_system
 
-SELECTION, TEST = 1, 2
-"""The instance sets, as the middle entry of each instance's seed: never the same plant."""
+SELECTION, TEST, PROBE = 1, 2, 3
+"""The instance sets, as the second entry of each instance's seed: never the same plant. A
+round's probe set (its plants then also carry the round) finds where the next round's task runs
+focus; the selection set picks among a round's seeds; the test set only reports."""
 
 
-def instance_thetas(system: System, campaign_seed: int, which: int, n: int) -> np.ndarray:
-    """(n, n_theta) true parameters of the instances of set ``which`` (:data:`SELECTION` or
-    :data:`TEST`): instance i is drawn from the seed [campaign_seed, which, i]."""
-    return np.array([system.random_instance(np.random.default_rng([campaign_seed, which, i])) for i in range(n)])
+def instance_thetas(system: System, campaign_seed: int, which: int, n: int, round: int | None = None) -> np.ndarray:
+    """(n, n_theta) true parameters of the instances of set ``which`` (:data:`SELECTION`,
+    :data:`TEST`, or round ``round``'s :data:`PROBE`): instance i is drawn from the seed
+    [campaign_seed, which, i], a probe's from [campaign_seed, PROBE, round, i]."""
+    prefix = [campaign_seed, which] if round is None else [campaign_seed, which, round]
+    return np.array([system.random_instance(np.random.default_rng([*prefix, i])) for i in range(n)])
 
 
 @dataclass(frozen=True)
@@ -43,6 +47,16 @@ class Evaluation:
     succeeded_true: tuple[bool, ...]
     nominal_plant_reward: float
     """The task on the nominal plant, told θ_nom."""
+
+    def failures(self) -> list[int]:
+        """The instances where the policy did worst: it crashed told θ_nom, missed the task told the
+        true θ, or had the worst quarter of rewards told the true θ (the hardest plants even when
+        all succeed)."""
+        reward = np.asarray(self.reward_true)
+        worst = np.quantile(reward, 0.25)
+        return [
+            i for i in range(len(reward)) if self.crashed_nominal[i] or not self.succeeded_true[i] or reward[i] <= worst
+        ]
 
     def figures(self, seed: int = 0) -> dict[str, float]:
         """Crash-free share told θ_nom, success told the true θ, the paired adaptation gain with its

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -19,9 +19,7 @@ from workers.ocp import residual_band
 from workers.settings import INT32_MAX, JsonInt, Settings
 from workers.systems import get_system
 from workers.systems.base import SamplingRegion, System
-
-SamplingMode = Literal["uniform", "closed_loop", "policy", "task"]
-"""How a job draws its initial states (see :attr:`Sampling.sampling`)."""
+from workers.systems.defaults import SamplingMode
 
 Box = tuple[tuple[float, ...], tuple[float, ...]]
 """(lower, upper) corners of a sampling box, one entry per state."""
@@ -67,6 +65,11 @@ class JobSpec(Sampling):
     """Sampling box; None: the system's default region."""
     policy_model: str | None = None
     """policy, task: the model (directory or model.json) whose π(s, θ_nom) drives the runs."""
+    focus_plants: tuple[tuple[float, ...], ...] = ()
+    """task: true θ of plants to run a share of the episodes on (a campaign's: where the last
+    round's model failed); each such episode draws one of them."""
+    focus_share: float = Field(0.0, ge=0.0, le=1.0)
+    """task: share of the episodes on ``focus_plants`` (the others: nominal and random plants)."""
     solver_options: tuple[tuple[str, bool | int | float], ...] = ()
     """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs (JSON and
     REST: ``options``, a mapping)."""
@@ -102,6 +105,8 @@ class JobSpec(Sampling):
             residual_band(system)
         if self.policy_model is not None:
             load_model_card(self.policy_model, self.system, field="policy_model")
+        if any(len(theta) != len(system.theta_nominal) for theta in self.focus_plants):
+            raise InvalidInputError("focus_plants", f"each plant needs {len(system.theta_nominal)} parameters")
 
     def sampling_region(self, system: System) -> SamplingRegion:
         """The validated sampling box of the job (the system's default for None)."""
@@ -149,7 +154,7 @@ class JobSpec(Sampling):
 
 
 _DEFAULTS = {name: f.default for name, f in JobSpec.model_fields.items()}
-_LATER_FIELDS = ("rollout_steps", "policy_model", "warm_start")
+_LATER_FIELDS = ("rollout_steps", "policy_model", "warm_start", "focus_plants", "focus_share")
 
 
 @dataclass(frozen=True)

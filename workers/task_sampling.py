@@ -121,8 +121,12 @@ def task_samples(
     samples: list[SampleResult] = []
     while len(samples) < spec.n_samples:
         rng = sample_rng(job.seed, spec.first_sample + len(samples))
-        nominal = rng.random() < NOMINAL_SHARE
-        theta_true = system.theta_nominal if nominal else system.random_instance(rng)
+        if job.focus_plants and rng.random() < job.focus_share:
+            theta_true = np.asarray(job.focus_plants[rng.integers(len(job.focus_plants))], float)
+        elif rng.random() < NOMINAL_SHARE:
+            theta_true = system.theta_nominal
+        else:
+            theta_true = system.random_instance(rng)
         driver = None
         if card is not None:
             policy, told = AmpcPolicy(card), theta_true if rng.random() < TOLD_TRUE_SHARE else None

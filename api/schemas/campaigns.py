@@ -60,7 +60,8 @@ class CampaignOut(FromRow):
     step: CampaignStep = Field(description="the step of that round to do next")
     spec: dict[str, Any] = Field(description="seed, targets, budget and recipe (CampaignCreate's names), filled")
     rounds: list[dict[str, Any]] = Field(
-        description="per round: job_id and samples (label), training_ids and model_ids (train), the selection "
+        description="per round: the probe's figures and failed_plants, job_ids, kind, samples and "
+        "samples_by_kind (label), training_ids and model_ids (train), the selection "
         "figures per model and the chosen model_id (select), the test figures (test), core_hours spent so far"
     )
     best_model_id: str | None = Field(description="the model of highest selection score so far (open a study on it)")

@@ -13,6 +13,7 @@ import numpy as np
 
 from workers.systems import (
     BenchmarkSizes,
+    CampaignRecipe,
     CampaignTargets,
     Episode,
     EpisodeNoise,
@@ -92,6 +93,16 @@ class Cartpole(System):
     )
     # issue 23's targets: the swing-up succeeds told the true θ on 90 of 100 plants, and adapts
     campaign_targets = CampaignTargets(crash_free=0.0, success_true=0.9, gain_above=0.0)
+    # The swing-up needs states off the task's own path: along the expert's task runs alone four
+    # rounds reached 23 % success told the true θ (issue 23's first cut). The shipped model's mix,
+    # uniform states and the expert's runs from random states, then DAgger from both.
+    campaign_recipe = CampaignRecipe(
+        first_sampling=["uniform", "closed_loop"],
+        first_samples=[4000, 4000],
+        round_sampling=["policy", "task"],
+        round_samples=[1000, 1000],
+        epochs=1500,
+    )
     benchmark = BenchmarkSizes(
         samples=80,
         fd_samples=60,

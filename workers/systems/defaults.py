@@ -7,10 +7,17 @@ generic defaults that a system may set for itself."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
-from workers.settings import JsonInt, Settings
+from workers.settings import Bounded, JsonInt, Settings
+
+SamplingMode = Literal["uniform", "closed_loop", "policy", "task"]
+"""How a synthesis job draws its states (see :attr:`workers.job.Sampling.sampling`)."""
+
+DRIVEN = ("policy", "task")
+"""The sampling modes whose runs a trained policy drives in a campaign's later rounds."""
 
 
 @dataclass(frozen=True)
@@ -100,14 +107,30 @@ class CampaignBudget(Settings):
 
 
 class CampaignRecipe(Settings):
-    """How each round labels and trains (a system's default: :attr:`System.campaign`)."""
+    """How each round labels and trains (a system's default: :attr:`System.campaign_recipe`)."""
 
-    first_samples: JsonInt = Field(2000, ge=1, le=10_000_000)
-    """Samples of round 0, along the expert's (the MPC's) own task runs on random plants."""
-    round_samples: JsonInt = Field(1000, ge=1, le=10_000_000)
-    """Samples of each later round, along the current policy's task runs (DAgger: the expert labels them)."""
+    first_sampling: list[SamplingMode] = Field(["task"], min_length=1, max_length=8)
+    """Kinds of round 0's synthesis jobs, one job each, all driven by the expert (the MPC): task
+    (its own task runs on random plants), closed_loop (its noisy runs from random states), uniform
+    (states uniform in the region). policy needs a trained model and is refused here."""
+    first_samples: list[Bounded(1, 10_000_000)] = Field([2000], min_length=1, max_length=8)
+    """Samples of each of round 0's jobs, in the order of first_sampling."""
+    round_sampling: list[SamplingMode] = Field(["task"], min_length=1, max_length=8)
+    """Kinds of each later round's jobs. task and policy runs are driven by the best policy so far
+    and labelled by the expert (DAgger), along the task or from random states; uniform and
+    closed_loop as in round 0."""
+    round_samples: list[Bounded(1, 10_000_000)] = Field([1000], min_length=1, max_length=8)
+    """Samples of each of a later round's jobs, in the order of round_sampling."""
     rollout_steps: JsonInt = Field(100_000, ge=1, le=100_000)
-    """OCP intervals per task run: the whole task when at least its length (see JobSpec.rollout_steps)."""
+    """task: OCP intervals per task run, the whole task when at least its length (JobSpec.rollout_steps)."""
+    run_steps: JsonInt = Field(40, ge=1, le=100_000)
+    """closed_loop, policy: samples per run before a fresh random state is drawn."""
+    focus_share: float = Field(0.5, ge=0.0, le=1.0)
+    """Share of a later round's task runs on the probe plants where the last round's model failed
+    (crashed, missed the task, or had the worst quarter of rewards); the others on random plants."""
+    probe_instances: JsonInt = Field(20, ge=0, le=1000)
+    """Fresh random plants per round on which the round's model runs the task, to find where the
+    next round's task runs focus (never the selection or test plants); 0: no focus."""
     shard_size: JsonInt = Field(200, ge=1, le=100_000)
     """Samples per shard of the rounds' synthesis jobs."""
     seeds: JsonInt = Field(2, ge=1, le=16)
@@ -124,3 +147,12 @@ class CampaignRecipe(Settings):
     """Random plants that pick among the seeds."""
     test_instances: JsonInt = Field(100, ge=1, le=1000)
     """Random plants the figures are reported on, which took no part in any choice."""
+
+    @model_validator(mode="after")
+    def _kinds(self) -> CampaignRecipe:
+        for kinds, sizes in (("first_sampling", "first_samples"), ("round_sampling", "round_samples")):
+            if len(getattr(self, kinds)) != len(getattr(self, sizes)):
+                raise ValueError(f"{sizes} needs one size for each of {kinds} ({len(getattr(self, kinds))})")
+        if "policy" in self.first_sampling:
+            raise ValueError("first_sampling: policy runs need a trained model, which round 0 has not")
+        return self

@@ -65,7 +65,15 @@ class PointMass(System):
     # on 30 instances, measured): its campaign's targets are staying up and settling, not adapting
     campaign_targets = CampaignTargets(crash_free=0.95, success_true=0.9, gain_above=None)
     campaign_recipe = CampaignRecipe(
-        first_samples=400, round_samples=200, shard_size=100, epochs=150, batch_size=64, test_instances=30
+        first_sampling=["task", "uniform"],
+        first_samples=[300, 100],
+        round_sampling=["task", "policy"],
+        round_samples=[100, 100],
+        probe_instances=10,
+        shard_size=100,
+        epochs=150,
+        batch_size=64,
+        test_instances=30,
     )
 
     def task(self) -> SettleAtOrigin:
