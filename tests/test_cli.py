@@ -258,3 +258,22 @@ def test_train_writes_a_model_directory(tmp_path):
     model = json.loads((tmp_path / "m" / "model.json").read_text())
     assert model["provenance"]["datasets"] == [str((tmp_path / "ds").resolve())]
     assert model["settings"]["batch_size"] == 4 and model["settings"]["patience"] == 3
+    assert report["validation"]["instance_set"] == "test"
+
+    # --seeds: one model per seed, the selection instances choose, the card reports the test ones
+    flags = ["--epochs", "5", "--action-hidden", "8", "--sensitivity-hidden", "8", "--batch-size", "4"]
+    res = paampc(
+        "train", "--dataset", str(tmp_path / "ds"), "--out", str(tmp_path / "m2"), *flags, "--instances", "2",
+        "--seeds", "3,5", cwd=tmp_path,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "seed 3: selection score" in res.stdout and "seed 5: selection score" in res.stdout
+    validation = json.loads((tmp_path / "m2" / "model.json").read_text())["validation"]
+    selection = validation["selection"]
+    assert set(selection["figures"]) == {"3", "5"} and selection["chosen_seed"] in (3, 5)
+    assert validation["instance_set"] == "test" and validation["instances_theta_true"]["episodes"] == 2
+    chosen = json.loads((tmp_path / "m2" / "model.json").read_text())["settings"]["seed"]
+    assert chosen == selection["chosen_seed"]
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".m2")) == []  # candidates removed
+    bad = paampc("train", "--dataset", str(tmp_path / "ds"), "--out", "m3", "--seeds", "1,1", cwd=tmp_path)
+    assert_fails_with(bad, 2, "expected distinct seeds")

@@ -143,9 +143,50 @@ def cmd_train(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
-    card, path = train_validate_save(data, settings, out, on_epoch=show)
+    if args.seeds and len(args.seeds) > 1:
+        card, path = _train_and_select(data, settings, args.seeds, out, show)
+    else:
+        settings = settings.model_copy(update={"seed": args.seeds[0]}) if args.seeds else settings
+        card, path = train_validate_save(data, settings, out, on_epoch=show)
     print(json.dumps({"model": str(path), "metrics": card.metrics, "validation": card.validation}, indent=2))
     return 0
+
+
+def _train_and_select(data, settings: TrainingSettings, seeds: list[int], out: Path, show) -> tuple:
+    """One model per seed (beside ``out``, then removed), the one the selection instances rank first
+    (:func:`workers.campaign.selection_score`) saved in ``out`` with its closed-loop validation on
+    the test instances and each seed's selection figures."""
+    import shutil
+    from dataclasses import replace
+
+    import torch
+
+    from services.model_store import save_model, train_validate_save
+    from workers.campaign import SELECTION, evaluate, instance_thetas, selection_score
+    from workers.training import validate_closed_loop
+
+    places = {seed: out.parent / f".{out.name}.seed{seed}" for seed in seeds}
+    cards, figures = {}, {}
+    try:
+        for seed in seeds:
+            only = settings.model_copy(update={"seed": seed, "validation_instances": 0})
+            cards[seed], _ = train_validate_save(data, only, places[seed], on_epoch=show)
+            thetas = instance_thetas(
+                get_system(cards[seed].system), 0, SELECTION, max(1, settings.validation_instances)
+            )
+            figures[seed] = evaluate(cards[seed], thetas).figures()
+            print(f"seed {seed}: selection score {selection_score(figures[seed]):.4f}", flush=True)
+        chosen = max(seeds, key=lambda k: selection_score(figures[k]))
+        card, where = cards[chosen], places[chosen]
+        validation = {}
+        if settings.validation_instances > 0:
+            validation = validate_closed_loop(card, settings.model_copy(update={"seed": chosen}).validation())
+        selection = {"instance_set": "selection", "chosen_seed": chosen, "figures": {str(k): figures[k] for k in seeds}}
+        card = replace(card, validation={**validation, "selection": selection})
+        return card, save_model(card, torch.load(where / "weights.pt", weights_only=True), out)
+    finally:
+        for where in places.values():
+            shutil.rmtree(where, ignore_errors=True)
 
 
 def cmd_robot_sim(args: argparse.Namespace) -> int:

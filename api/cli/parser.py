@@ -10,6 +10,7 @@ from pathlib import Path
 from api.cli.campaign import add_campaign_parser
 from api.options import add_settings_options
 from workers.job import Sampling
+from workers.settings import INT32_MAX
 from workers.systems import SolverOverrides, system_names
 from workers.training.settings import TrainingSettings
 
@@ -47,6 +48,16 @@ def _positive_int(text: str) -> int:
     if value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
     return value
+
+
+def _seed_list(text: str) -> list[int]:
+    try:
+        seeds = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated seeds, got {text!r}") from None
+    if any(not 0 <= v <= INT32_MAX for v in seeds) or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"expected distinct seeds in [0, {INT32_MAX}], got {text!r}")
+    return seeds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -99,6 +110,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="dataset directory (committed shards are used); repeat to train on several",
     )
     tr.add_argument("--out", type=Path, required=True, help="model directory to write")
+    tr.add_argument(
+        "--seeds",
+        type=_seed_list,
+        default=None,
+        metavar="A,B,…",
+        help="train one model per seed and keep the one the selection instances rank first; its card's "
+        "figures are on the test instances, which no choice saw (overrides --seed)",
+    )
     add_settings_options(tr, TrainingSettings, aliases={"validation_instances": "--instances"})
 
     robot = sub.add_parser("robot-sim", help="a simulated robot (the model's system) that runs episodes for a study")

@@ -4,6 +4,10 @@
 instances (θ_true uniform in the paper's bounds) with the policy at θ_nom; (c) the same
 instances with the policy at each instance's θ_true. (c) beating (b) is the evidence that the
 sensitivity network adapts the policy. The episodes are the system's task (:mod:`workers.tasks`).
+
+The instances are the first K of the *test* set (:data:`workers.campaign.TEST`, campaign seed 0),
+whatever the training's seed: no choice is ever made on them, so the figures a card shows are
+honest. A choice among trainings (``paampc train --seeds``) is made on the *selection* set.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from workers.campaign import TEST, instance_thetas
 from workers.model_card import ModelCard
 from workers.plant import Plant
 from workers.policy import AmpcPolicy
@@ -30,6 +35,7 @@ class ValidationSettings:
     duration_s: float | None = None
     """Episode length; None: the task's (the paper's T)."""
     seed: int = 0
+    """Seed of the random initial states (the instances are the test set's, see the module)."""
 
 
 def _episodes(task: EpisodeTask, policy: AmpcPolicy, plant: Plant, theta, starts, duration: float) -> list[dict]:
@@ -70,7 +76,7 @@ def validate_closed_loop(card: ModelCard, st: ValidationSettings) -> dict:
     nominal = Plant(system, control_dt=dt)
     a_start = _episodes(task, policy, nominal, None, start, duration)
     a_random = _episodes(task, policy, nominal, None, random_starts, duration)
-    instances = [system.random_instance(rng) for _ in range(st.instances)]
+    instances = list(instance_thetas(system, 0, TEST, st.instances))
     b, c = [], []
     for theta_true in instances:
         plant = Plant(system, theta_true, control_dt=dt)
@@ -78,6 +84,7 @@ def validate_closed_loop(card: ModelCard, st: ValidationSettings) -> dict:
         c += _episodes(task, policy, plant, plant.theta, start, duration)
     report = {
         "settings": {**st.__dict__, "duration_s": duration},
+        "instance_set": "test",
         f"nominal_{task.start_label}": _summary(a_start),
         "nominal_random_states": _summary(a_random) if a_random else None,
     }
