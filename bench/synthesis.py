@@ -8,6 +8,7 @@ and where the time of a sample goes (IPOPT's own timers, sensitivities, the chec
     .venv/bin/python bench/synthesis.py [--system cartpole] [--samples 80] [--check-fraction 0.25]
     .venv/bin/python bench/synthesis.py --system wheelbot   (smaller defaults: a sample takes seconds)
     .venv/bin/python bench/synthesis.py --sampling closed_loop --warm-start [--rollout-steps 40]
+    .venv/bin/python bench/synthesis.py --solver fatrop   (a job option: the system's default otherwise)
 
 With --warm-start (closed_loop) or --sampling task the later samples of a run continue the solve
 before them; the run prints how many did and, of those the checks re-solved by the full multi-start, how
@@ -34,7 +35,7 @@ from workers.job import JobSpec
 from workers.ocp import ParametricOcp
 from workers.sample import worse_optimum
 from workers.sensitivity import compute_sensitivities
-from workers.solve import SUCCESS_STATUSES, OcpSolution, call_solver
+from workers.solve import OcpSolution, call_nlp
 from workers.systems import get_system, system_names
 
 
@@ -51,6 +52,7 @@ def _phase(
         sampling=args.sampling,
         rollout_steps=args.rollout_steps,
         warm_start=args.warm_start,
+        solver_options={"solver": args.solver} if args.solver else {},
     )
     t0 = time.perf_counter()
     progress = run_synthesis(name, spec, root / name, max_in_flight=workers)
@@ -59,12 +61,12 @@ def _phase(
     return progress, wall, table
 
 
-def _ipopt_split(system_name: str, n: int) -> dict[str, float]:
-    """Mean per-sample wall time in IPOPT's timers over n cold multi-start solves, each start
+def _ipopt_split(system_name: str, n: int, solver: str | None) -> dict[str, float]:
+    """Mean per-sample wall time in the solver's timers over n cold multi-start solves, each start
     along the system's homotopy as :func:`workers.solve.solve_ocp` does it (every start, not
-    stopping at agreement), and of the sensitivity step of the best converged start."""
+    stopping at agreement, no fallback), and of the sensitivity step of the best converged start."""
     system = get_system(system_name)
-    ocp = ParametricOcp(system)
+    ocp = ParametricOcp(system, system.ocp_settings.model_copy(update={"solver": solver} if solver else {}))
     rng = np.random.default_rng(99)
     keys = ("t_wall_nlp_hess_l", "t_wall_nlp_jac_g", "t_wall_nlp_grad_f", "t_wall_nlp_g", "t_wall_nlp_f")
     totals = dict.fromkeys((*keys, "t_wall_total", "iterations", "sensitivity"), 0.0)
@@ -82,19 +84,17 @@ def _ipopt_split(system_name: str, n: int) -> dict[str, float]:
         for u, xs in guesses:
             w0, lam = ocp.initial_point(x0, u, path[0], xs), None
             for k, theta in enumerate(path):
-                solver = ocp.solver if k == 0 else ocp.warm_solver
-                out, st, elapsed = call_solver(solver, ocp, ocp.parameter_vector(x0, theta), w0, *(lam or ()))
+                res = call_nlp(ocp, ocp.parameter_vector(x0, theta), w0, lam, warm=k > 0, fallback=False)
                 for key in keys:
-                    totals[key] += st.get(key, 0.0)
-                totals["t_wall_total"] += elapsed
-                totals["iterations"] += st.get("iter_count", 0)
-                if st.get("return_status") not in SUCCESS_STATUSES:
+                    totals[key] += res.stats.get(key, 0.0)
+                totals["t_wall_total"] += res.time_s
+                totals["iterations"] += max(res.iterations, 0)
+                if not res.converged:
                     break
-                w0 = np.asarray(out["x"]).ravel()
-                lam = (np.asarray(out["lam_g"]).ravel(), np.asarray(out["lam_x"]).ravel())
+                w0, lam = res.w, (res.lam_g, res.lam_x)
             else:
-                if best is None or float(out["f"]) < best[0]:
-                    best = (float(out["f"]), w0, *lam)
+                if best is None or res.cost < best[0]:
+                    best = (res.cost, w0, *lam)
         if best is not None:
             sol = OcpSolution(x0, nominal, best[1], best[2], best[3], best[0], "Solve_Succeeded", 0, 0.0, 1)
             t0 = time.perf_counter()
@@ -118,6 +118,7 @@ def main() -> None:
     )
     ap.add_argument("--shard-size", type=int, default=None, help="default: the system's benchmark size")
     ap.add_argument("--warm-start", action="store_true", help="closed_loop: continue each run's solves")
+    ap.add_argument("--solver", choices=("ipopt", "fatrop"), default=None, help="default: the system's")
     args = ap.parse_args()
     name = args.system
     sizes = get_system(name).benchmark
@@ -143,10 +144,13 @@ def main() -> None:
     thr2 = p2.accepted / wall2
     per_core_hour_1 = thr1 * 3600
     per_core_hour_2 = thr2 * 3600 / 2
-    split = _ipopt_split(name, sizes.split_samples)
-    settings = get_system(name).ocp_settings
+    split = _ipopt_split(name, sizes.split_samples, args.solver)
+    settings = get_system(name).ocp_settings.model_copy(update={"solver": args.solver} if args.solver else {})
     target, versus, rate = sizes.target_rate, sizes.reference, sizes.reference_rate
-    print(f"== paampc synthesis benchmark ({name}, N={settings.horizon}, dt={settings.dt} s, {settings.integrator}) ==")
+    print(
+        f"== paampc synthesis benchmark ({name}, N={settings.horizon}, dt={settings.dt} s, {settings.integrator}, "
+        f"{settings.solver}) =="
+    )
     print(
         f"1 worker : {p1.samples_done} samples in {wall1:.1f} s, {p1.accepted} accepted "
         f"-> {per_core_hour_1:,.0f} accepted samples per core-hour"
@@ -179,6 +183,8 @@ def main() -> None:
             f"multi-start on {int(worse.sum())} of {int(seen.sum())} checked ({worse.mean() if seen.any() else 0:.1%})"
         )
     print("status shares: " + ", ".join(f"{k} {v:.1%}" for k, v in share.items()))
+    solvers = table.column("solver").to_pylist()
+    print("found by: " + ", ".join(f"{s} {solvers.count(s) / n:.1%}" for s in sorted(set(solvers))))
     if fd.size:
         print(
             f"finite-difference agreement (max rel. error <= 1e-3): {np.mean(fd <= 1e-3):.1%} "
@@ -191,13 +197,14 @@ def main() -> None:
     tot = split["t_wall_total"]
     n_split = sizes.split_samples
     print(
-        f"where IPOPT's time goes (mean per sample over {n_split}, all {settings.starts} starts, "
+        f"where {settings.solver}'s time goes (mean per sample over {n_split}, all {settings.starts} starts, "
         f"{split['iterations']:.0f} iterations, {tot * 1e3:.0f} ms):"
     )
     for k in ("t_wall_nlp_hess_l", "t_wall_nlp_jac_g", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_f"):
         print(f"  {k[7:]:<12} {split[k] * 1e3:7.1f} ms  {split[k] / tot:6.1%}")
     rest = tot - sum(split[k] for k in split if k.startswith("t_wall_nlp"))
-    print(f"  {'ipopt+mumps':<12} {rest * 1e3:7.1f} ms  {rest / tot:6.1%}  (linear algebra, line search, overhead)")
+    own = "ipopt+mumps" if settings.solver == "ipopt" else "fatrop"
+    print(f"  {own:<12} {rest * 1e3:7.1f} ms  {rest / tot:6.1%}  (linear algebra, line search, overhead)")
     print(f"  then the sensitivity step of the best start: {split['sensitivity'] * 1e3:.0f} ms per sample")
 
 

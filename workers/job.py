@@ -70,7 +70,7 @@ class JobSpec(Sampling):
     round's model failed); each such episode draws one of them."""
     focus_share: float = Field(0.0, ge=0.0, le=1.0)
     """task: share of the episodes on ``focus_plants`` (the others: nominal and random plants)."""
-    solver_options: tuple[tuple[str, bool | int | float], ...] = ()
+    solver_options: tuple[tuple[str, bool | int | float | str], ...] = ()
     """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs (JSON and
     REST: ``options``, a mapping)."""
 

@@ -25,6 +25,7 @@ from workers.structures import LqrResidualStructure
 from workers.systems.base import OcpSettings, System
 
 INTEGRATORS = ("rk4", "collocation")
+SOLVERS = ("ipopt", "fatrop")
 
 
 def rk4_step(system: System, dt: float, substeps: int) -> ca.Function:
@@ -180,6 +181,8 @@ class ParametricOcp:
         st = self.settings
         if st.integrator not in INTEGRATORS:
             raise InvalidInputError("options.integrator", f"must be one of {', '.join(INTEGRATORS)}")
+        if st.solver not in SOLVERS:
+            raise InvalidInputError("options.solver", f"must be one of {', '.join(SOLVERS)}")
         collocation = st.integrator == "collocation"
         if collocation and int(st.collocation_degree) < 1:
             raise InvalidInputError("options.collocation_degree", "must be at least 1")

@@ -2,8 +2,11 @@
 
 Every NLP call goes through :func:`call_nlp`: with ``solver`` fatrop it solves the stage-order
 NLP (:class:`workers.ocp.StagewiseNlp`) and maps the primal-dual solution back to the OCP's
-layout; where FATROP does not converge, IPOPT solves the same call from the same start (the
-fallback), and the result names the solver that found it."""
+layout. IPOPT is the fallback: the multi-start runs IPOPT's starts only where none of FATROP's
+converged (a failed start costs FATROP's and IPOPT's time if each start falls back on its own:
+on the cartpole a third of the starts fail, and the multi-start was 0.8× IPOPT's speed that
+way, bench/solvers.py); a single warm-started call (continuation, re-solves) repeats a failed
+FATROP call with IPOPT from the same start. Every solution names the solver that found it."""
 
 from __future__ import annotations
 
@@ -33,7 +36,7 @@ class StartRecord:
     solver: str = "ipopt"
     """The solver of the start's last NLP call (ipopt after a FATROP fallback)."""
     fallbacks: int = 0
-    """NLP calls of the start in which FATROP failed and IPOPT solved instead."""
+    """IPOPT's calls (or starts) of this start made because FATROP had failed."""
 
 
 @dataclass
@@ -65,7 +68,7 @@ class OcpSolution:
 
     @property
     def fallbacks(self) -> int:
-        """NLP calls of all starts in which FATROP failed and IPOPT solved instead."""
+        """IPOPT's calls or starts made because FATROP had failed, over all starts."""
         return sum(r.fallbacks for r in self.starts)
 
 
@@ -137,13 +140,19 @@ def _fatrop(ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, warm: bool = Fals
 
 
 def call_nlp(
-    ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam=None, warm: bool = False, fallback: bool = True
+    ocp: ParametricOcp,
+    p: np.ndarray,
+    w0: np.ndarray,
+    lam=None,
+    warm: bool = False,
+    fallback: bool = True,
+    solver: str | None = None,
 ) -> NlpResult:
     """One NLP call at p from the primal start w0 (and, warm, the multipliers lam = (lam_g,
-    lam_x), which IPOPT uses) with the OCP's solver; a FATROP call that fails is repeated by IPOPT
-    from the same start (unless ``fallback`` is False: bench/solvers.py), its iterations and time
+    lam_x), which IPOPT uses) with ``solver`` (default: the OCP's); a FATROP call that fails is
+    repeated by IPOPT from the same start unless ``fallback`` is False, its iterations and time
     added to the result."""
-    if ocp.settings.solver == "fatrop":
+    if (solver or ocp.settings.solver) == "fatrop":
         try:
             first = _fatrop(ocp, p, w0, warm)
         except RuntimeError as exc:  # a structure FATROP rejects, an evaluation error
@@ -160,19 +169,25 @@ def call_nlp(
 
 
 def solve_along(
-    ocp: ParametricOcp, x0: np.ndarray, path: list[np.ndarray], w0: np.ndarray, fallback: bool = True
+    ocp: ParametricOcp,
+    x0: np.ndarray,
+    path: list[np.ndarray],
+    w0: np.ndarray,
+    fallback: bool = True,
+    solver: str | None = None,
 ) -> NlpResult:
     """Cold solve at path[0] from the primal start w0, then warm-started solves along the rest
     of the path (a homotopy whose last θ is the one wanted); stops at the first failure.
 
     Returns the last solve made, with the iterations, time and fallbacks of all of them."""
-    res = call_nlp(ocp, ocp.parameter_vector(x0, path[0]), w0, fallback=fallback)
+    res = call_nlp(ocp, ocp.parameter_vector(x0, path[0]), w0, fallback=fallback, solver=solver)
     iterations, elapsed, fallbacks = res.iterations, res.time_s, res.fallbacks
     for theta_k in path[1:]:
         if not res.converged:
             break
         lam = (res.lam_g, res.lam_x)
-        res = call_nlp(ocp, ocp.parameter_vector(x0, theta_k), res.w, lam, warm=True, fallback=fallback)
+        p = ocp.parameter_vector(x0, theta_k)
+        res = call_nlp(ocp, p, res.w, lam, warm=True, fallback=fallback, solver=solver)
         iterations, elapsed, fallbacks = iterations + res.iterations, elapsed + res.time_s, fallbacks + res.fallbacks
     res.iterations, res.time_s, res.fallbacks = iterations, elapsed, fallbacks
     return res
@@ -189,7 +204,8 @@ def solve_ocp(
 
     The system's structured guesses come first, seeded random ones after. From each guess the
     system's homotopy (:meth:`System.homotopy`) is followed to θ; its last OCP is the one at θ. Multi-start stops
-    early once ``min_agreeing`` converged starts reach the best cost within ``agree_tol``.
+    early once ``min_agreeing`` converged starts reach the best cost within ``agree_tol``. With
+    FATROP, where none of its starts converged, IPOPT runs the same starts (the fallback).
     x0: (nx,) initial state; theta: (n_theta,) MPC parameters.
     """
     st = ocp.settings
@@ -204,18 +220,21 @@ def solve_ocp(
     last: NlpResult | None = None
     t_all = time.perf_counter()
     path = ocp.system.homotopy(theta)
-    for i, (u_guess, x_guess) in enumerate(guesses):
-        w0 = ocp.initial_point(x0, u_guess, path[0], x_guess)
-        last = solve_along(ocp, x0, path, w0)
-        record = StartRecord(i, last.status, last.iterations, last.cost, last.time_s, last.solver, last.fallbacks)
-        records.append(record)
-        if last.converged and np.isfinite(last.cost) and (best is None or last.cost < best.cost):
-            best = last
+    for solver in (st.solver, "ipopt") if st.solver == "fatrop" else (st.solver,):
+        for i, (u_guess, x_guess) in enumerate(guesses):
+            w0 = ocp.initial_point(x0, u_guess, path[0], x_guess)
+            last = solve_along(ocp, x0, path, w0, fallback=False, solver=solver)
+            fell_back = int(solver != st.solver)
+            records.append(StartRecord(i, last.status, last.iterations, last.cost, last.time_s, solver, fell_back))
+            if last.converged and np.isfinite(last.cost) and (best is None or last.cost < best.cost):
+                best = last
+            if best is not None:
+                ok_costs = [r.cost for r in records if r.return_status in SUCCESS_STATUSES]
+                agreeing = sum(abs(c - best.cost) <= st.agree_tol * max(1.0, abs(best.cost)) for c in ok_costs)
+                if agreeing >= st.min_agreeing:
+                    break
         if best is not None:
-            ok_costs = [r.cost for r in records if r.return_status in SUCCESS_STATUSES]
-            agreeing = sum(abs(c - best.cost) <= st.agree_tol * max(1.0, abs(best.cost)) for c in ok_costs)
-            if agreeing >= st.min_agreeing:
-                break
+            break
     total = time.perf_counter() - t_all
     # without a converged start keep the last start's point, so the failure can be inspected
     kept = best if best is not None else last

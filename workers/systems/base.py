@@ -126,7 +126,7 @@ class OcpSettings(Settings):
 
 SolverOverrides = overrides_of(
     OcpSettings,
-    ("starts", "max_iter", "ipopt_tol", "bound_residual"),
+    ("solver", "starts", "max_iter", "ipopt_tol", "bound_residual"),
     "Overrides of the system's OCP solver settings a synthesis job may make (REST options).",
 )
 """The fields of :class:`OcpSettings` a synthesis job may override (REST ``options``)."""
