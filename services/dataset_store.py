@@ -10,6 +10,11 @@ A shard is written to a temporary name, fsynced and renamed into place; only the
 manifest entry created with O_EXCL. The first commit of a shard index wins; files of losing or
 crashed attempts are orphans that readers never see (Delta Lake's commit protocol in small), and
 the commit that wins removes the orphans of its index that earlier attempts left behind.
+
+A full filesystem fails a commit with :class:`workers.errors.StoreFullError` and leaves nothing
+of the attempt behind (no temporary file, no shard file without its manifest entry), so the
+manifest never names a missing or partial file and a later attempt, once there is space, commits
+the shard as if the first had never run.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
-from services.files import write_atomic
+from services.files import space_checked, write_atomic
 from workers.errors import DatasetError
 from workers.job import JobSpec
 
@@ -60,8 +65,9 @@ class Dataset:
         """Write the dataset's spec, or check that an existing dataset is of the same job."""
         if self.view_path.exists():
             raise DatasetError(str(self.root), "is a training view (read-only); synthesise into another directory")
-        self.shard_dir.mkdir(parents=True, exist_ok=True)
-        self.manifest_dir.mkdir(parents=True, exist_ok=True)
+        with space_checked(self.root):
+            self.shard_dir.mkdir(parents=True, exist_ok=True)
+            self.manifest_dir.mkdir(parents=True, exist_ok=True)
         data = json.dumps({"job_id": job_id, **spec.to_json()}, sort_keys=True, indent=2).encode()
         if write_atomic(self.spec_path, data, exclusive=True):
             return
@@ -113,9 +119,11 @@ class Dataset:
 
     def commit_shard(self, shard_index: int, table: pa.Table, summary: dict[str, object]) -> ManifestEntry:
         """Write a shard atomically and record it; returns the entry that counts (this
-        attempt's, or an earlier attempt's that committed first)."""
-        self.shard_dir.mkdir(parents=True, exist_ok=True)
-        self.manifest_dir.mkdir(parents=True, exist_ok=True)
+        attempt's, or an earlier attempt's that committed first). A full filesystem raises
+        :class:`workers.errors.StoreFullError` with nothing of this attempt left on disk."""
+        with space_checked(self.root):
+            self.shard_dir.mkdir(parents=True, exist_ok=True)
+            self.manifest_dir.mkdir(parents=True, exist_ok=True)
         name = f"shard-{shard_index:06d}.{uuid.uuid4().hex[:12]}.parquet"
         final = self.shard_dir / name
         manifest_path = self.manifest_dir / f"shard-{shard_index:06d}.json"
@@ -128,7 +136,15 @@ class Dataset:
                 raise
             return ManifestEntry(**json.loads(manifest_path.read_text()))
         entry = ManifestEntry(shard_index, name, table.num_rows, size, summary)
-        if write_atomic(manifest_path, json.dumps(entry.__dict__).encode(), exclusive=True):
+        try:
+            recorded = write_atomic(manifest_path, json.dumps(entry.__dict__).encode(), exclusive=True)
+        except BaseException:
+            # no entry names our file (unless the link went through and only the directory's
+            # fsync failed): an orphan that only takes space
+            if not (manifest_path.exists() and json.loads(manifest_path.read_text())["file"] == name):
+                final.unlink(missing_ok=True)
+            raise
+        if recorded:
             self._remove_orphans(shard_index, name)
             return entry
         final.unlink(missing_ok=True)  # another attempt committed first; ours is an orphan

@@ -6,10 +6,29 @@ file written later (a manifest entry, a model card) never survives one written b
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
+
+from workers.errors import StoreFullError
+
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+"""The errors of a full filesystem or a spent quota: freeing space makes the same write pass."""
+
+
+@contextlib.contextmanager
+def space_checked(path: Path) -> Iterator[None]:
+    """Raise a full filesystem met in the block as :class:`StoreFullError` (``path``: what it
+    writes), so callers tell it from other failures by its type (retryable) and not its errno."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno in NO_SPACE:
+            raise StoreFullError(str(path), os.strerror(exc.errno)) from exc
+        raise
 
 
 def fsync_dir(path: Path) -> None:
@@ -29,8 +48,15 @@ def write_atomic(path: Path, content: bytes | Callable[[Path], object], exclusiv
     on an existing target: O_EXCL semantics with complete content); otherwise it replaces ``path``.
     Returns True if this call put its content at ``path`` (always, unless ``exclusive`` and it
     existed). Raises what writing raises, FileNotFoundError too when another process removed the
-    temporary file meanwhile; the temporary file is gone either way.
+    temporary file meanwhile, and a full filesystem as :class:`StoreFullError`; the temporary file
+    is gone either way. ``content`` as a function that raises something else than OSError when
+    the disk fills up (``torch.save`` does) is not recognised as full: hand such content as bytes.
     """
+    with space_checked(path):
+        return _write_atomic(path, content, exclusive)
+
+
+def _write_atomic(path: Path, content: bytes | Callable[[Path], object], exclusive: bool) -> bool:
     # the temporary name keeps the final one after a dot: a reader globbing "shard-*" skips it, and
     # a cleanup matching the final name's prefix (Dataset._remove_orphans) finds it
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")

@@ -7,6 +7,7 @@ from the shard records, never kept in memory.
 from __future__ import annotations
 
 import uuid
+from collections.abc import Collection
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -22,6 +23,10 @@ from workers.errors import ConflictError, NotFoundError
 from workers.job import JobSpec
 
 MIGRATIONS = Path(__file__).with_name("migrations")
+CONNECT_TIMEOUT_S = 5
+"""Seconds a new PostgreSQL connection may take before it counts as the database being down."""
+WAITING_FOR_SPACE = "waiting for space in the dataset store: "
+"""How a job's error starts while its shards wait for a full store (cleared by the next commit)."""
 
 
 def make_engine(url: str) -> Engine:
@@ -39,7 +44,10 @@ def make_engine(url: str) -> Engine:
             cur.close()
 
         return engine
-    return create_engine(url, pool_pre_ping=True)
+    # pre-ping: a connection the server dropped (a restart) is replaced at checkout instead of
+    # failing the request that drew it; a connect timeout: a server that does not answer makes
+    # /health/ready answer 503 in seconds, not after the kernel's TCP timeout
+    return create_engine(url, pool_pre_ping=True, connect_args={"connect_timeout": CONNECT_TIMEOUT_S})
 
 
 def migrate(engine: Engine) -> None:
@@ -233,14 +241,29 @@ class JobStore:
             )
             return list(s.scalars(q))
 
-    def requeue_running(self) -> int:
-        """After a restart or shutdown: shards marked running have no task any more."""
+    def requeue_running(self, owner: str | None = None, keep: Collection[tuple[str, int]] = ()) -> int:
+        """After a restart or shutdown: shards marked running have no task any more. With
+        ``owner``: only the shards that ``owner`` dispatched, less those of ``keep`` ((job id,
+        shard index) of the tasks it still has in flight): what a scheduler claimed or collected
+        without being able to record it, while the database was away."""
+        q = update(ShardRow).where(ShardRow.state == ShardState.RUNNING.value)
+        if owner is not None:
+            q = q.where(ShardRow.owner == owner)
         with self.session() as s:
-            res = s.execute(
-                update(ShardRow).where(ShardRow.state == ShardState.RUNNING.value).values(state=ShardState.QUEUED.value)
-            )
+            n = 0
+            if owner is None or not keep:
+                n = s.execute(q.values(state=ShardState.QUEUED.value)).rowcount or 0
+            else:
+                kept = set(keep)
+                for sid, job_id, index in s.execute(
+                    select(ShardRow.id, ShardRow.job_id, ShardRow.index).where(
+                        ShardRow.state == ShardState.RUNNING.value, ShardRow.owner == owner
+                    )
+                ).all():
+                    if (job_id, index) not in kept:
+                        n += s.execute(q.where(ShardRow.id == sid).values(state=ShardState.QUEUED.value)).rowcount or 0
             s.commit()
-            return res.rowcount or 0
+            return n
 
     def claim_shards(self, limit: int, owner: str) -> list[tuple[JobRow, ShardRow]]:
         """Up to ``limit`` queued shards (highest priority first, then first come first served),
@@ -292,6 +315,11 @@ class JobStore:
             sh.size_bytes = int(entry["size_bytes"])
             sh.node_id = summary.get("node_id") or None
             sh.finished_at = utcnow()
+            s.execute(
+                update(JobRow)
+                .where(JobRow.id == job_id, JobRow.error.startswith(WAITING_FOR_SPACE, autoescape=True))
+                .values(error=None)
+            )
             s.commit()
         self.refresh_job_state(job_id)
 
@@ -313,6 +341,21 @@ class JobStore:
             s.commit()
         self.refresh_job_state(job_id)
         return state
+
+    def mark_store_full(self, job_id: str, index: int, error: str) -> None:
+        """Record an attempt lost to a full dataset store: the shard is queued again and the
+        attempt not counted (freeing space, not retrying, is what makes it pass); the job's error
+        says that it waits, until one of its shards commits."""
+        with self.session() as s:
+            sh = self._shard(s, job_id, index)
+            sh.last_error = error
+            sh.state = ShardState.QUEUED.value
+            sh.attempts = max(0, sh.attempts - 1)
+            job = s.get(JobRow, job_id)
+            assert job is not None
+            if job.error is None or job.error.startswith(WAITING_FOR_SPACE):
+                job.error = WAITING_FOR_SPACE + error
+            s.commit()
 
     def mark_cancelled(self, job_id: str, index: int) -> None:
         with self.session() as s:

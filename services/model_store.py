@@ -10,6 +10,7 @@ paampc_policy.h/.c  the dependency-free C99 evaluator (workers.export_c)
 
 from __future__ import annotations
 
+import io
 import json
 import subprocess
 import warnings
@@ -17,26 +18,44 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from services.files import write_atomic
+from services.files import space_checked, write_atomic
 from workers.export_c import export_c
 from workers.model_card import CARD_FILE, ModelCard, Provenance, load_model_card
 from workers.training import TrainingData, TrainingSettings, train, validate_closed_loop
 from workers.training.networks import torch_policy
 
+ARTIFACT_FILES = ("weights.pt", "model.onnx", "paampc_policy.h", "paampc_policy.c")
+"""What :func:`save_model` writes before the card."""
+
 
 def save_model(card: ModelCard, torch_state: dict, out_dir: Path) -> Path:
     """Write every artifact of a model into ``out_dir``; model.json last, so its presence means
     the version is complete (every artifact is durable before it is written). Returns the path
-    of model.json."""
+    of model.json.
+
+    Each artifact is made in memory and written as bytes, so a full filesystem is always
+    :class:`workers.errors.StoreFullError` (``torch.save`` to a full disk raises a bare
+    RuntimeError); a save that fails removes what it wrote, unless a card was there before (an
+    earlier complete version of the same directory is never taken apart)."""
     import torch
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(out_dir / "weights.pt", lambda tmp: torch.save(torch_state, tmp))
-    export_onnx(card, out_dir / "model.onnx")
-    header, source = export_c(card)
-    write_atomic(out_dir / "paampc_policy.h", header.encode())
-    write_atomic(out_dir / "paampc_policy.c", source.encode())
-    write_atomic(out_dir / CARD_FILE, json.dumps(card.to_json()).encode())
+    had_card = (out_dir / CARD_FILE).exists()
+    try:
+        with space_checked(out_dir):
+            out_dir.mkdir(parents=True, exist_ok=True)
+        weights = io.BytesIO()
+        torch.save(torch_state, weights)
+        write_atomic(out_dir / "weights.pt", weights.getvalue())
+        export_onnx(card, out_dir / "model.onnx")
+        header, source = export_c(card)
+        write_atomic(out_dir / "paampc_policy.h", header.encode())
+        write_atomic(out_dir / "paampc_policy.c", source.encode())
+        write_atomic(out_dir / CARD_FILE, json.dumps(card.to_json()).encode())
+    except BaseException:
+        if not had_card and not (out_dir / CARD_FILE).exists():
+            for name in ARTIFACT_FILES:
+                (out_dir / name).unlink(missing_ok=True)
+        raise
     return out_dir / CARD_FILE
 
 
@@ -49,22 +68,21 @@ def export_onnx(card: ModelCard, path: Path) -> None:
     example = (torch.zeros(1, nx, dtype=torch.float64), torch.zeros(1, nt, dtype=torch.float64))
     batch = {0: "batch"}
 
-    def write(tmp: Path) -> None:
-        # The TorchScript exporter handles this plain graph without onnxscript; its warning that
-        # it is the legacy path is not actionable here.
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            torch.onnx.export(
-                torch_policy(card),
-                example,
-                str(tmp),
-                input_names=["state", "theta"],
-                output_names=["u"],
-                dynamic_axes={"state": batch, "theta": batch, "u": batch},
-                dynamo=False,
-            )
-
-    write_atomic(path, write)
+    buffer = io.BytesIO()
+    # The TorchScript exporter handles this plain graph without onnxscript; its warning that
+    # it is the legacy path is not actionable here.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            torch_policy(card),
+            example,
+            buffer,
+            input_names=["state", "theta"],
+            output_names=["u"],
+            dynamic_axes={"state": batch, "theta": batch, "u": batch},
+            dynamo=False,
+        )
+    write_atomic(path, buffer.getvalue())
 
 
 def load_model_description(path: Path) -> dict:

@@ -75,6 +75,22 @@ class DatasetError(PaampcError):
         self.reason = reason
 
 
+class StoreFullError(PaampcError):
+    """A file could not be written because its filesystem is full (ENOSPC) or the writer's quota
+    is spent (EDQUOT); nothing of it was left in place. Freeing space makes the same write pass.
+
+    Attributes:
+        path: what was being written; reason: the operating system's words.
+    """
+
+    retryable = True
+
+    def __init__(self, path: str, reason: str) -> None:
+        super().__init__(f"no space to write {path}: {reason}")
+        self.path = path
+        self.reason = reason
+
+
 class ShardTaskError(PaampcError):
     """A shard task died for a reason outside the samples (worker lost, store unwritable)."""
 
