@@ -14,6 +14,8 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
@@ -40,9 +42,16 @@ KINDS: dict[int, tuple[str, str, str]] = {
     413: ("too-large", "Request body too large", "the request body is above the service's limit"),
     422: ("invalid-input", "Invalid input", "an input failed validation; errors names each field and why"),
     500: ("internal", "Internal error", "a fault of the service; the request may be retried"),
-    503: ("busy", "Service busy", "the service's queue for this work is full; retry after Retry-After seconds"),
+    503: (
+        "busy",
+        "Service busy",
+        "the service's queue for this work is full, or its database does not answer; retry after Retry-After seconds",
+    ),
 }
 """status → (problem kind, title, what the status means in this API)."""
+
+DATABASE_RETRY_AFTER_S = 5
+"""Retry-After of a request that met the database down (a restart takes seconds)."""
 
 MAX_LISTED_ERRORS = 20
 """Invalid fields an answer names; the detail counts the rest (a 1 MiB body can hold 60,000)."""
@@ -153,6 +162,16 @@ def install_error_handlers(app: FastAPI) -> None:
             # Starlette's Allow names the first route of the path only; a path has one route per method
             headers["Allow"] = ", ".join(_allowed_methods(request))
         return problem_response(exc.status_code, str(exc.detail), headers=headers, plain_http=True)
+
+    @app.exception_handler(OperationalError)
+    @app.exception_handler(InterfaceError)
+    @app.exception_handler(PoolTimeoutError)
+    async def _database(_: Request, exc: Exception) -> JSONResponse:
+        # the database went away (a restart, a network cut) or has no connection free: the same
+        # request passes once it is back, so a retryable 503, not a 500 (/health/ready says why)
+        log.warning("database unavailable: %s", str(getattr(exc, "orig", None) or exc).splitlines()[0])
+        detail = "the database does not answer; retry later"
+        return problem_response(503, detail, headers={"Retry-After": str(DATABASE_RETRY_AFTER_S)})
 
     @app.exception_handler(Exception)
     async def _bug(_: Request, exc: Exception) -> JSONResponse:

@@ -159,8 +159,25 @@ class LeaderElection:
         if self._lease.try_acquire():
             log.info("%s lease taken by %s: dispatching", self.role, self.id)
             self.is_leader = True
-            self.on_elected()
+            try:
+                self.on_elected()
+            except SQLAlchemyError as exc:
+                # the database went away between the lock and the start (a restart): step down
+                # and try again at the next poll, as a follower would
+                log.warning("%s: cannot start dispatching, the database is away: %s", self.role, _first_line(exc))
+                self._depose()
+                self._lease.release()
 
     def _depose(self) -> None:
+        """Stop dispatching. A database that does not answer fails only the clean-up (queueing
+        running work again), which the next leader's start does anyway: the thread goes on."""
         self.is_leader = False
-        self.on_deposed()
+        try:
+            self.on_deposed()
+        except SQLAlchemyError as exc:
+            log.warning("%s: stepped down without clean-up, the database is away: %s", self.role, _first_line(exc))
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(getattr(exc, "orig", None) or exc)
+    return text.splitlines()[0] if text else type(exc).__name__

@@ -1,0 +1,154 @@
+"""PostgreSQL restarted mid-job (issue 25): the service rides out the outage and reconnects, the
+job ends with exactly its rows, and /health/ready is 503 while the database is down and 200 after.
+
+The server restarted is a private PostgreSQL cluster of this test (initdb into a temporary
+directory, on a port of its own), not the machine's shared one on 5432: a restart of that one
+would cut every other test and service using it. It is started, stopped and started again with
+pg_ctl, which is what ``pg_ctlcluster … restart`` runs. The test skips, saying why, where the
+PostgreSQL server binaries are missing or cannot be run."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from fastapi.testclient import TestClient
+
+from api.app import create_app
+from services.dataset_store import Dataset
+from services.service import ServiceSettings, SynthesisService
+from tests.helpers import free_port, wait_for
+
+
+def _postgres_bindir() -> Path | None:
+    candidates = []
+    if shutil.which("pg_config"):
+        res = subprocess.run(["pg_config", "--bindir"], capture_output=True, text=True)
+        candidates.append(Path(res.stdout.strip()))
+    candidates += sorted(Path("/usr/lib/postgresql").glob("*/bin"), reverse=True)
+    for bindir in candidates:
+        if (bindir / "initdb").is_file() and (bindir / "pg_ctl").is_file():
+            return bindir
+    return None
+
+
+class PrivateCluster:
+    """A throwaway PostgreSQL cluster on 127.0.0.1:``port``, run as the postgres user when this
+    process is root (the server refuses to run as root), else as this user."""
+
+    def __init__(self, bindir: Path, port: int) -> None:
+        self.bindir, self.port = bindir, port
+        # not under pytest's tmp_path: its parents are private to this user, and the server may
+        # run as another (postgres) that must reach its data directory
+        self.root = Path(tempfile.mkdtemp(prefix="paampc-test-pg-"))
+        self.data = self.root / "data"
+        self.log = self.root / "server.log"
+        self.as_user: list[str] = []
+        if os.geteuid() == 0:
+            self.as_user = ["runuser", "-u", "postgres", "--"]
+            shutil.chown(self.root, "postgres")
+        self.url = f"postgresql+psycopg://postgres@127.0.0.1:{port}/postgres"
+
+    def _run(self, tool: str, *args: str) -> None:
+        res = subprocess.run([*self.as_user, str(self.bindir / tool), *args], capture_output=True, text=True)
+        if res.returncode != 0:
+            log = self.log.read_text() if self.log.exists() else ""
+            raise RuntimeError(f"{tool} {' '.join(args)} failed: {res.stdout}{res.stderr}{log[-2000:]}")
+
+    def init(self) -> None:
+        self._run("initdb", "-D", str(self.data), "-U", "postgres", "-A", "trust", "--no-sync")
+
+    def start(self) -> None:
+        options = f"-p {self.port} -c listen_addresses=127.0.0.1 -k {self.root} -c fsync=off"
+        self._run("pg_ctl", "-D", str(self.data), "-l", str(self.log), "-o", options, "-w", "-t", "60", "start")
+
+    def stop(self, mode: str = "fast") -> None:
+        self._run("pg_ctl", "-D", str(self.data), "-m", mode, "-w", "-t", "60", "stop")
+
+    def destroy(self) -> None:
+        with contextlib.suppress(RuntimeError):
+            self.stop("immediate")
+        shutil.rmtree(self.root, ignore_errors=True)
+
+
+@pytest.fixture
+def private_postgres() -> Iterator[PrivateCluster]:
+    bindir = _postgres_bindir()
+    if bindir is None:
+        pytest.skip("no PostgreSQL server binaries (initdb, pg_ctl) to run a private cluster")
+    if os.geteuid() == 0 and not shutil.which("runuser"):
+        pytest.skip("running as root without runuser: cannot start PostgreSQL as another user")
+    cluster = PrivateCluster(bindir, free_port())
+    try:
+        cluster.init()
+        cluster.start()
+    except (RuntimeError, OSError, LookupError) as exc:  # LookupError: no postgres user to chown to
+        cluster.destroy()
+        pytest.skip(f"cannot run a private PostgreSQL cluster here: {str(exc)[:300]}")
+    yield cluster
+    cluster.destroy()
+
+
+def _until(predicate, what: str, timeout: float = 120.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_postgres_restarted_mid_job(ray_cluster, private_postgres, tmp_path):
+    samples, shard_size = 24, 2
+    settings = ServiceSettings(
+        data_dir=tmp_path, database_url=private_postgres.url, max_in_flight=1, lease_poll_s=0.2, run_training=False
+    )
+    service = SynthesisService(settings)
+    try:
+        with TestClient(create_app(service=service), base_url="http://127.0.0.1") as c:
+            assert c.get("/api/v1/health/ready").status_code == 200
+            body = {"system": "cartpole", "samples": samples, "shard_size": shard_size, "seed": 11}
+            job = c.post("/api/v1/jobs", json={**body, "check_fraction": 0.0}).json()
+            dataset = Dataset(service.store_root / job["id"])
+            _until(lambda: len(dataset.manifest()) >= 2, "two committed shards")
+
+            private_postgres.stop()  # mid-job: shards are committed, queued and running
+            down = c.get("/api/v1/health/ready")
+            assert down.status_code == 503, down.text
+            assert any("database unreachable" in r for r in down.json()["reasons"]), down.json()
+            # a request that needs the database is a retryable 503 too, not a 500
+            during = c.get(f"/api/v1/jobs/{job['id']}")
+            assert during.status_code == 503 and during.headers["Retry-After"], during.text
+            # long enough for the scheduler and the leases to meet the outage
+            _until(lambda: not service.is_leader, "the synthesis leader to step down", timeout=30)
+            assert c.get("/api/v1/health/ready").status_code == 503
+
+            private_postgres.start()
+            _until(lambda: c.get("/api/v1/health/ready").status_code == 200, "ready again after the restart")
+            final = wait_for(c, job["id"], {"succeeded", "failed", "cancelled"})
+            assert final["state"] == "succeeded", final
+            assert final["progress"]["samples_done"] == samples and final["error"] is None
+
+            # exactly its rows: every sample once, in the shards the manifest names
+            entries = dataset.manifest()
+            assert sorted(entries) == list(range(samples // shard_size))
+            table = dataset.read_table()
+            assert table.num_rows == samples
+            assert sorted(table.column("sample_index").to_pylist()) == list(range(samples))
+            for entry in entries.values():
+                assert pq.read_metadata(dataset.shard_path(entry)).num_rows == entry.n_rows
+            assert c.get(f"/api/v1/datasets/{job['id']}").json()["rows"] == samples
+            shards = c.get(f"/api/v1/jobs/{job['id']}/shards").json()["items"]
+            assert sum(sh["n_rows"] for sh in shards) == samples and {sh["state"] for sh in shards} == {"succeeded"}
+            assert c.get("/api/v1/health/ready").status_code == 200
+    finally:
+        service.close()
