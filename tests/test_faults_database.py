@@ -116,6 +116,11 @@ def test_postgres_restarted_mid_job(ray_cluster, private_postgres, tmp_path):
     try:
         with TestClient(create_app(service=service), base_url="http://127.0.0.1") as c:
             assert c.get("/api/v1/health/ready").status_code == 200
+            parameters = [{"name": "M", "lower": 0.3, "upper": 0.7, "initial": 0.5}]
+            study = {"system": "cartpole", "seed": 2, "parameters": parameters}
+            created = c.post("/api/v1/studies", json=study)
+            assert created.status_code == 201, created.text
+            sid = created.json()["id"]
             body = {"system": "cartpole", "samples": samples, "shard_size": shard_size, "seed": 11}
             job = c.post("/api/v1/jobs", json={**body, "check_fraction": 0.0}).json()
             dataset = Dataset(service.store_root / job["id"])
@@ -126,8 +131,11 @@ def test_postgres_restarted_mid_job(ray_cluster, private_postgres, tmp_path):
             assert down.status_code == 503, down.text
             assert any("database unreachable" in r for r in down.json()["reasons"]), down.json()
             # a request that needs the database is a retryable 503 too, not a 500
-            during = c.get(f"/api/v1/jobs/{job['id']}")
-            assert during.status_code == 503 and during.headers["Retry-After"], during.text
+            for during in (
+                c.get(f"/api/v1/jobs/{job['id']}"),
+                c.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "robot"}),
+            ):
+                assert during.status_code == 503 and during.headers["Retry-After"], during.text
             # long enough for the scheduler and the leases to meet the outage
             _until(lambda: not service.is_leader, "the synthesis leader to step down", timeout=30)
             assert c.get("/api/v1/health/ready").status_code == 503
@@ -150,5 +158,31 @@ def test_postgres_restarted_mid_job(ray_cluster, private_postgres, tmp_path):
             shards = c.get(f"/api/v1/jobs/{job['id']}/shards").json()["items"]
             assert sum(sh["n_rows"] for sh in shards) == samples and {sh["state"] for sh in shards} == {"succeeded"}
             assert c.get("/api/v1/health/ready").status_code == 200
+            # the tuning service is back as well: a robot's ask and tell pass
+            trial = c.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "robot"})
+            assert trial.status_code == 200, trial.text
+            told = c.post(f"/api/v1/studies/{sid}/trials/{trial.json()['trial_id']}/tell", json={"reward": 0.5})
+            assert told.status_code == 200, told.text
     finally:
         service.close()
+
+
+def test_a_scheduler_back_from_an_outage_queues_only_its_shards_without_a_task(database_url):
+    """What a scheduler claimed but could not dispatch or record while the database was away is
+    queued again (JobStore.requeue_running(owner, keep)); its tasks in flight and the shards of
+    other owners stay running."""
+    from services.job_store import JobStore
+    from tests.helpers import job_spec
+
+    store = JobStore(database_url)
+    try:
+        job, _ = store.create_job(job_spec(samples=6, shard_size=2), "/nonexistent")
+        mine = store.claim_shards(2, "me")
+        theirs = store.claim_shards(1, "other")
+        assert [sh.index for _, sh in mine] == [0, 1] and [sh.index for _, sh in theirs] == [2]
+        assert store.requeue_running(owner="me", keep={(job.id, 0)}) == 1
+        states = {sh.index: sh.state for sh in store.shards(job.id)}
+        assert states == {0: "running", 1: "queued", 2: "running"}
+        assert store.requeue_running(owner="me") == 1 and store.requeue_running() == 1
+    finally:
+        store.engine.dispose()
