@@ -16,9 +16,10 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
+from sqlalchemy import Row
 from sqlalchemy.orm import Session
 
 from services.background import BackgroundLoop
@@ -46,9 +47,11 @@ def turbo_settings(study: StudyRow) -> TurboSettings:
     return TurboSettings(**{"plateau_reward": study.failure_reward, **(study.settings or {})})
 
 
-def suggest(study: StudyRow, trials: list[TrialRow], k: int = 1) -> np.ndarray:
+def suggest(study: StudyRow, trials: Sequence[TrialRow | Row], k: int = 1) -> np.ndarray:
     """The next ``k`` points of the study in the unit cube, shape (k, d), distinct and from one
-    GP fit; deterministic in (seed, trials), and the first k' rows of any larger k."""
+    GP fit; deterministic in (seed, trials), and the first k' rows of any larger k. ``trials``:
+    the study's trials by number, ORM objects or rows with their number, status, reward, x and
+    told_seq."""
     params = study.parameters
     dim, number = len(params), study.n_trials
     initial = to_unit(params, {p["name"]: p["initial"] for p in params})
@@ -118,7 +121,7 @@ class SuggestionCache:
 
     def __init__(
         self,
-        read: Callable[[Session, str], tuple[StudyRow, list[TrialRow]]],
+        read: Callable[[Session, str], tuple[StudyRow, Sequence[TrialRow | Row]]],
         session,
         workers: int | None = None,
         queue: int | None = None,
@@ -199,7 +202,9 @@ class SuggestionCache:
                     return None
                 self._work.wait(left)
 
-    def compute(self, study: StudyRow, trials: Callable[[], list[TrialRow]], k: int, shared: bool = True) -> np.ndarray:
+    def compute(
+        self, study: StudyRow, trials: Callable[[], Sequence[TrialRow | Row]], k: int, shared: bool = True
+    ) -> np.ndarray:
         """The next ``k`` suggestions of ``study`` as it is in the caller's transaction: the cached
         ones, else those of the computation under way for its version, else a new computation on
         the pool (``trials()`` read here, in the caller's transaction). ``shared`` False: the

@@ -109,8 +109,18 @@ class TuningEngine:
         """The study; ``for_change``: locked until the transaction ends (SELECT … FOR UPDATE)."""
         return get_or_not_found(s, StudyRow, study_id, "study", for_update=for_change)
 
-    def _study_and_trials(self, s: Session, study_id: str) -> tuple[StudyRow, list[TrialRow]]:
-        return self._study(s, study_id), self._all_trials(s, study_id)
+    def _study_and_trials(self, s: Session, study_id: str) -> tuple[StudyRow, list[Row]]:
+        return self._study(s, study_id), self._suggestion_trials(s, study_id)
+
+    SUGGESTION_VIEW = (TrialRow.number, TrialRow.status, TrialRow.reward, TrialRow.x, TrialRow.told_seq)
+    """The columns a suggestion reads of each trial (services.suggestions.suggest)."""
+
+    def _suggestion_trials(self, s: Session, study_id: str) -> list[Row]:
+        """The study's trials by number as read-only rows of :attr:`SUGGESTION_VIEW`: what a
+        suggestion needs, without building an ORM object per trial (at 1,000 trials the
+        objects cost more than the TuRBO step)."""
+        query = select(*self.SUGGESTION_VIEW).where(TrialRow.study_id == study_id).order_by(TrialRow.number)
+        return list(s.execute(query))
 
     # -- studies ----------------------------------------------------------------------------
 
@@ -290,7 +300,7 @@ class TuningEngine:
             if new:
                 # computed once per version on the bounded pool (an expired lease changed the
                 # pending set the version's suggestion was made for: computed for this ask alone)
-                trials = lambda: self._all_trials(s, study_id)  # noqa: E731
+                trials = lambda: self._suggestion_trials(s, study_id)  # noqa: E731
                 xs = self.suggestions.compute(study, trials, len(new), shared=not expired)
                 for j, (robot, x) in enumerate(zip(new, np.clip(np.asarray(xs, dtype=float), 0.0, 1.0), strict=True)):
                     mine[robot] = TrialRow(

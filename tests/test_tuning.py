@@ -170,6 +170,50 @@ def test_crashes_as_a_constraint_keep_suggestions_out_of_the_crashing_half():
     assert max(picks) < 0.55
 
 
+def test_the_hyperparameter_fit_is_gpytorchs_marginal_likelihood_and_its_optimum():
+    """The GP's hyperparameters are fitted on an analytic marginal likelihood (no autograd): its
+    value and gradient are GPyTorch's ExactMarginalLogLikelihood of the same model, and the fit
+    lands where BoTorch's fit_gpytorch_mll does."""
+    import torch
+    from botorch.fit import fit_gpytorch_mll
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    import workers.turbo as turbo
+
+    rng = np.random.default_rng(1)
+    x = torch.as_tensor(rng.uniform(size=(30, 3)))
+    y = -((x - 0.4) ** 2).sum(-1, keepdim=True) + 0.01 * torch.as_tensor(rng.normal(size=(30, 1)))
+    st = TurboSettings()
+    model = turbo._fit_gp(x, y, st)
+    parts = [
+        model.covar_module.base_kernel.raw_lengthscale,
+        model.covar_module.raw_outputscale,
+        model.likelihood.noise_covar.raw_noise,
+        model.mean_module.raw_constant,
+    ]
+    fitted = np.concatenate([p.detach().numpy().reshape(-1) for p in parts])
+    raw = fitted + rng.normal(scale=0.3, size=fitted.shape)  # away from the optimum: a gradient to check
+    with torch.no_grad():
+        start = 0
+        for p in parts:
+            p.copy_(torch.as_tensor(raw[start : start + p.numel()]).reshape(p.shape))
+            start += p.numel()
+    model.train()
+    mll = ExactMarginalLogLikelihood(model.likelihood, model)
+    loss = -mll(model(*model.train_inputs), model.train_targets)
+    loss.backward()
+    expected = np.concatenate([p.grad.numpy().reshape(-1) for p in parts])
+    value, grad = turbo._neg_mll(raw, x.numpy(), model.train_targets.numpy(), st.noise_min, st.noise_max)
+    assert value == pytest.approx(loss.detach().item(), rel=1e-8)
+    np.testing.assert_allclose(grad, expected, rtol=1e-6, atol=1e-9)
+    fit_gpytorch_mll(mll)  # BoTorch's own fit from there reaches the same optimum
+    model.train()  # the marginal likelihood (the fit leaves the model in eval mode)
+    with torch.no_grad():
+        reference = -mll(model(*model.train_inputs), model.train_targets).item()
+    best = turbo._neg_mll(fitted, x.numpy(), model.train_targets.numpy(), st.noise_min, st.noise_max)[0]
+    assert best <= reference + 1e-4
+
+
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
     svc = SynthesisService(ServiceSettings(data_dir=tmp_path_factory.mktemp("tune")), start_scheduler=False)

@@ -12,10 +12,9 @@ rebuilt exactly from its stored trials.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -126,7 +125,13 @@ def initial_state(dim: int, settings: TurboSettings) -> TurboState:
 
 def update_state(state: TurboState, settings: TurboSettings, value: float) -> TurboState:
     """The state after one more observed reward (maximisation)."""
-    s = TurboState(**{**asdict(state), "history": list(state.history)})
+    s = replace(state, history=list(state.history))
+    _advance(s, settings, value)
+    return s
+
+
+def _advance(s: TurboState, settings: TurboSettings, value: float) -> None:
+    """Advance ``s`` in place by one observed reward (see :func:`update_state`)."""
     was_flat = s.flat
     s.flat = s.flat and settings.plateau_reward is not None and value <= settings.plateau_reward
     s.observed += 1
@@ -154,14 +159,14 @@ def update_state(state: TurboState, settings: TurboSettings, value: float) -> Tu
         else:
             s.length, s.collapsed = settings.length_min, True
     s.history.append(s.length)
-    return s
 
 
 def replay(values: list[float], dim: int, settings: TurboSettings) -> TurboState:
-    """The state after ``values`` in the order they were observed."""
+    """The state after ``values`` in the order they were observed (linear in their number: one
+    state advanced in place, not a copy per value)."""
     state = initial_state(dim, settings)
     for v in values:
-        state = update_state(state, settings, v)
+        _advance(state, settings, v)
     return state
 
 
@@ -198,23 +203,117 @@ def _nearest(x, centre, k: int):
     return mask
 
 
+LENGTHSCALE_BOUNDS = (0.005, 4.0)
+"""The ARD lengthscales' interval in the unit cube."""
+FIT_MAXITER = 200
+"""Most L-BFGS-B iterations of a hyperparameter fit (they converge in 25–75 at d = 11)."""
+_SQRT5 = math.sqrt(5.0)
+
+
+def _sigmoid(v: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * v))
+
+
+def _neg_mll(raw: np.ndarray, x: np.ndarray, y: np.ndarray, noise_min: float, noise_max: float):
+    """GPyTorch's ExactMarginalLogLikelihood of the GP :func:`_fit_gp` builds, negated and per
+    observation, and its gradient, in GPyTorch's raw parameters ``raw`` = (raw lengthscales (d),
+    raw outputscale, raw noise, mean constant): Matérn-5/2 ARD kernel, softplus outputscale,
+    lengthscales and noise through GPyTorch's Interval (sigmoid) transform. The gradient is
+    analytic, ½ tr((K⁻¹ − ααᵀ) ∂K), one Cholesky and one inverse per evaluation, no autograd
+    graph and no lazy tensors: BoTorch's fit_gpytorch_mll reaches the same optimum in 3–7 times
+    the time (256 and 100 points, d = 11)."""
+    from scipy.linalg import lapack
+
+    n, d = x.shape
+    lo, hi = LENGTHSCALE_BOUNDS
+    s_ls = _sigmoid(raw[:d])
+    ls = lo + (hi - lo) * s_ls
+    scale = float(np.logaddexp(0.0, raw[d]))
+    s_noise = float(_sigmoid(raw[d + 1]))
+    noise = noise_min + (noise_max - noise_min) * s_noise
+    z = x / ls
+    z2 = np.einsum("ij,ij->i", z, z)
+    a = z @ z.T  # → √5 r, in place
+    a *= -2.0
+    a += z2[:, None]
+    a += z2[None, :]
+    np.maximum(a, 0.0, out=a)
+    np.sqrt(a, out=a)
+    a *= _SQRT5
+    e = np.exp(-a)
+    g = a * a
+    g *= 1.0 / 3.0
+    g += a
+    g += 1.0
+    g *= e  # Matérn-5/2: (1 + √5 r + 5 r²/3) e^{−√5 r}
+    cov = scale * g
+    cov.flat[:: n + 1] += noise
+    chol, info = lapack.dpotrf(cov, lower=1, clean=1, overwrite_a=1)
+    if info:  # not positive definite at these hyperparameters: the line search backs off
+        return math.inf, np.zeros_like(raw)
+    res = y - raw[d + 2]
+    alpha, _ = lapack.dpotrs(chol, res, lower=1)
+    logdet_half = float(np.log(np.diagonal(chol)).sum())
+    loss = (0.5 * float(res @ alpha) + logdet_half + 0.5 * n * math.log(2 * math.pi)) / n
+    inv, _ = lapack.dpotri(chol, lower=1, overwrite_c=1)  # K⁻¹'s lower triangle; the upper is zero
+    diag = inv.diagonal().copy()
+    w = inv + inv.T
+    w.flat[:: n + 1] = diag
+    w -= np.outer(alpha, alpha)  # K⁻¹ − ααᵀ = 2 n ∂loss/∂K
+    grad = np.empty_like(raw)
+    grad[d + 2] = -float(alpha.sum()) / n
+    grad[d + 1] = 0.5 * float(diag.sum() - alpha @ alpha) / n * (noise_max - noise_min) * s_noise * (1.0 - s_noise)
+    grad[d] = 0.5 * float(np.einsum("ij,ij->", w, g)) / n * float(_sigmoid(raw[d]))
+    a += 1.0
+    a *= e
+    a *= w
+    m = a  # w ∘ ∂K/∂(r²) / (−5 scale / 6): (1 + √5 r) e^{−√5 r} w
+    # Σ_ab m_ab (z_ai − z_bi)², per dimension i (m is symmetric)
+    spread = 2.0 * ((z * z).T @ m.sum(1) - np.einsum("ij,ij->j", m @ z, z))
+    spread *= scale * (-5.0 / 6.0)
+    grad[:d] = -spread / ls / n * (hi - lo) * s_ls * (1.0 - s_ls)
+    return loss, grad
+
+
+def _fit_hyperparameters(x: np.ndarray, y: np.ndarray, raw0: np.ndarray, settings: TurboSettings) -> np.ndarray:
+    """The raw hyperparameters that minimise :func:`_neg_mll` from ``raw0`` (L-BFGS-B, as
+    BoTorch's fit); ``raw0`` itself where the fit fails."""
+    from scipy.optimize import minimize
+
+    args = (x, y, settings.noise_min, settings.noise_max)
+    with np.errstate(all="ignore"):
+        result = minimize(_neg_mll, raw0, args=args, jac=True, method="L-BFGS-B", options={"maxiter": FIT_MAXITER})
+    return result.x if np.all(np.isfinite(result.x)) and math.isfinite(result.fun) else raw0
+
+
 def _fit_gp(x, y, settings: TurboSettings):
-    from botorch.exceptions.errors import ModelFittingError
-    from botorch.fit import fit_gpytorch_mll
+    """A SingleTaskGP on (x, y) (Matérn-5/2 ARD, standardised y, bounded noise) with its
+    hyperparameters at the marginal likelihood's optimum, in eval mode."""
+    import torch
     from botorch.models import SingleTaskGP
     from botorch.models.transforms.outcome import Standardize
     from gpytorch.constraints import Interval
     from gpytorch.kernels import MaternKernel, ScaleKernel
     from gpytorch.likelihoods import GaussianLikelihood
-    from gpytorch.mlls import ExactMarginalLogLikelihood
 
     dim = x.shape[1]
     likelihood = GaussianLikelihood(noise_constraint=Interval(settings.noise_min, settings.noise_max))
-    kernel = ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=dim, lengthscale_constraint=Interval(0.005, 4.0)))
+    kernel = ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=dim, lengthscale_constraint=Interval(*LENGTHSCALE_BOUNDS)))
     model = SingleTaskGP(x, y, covar_module=kernel, likelihood=likelihood, outcome_transform=Standardize(m=1))
-    # a fit that fails to converge keeps the prior hyperparameters; the step still proceeds
-    with contextlib.suppress(ModelFittingError):
-        fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+    parts = (
+        model.covar_module.base_kernel.raw_lengthscale,
+        model.covar_module.raw_outputscale,
+        model.likelihood.noise_covar.raw_noise,
+        model.mean_module.raw_constant,
+    )
+    raw0 = np.concatenate([p.detach().numpy().reshape(-1) for p in parts])
+    raw = _fit_hyperparameters(x.numpy(), model.train_targets.numpy(), raw0, settings)
+    with torch.no_grad():
+        start = 0
+        for p in parts:
+            p.copy_(torch.as_tensor(raw[start : start + p.numel()]).reshape(p.shape))
+            start += p.numel()
+    model.eval()
     return model
 
 
