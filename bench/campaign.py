@@ -86,6 +86,7 @@ def main() -> int:
                             "samples_total": r["samples_total"],
                             "core_hours": r["core_hours"],
                             "wall_s": time.perf_counter() - t0,
+                            "round_wall_s": r["wall_s"],
                             "test": r["test"],
                         }
                     ),

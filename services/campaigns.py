@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import time
 import uuid
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -221,6 +222,7 @@ class CampaignRunner:
         rounds, recipe = self._rounds(row), spec.recipe
         this = rounds[row.round]
         if "job_ids" not in this:
+            this.setdefault("started_at", utcnow().isoformat())  # saved with the probe's or the jobs' record
             later = row.round > 0
             kinds = recipe.round_sampling if later else recipe.first_sampling
             sizes = recipe.round_samples if later else recipe.first_samples
@@ -369,6 +371,7 @@ class CampaignRunner:
         best = this["model_id"] if improved else row.best_model_id
         row = self.store.save(row.id, rounds=rounds, best_model_id=best)
         this["core_hours"] = self.store.spent_core_hours(row)
+        this["wall_s"] = (utcnow() - datetime.fromisoformat(this["started_at"])).total_seconds()
         this["samples_total"] = sum(r.get("samples", 0) for r in rounds)
         stop = self._stop_reason(spec, rounds, improved)
         if stop is None:

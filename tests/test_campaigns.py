@@ -81,7 +81,7 @@ def test_a_pointmass_campaign_reaches_its_targets_through_a_kill_9(tmp_path):
         created = api.post("/api/v1/campaigns", json={"system": "pointmass", "seed": 2, "budget": {"max_rounds": 3}})
         assert created.status_code == 201, created.text
         campaign = created.json()
-        assert campaign["spec"]["recipe"]["first_samples"] == [400]  # the plugin's recipe, filled in
+        assert campaign["spec"]["recipe"]["first_samples"] == [300, 100]  # the plugin's recipe, filled in
         assert campaign["spec"]["targets"]["gain_above"] is None  # and its targets
         # the kill lands while round 0's trainings run: its job is done, its trainings recorded
         mid = _until(api, campaign["id"], lambda c: c["step"] == "train" and "training_ids" in c["rounds"][0], 300)
@@ -106,6 +106,7 @@ def test_a_pointmass_campaign_reaches_its_targets_through_a_kill_9(tmp_path):
         for r in row["rounds"]:
             rows = [api.get(f"/api/v1/datasets/{j}").json()["rows"] for j in r["job_ids"]]
             assert sum(rows) == r["samples"]  # no shard committed twice
+            assert r["wall_s"] > 0 and r["core_hours"] > 0
         assert api.get(f"/api/v1/models/{row['best_model_id']}").status_code == 200
         listed = api.get("/api/v1/campaigns").json()
         assert [c["id"] for c in listed["items"]] == [campaign["id"]]

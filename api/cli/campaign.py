@@ -82,7 +82,8 @@ def _show(row: dict[str, Any], shown: tuple | None) -> tuple:
             f"{row['state']}: {reason}; best model {row['best_model_id']}, {row['core_hours']:.3f} core-h", flush=True
         )
     else:
-        print(f"{row['state']}: round {row['round']}, {row['step']}{_eta(row, len(done))}", flush=True)
+        spent = f"{row['core_hours']:.3f} of {row['spec']['budget']['core_hours']:g} core-h spent"
+        print(f"{row['state']}: round {row['round']}, {row['step']}; {spent}{_eta(row, len(done))}", flush=True)
     return now
 
 
