@@ -144,6 +144,8 @@ class TuningEngine:
                     raise InvalidInputError(f"parameters.{p['name']}.initial", "must lie within the bounds")
             if len(set(names)) != len(names):
                 raise InvalidInputError("parameters", "a parameter is named twice")
+            if spec["strategy"] != "turbo" and (spec.get("settings") or {}).get("max_crashes") is not None:
+                raise InvalidInputError("max_crashes", "a crash budget steers TuRBO; a sobol study has none")
             study = StudyRow(
                 id=uuid.uuid4().hex[:16],
                 system=system.name,

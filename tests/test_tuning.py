@@ -214,6 +214,36 @@ def test_the_hyperparameter_fit_is_gpytorchs_marginal_likelihood_and_its_optimum
     assert best <= reference + 1e-4
 
 
+def test_a_spent_crash_budget_keeps_suggestions_out_of_the_crashing_half():
+    """Crashes enter as their failure reward (the default) until max_crashes of them were told;
+    from then on the constraint decides, as crashes = "constraint" would."""
+    rng = np.random.default_rng(0)
+    x = rng.uniform(size=(14, 2))
+    crashed = x[:, 0] > 0.5
+    y = np.where(crashed, -1.0, x[:, 0])
+    base = TurboSettings(length_init=1.6, n_init=0)
+    unspent = TurboSettings(length_init=1.6, n_init=0, max_crashes=int(crashed.sum()) + 1)
+    spent = TurboSettings(length_init=1.6, n_init=0, max_crashes=int(crashed.sum()))
+    assert not unspent.crash_budget_spent(int(crashed.sum())) and spent.crash_budget_spent(int(crashed.sum()))
+    state = replay(list(y), 2, base)
+    for seed in range(4):
+        args = (x, y, np.zeros((0, 2)), state)
+        plain = turbo_suggest(*args, base, seed, failed=crashed)
+        np.testing.assert_array_equal(turbo_suggest(*args, unspent, seed, failed=crashed), plain)
+        assert turbo_suggest(*args, spent, seed, failed=crashed)[0] < 0.55
+
+
+def test_a_spent_crash_budget_ends_the_initial_design():
+    x = np.array([[0.5, 0.5], [0.9, 0.9]])
+    y, crashed = np.array([0.1, -1.0]), np.array([False, True])
+    st = TurboSettings(n_init=4, max_crashes=1, widen_when_flat=False)
+    state = replay(list(y), 2, st)
+    design = turbo_suggest(x, y, np.zeros((0, 2)), state, TurboSettings(n_init=4, widen_when_flat=False), 0)
+    after = turbo_suggest(x, y, np.zeros((0, 2)), state, st, 0, failed=crashed)
+    assert not np.allclose(after, design)
+    np.testing.assert_array_equal(turbo_suggest(x, y, np.zeros((0, 2)), state, st, 0, failed=crashed), after)
+
+
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
     svc = SynthesisService(ServiceSettings(data_dir=tmp_path_factory.mktemp("tune")), start_scheduler=False)
@@ -296,6 +326,38 @@ def test_turbo_settings_of_a_study_are_the_requests_and_steer_its_engine(client)
     assert client.post("/api/v1/studies", json={"system": "cartpole", "crashes": "ignore"}).status_code == 422
     above_default = client.post("/api/v1/studies", json={"system": "cartpole", "noise_min": 0.5})
     assert above_default.status_code == 422 and "noise_max" in above_default.text
+
+
+def test_a_crash_budget_is_spent_by_told_crashes_and_later_crashes_are_still_recorded(client):
+    study = client.post("/api/v1/studies", json={"system": "wheelbot", "seed": 4, "max_crashes": 1}).json()
+    sid = study["id"]
+    assert study["settings"]["max_crashes"] == 1
+    assert study["crash_budget"] == {"max_crashes": 1, "crashes": 0, "left": 1, "spent": False}
+
+    def episode(client_id: str, body: dict) -> dict:
+        t = client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": client_id}).json()
+        told = client.post(f"/api/v1/studies/{sid}/trials/{t['trial_id']}/tell", json=body)
+        assert told.status_code == 200, told.text
+        return told.json()
+
+    episode("r", {"reward": -0.2})
+    assert client.get(f"/api/v1/studies/{sid}").json()["crash_budget"]["spent"] is False
+    episode("r", {"failed": True, "reason": "|roll| > 0.8"})
+    got = client.get(f"/api/v1/studies/{sid}").json()
+    assert got["crash_budget"] == {"max_crashes": 1, "crashes": 1, "left": 0, "spent": True}
+    late = episode("r", {"failed": True, "reason": "fell again"})  # past the budget: still recorded
+    assert late["status"] == "failed" and late["reward"] == study["failure_reward"]
+    got = client.get(f"/api/v1/studies/{sid}").json()
+    assert got["crash_budget"] == {"max_crashes": 1, "crashes": 2, "left": 0, "spent": True}
+    assert [t["status"] for t in got["trials"]] == ["completed", "failed", "failed"]
+    assert got["trials"][2]["failure_reason"] == "fell again"
+    listed = client.get("/api/v1/studies").json()["items"]
+    assert next(s for s in listed if s["id"] == sid)["failed"] == 2
+    # no budget: none shown; a negative budget, or one on a Sobol study, is refused
+    assert client.post("/api/v1/studies", json={"system": "wheelbot"}).json()["crash_budget"] is None
+    assert client.post("/api/v1/studies", json={"system": "wheelbot", "max_crashes": -1}).status_code == 422
+    sobol = client.post("/api/v1/studies", json={"system": "wheelbot", "strategy": "sobol", "max_crashes": 3})
+    assert sobol.status_code == 422 and sobol.json()["errors"][0]["field"] == "max_crashes"
 
 
 def test_pathwise_samples_are_reproducible_past_the_local_gp_and_with_the_constraint(monkeypatch):

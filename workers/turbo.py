@@ -64,6 +64,13 @@ class TurboOptions(Settings):
     ``constraint`` (the reward GP on the episodes that did not crash, a second GP on the crash
     indicator, candidates sampled feasible first: SCBO's constrained Thompson sampling)."""
 
+    max_crashes: Bounded(0, 100_000) | None = None
+    """Crashed episodes the study may spend (hardware that falls over is a budget); None: no
+    budget. Once as many trials were told as crashed, suggestions stay where no crash was seen:
+    the reward GP on the episodes that ran and the constraint GP on the crash indicator decide
+    (SCBO, as ``crashes = "constraint"``), the initial design ends, and the region is centred on
+    the best episode that ran. A crash told after that is still recorded. TuRBO studies only."""
+
     @field_validator("noise_max")
     @classmethod
     def _noise_bounds_ordered(cls, value: float, info: ValidationInfo) -> float:
@@ -79,6 +86,10 @@ class TurboSettings(TurboOptions):
     plateau_reward: float | None = None
     """Rewards at or below this are the plateau (a study's failure reward: a failed or crashed
     episode); None: there is none."""
+
+    def crash_budget_spent(self, crashes: int) -> bool:
+        """Whether ``crashes`` told crashes spend the study's crash budget (``max_crashes``)."""
+        return self.max_crashes is not None and crashes >= self.max_crashes
 
     def failure_tol(self, dim: int) -> int:
         return self.failure_tolerance or math.ceil(max(4.0, float(dim)))
@@ -378,7 +389,10 @@ def turbo_suggest_batch(
         and float(yt[0, 0]) <= settings.plateau_reward
         and not state.flat
     )
-    n_design = min(q, max(0, settings.n_init - design_index)) if len(xt) and not left_plateau else 0
+    # a spent crash budget: the constraint decides from now on, and the design ends
+    spent = settings.crash_budget_spent(int(crashed.sum()))
+    constrained = settings.crashes == "constraint" or spent
+    n_design = min(q, max(0, settings.n_init - design_index)) if len(xt) and not left_plateau and not spent else 0
     design = torch.zeros((0, dim), dtype=torch.float64)
     if n_design:
         engine = SobolEngine(dim, scramble=True, seed=design_seed)
@@ -392,7 +406,7 @@ def turbo_suggest_batch(
         pt = torch.cat([pt, design])  # the rest of the batch treats them as pending, as later asks would
     rest = q - n_design
     # crashes as a constraint: the reward GP sees only the episodes that ran (if two did)
-    modelled = ~crashed if settings.crashes == "constraint" and int((~crashed).sum()) >= 2 else torch.ones_like(crashed)
+    modelled = ~crashed if constrained and int((~crashed).sum()) >= 2 else torch.ones_like(crashed)
     centre = torch.full((dim,), 0.5, dtype=torch.float64)
     if len(xt):
         centre = xt[modelled][int(torch.argmax(yt[modelled]))]
@@ -414,7 +428,7 @@ def turbo_suggest_batch(
             with torch.no_grad():
                 believed = model.posterior(pt).mean
             model = model.condition_on_observations(pt, believed)
-        if settings.crashes == "constraint" and bool(crashed.any()):
+        if constrained and bool(crashed.any()):
             # c(x) ≤ 0 is feasible: +1 where it crashed, −1 where it ran
             constraint = _fit_gp(xt[local], (2.0 * crashed[local].double() - 1.0).reshape(-1, 1), settings)
     lb = torch.clamp(centre - weights * state.length / 2, 0.0, 1.0)

@@ -27,10 +27,12 @@ from api.schemas import (
     TellIn,
     TrialOut,
 )
+from api.schemas.studies import CrashBudgetOut
 from services.models import StudyRow, TrialRow
 from services.suggestions import turbo_settings
 from services.tuning import TuningEngine
 from workers.systems import get_system
+from workers.turbo import TurboSettings
 
 router = APIRouter(prefix="/studies", tags=["studies"])
 robot_router = APIRouter(prefix="/studies", tags=["studies"])
@@ -54,15 +56,29 @@ def study_summary(study: StudyRow) -> StudySummaryOut:
     return StudySummaryOut.of(study, trials=study.n_trials, told=study.n_told, failed=study.n_failed)
 
 
+def crash_budget(study: StudyRow, settings: TurboSettings) -> CrashBudgetOut | None:
+    """The study's crash budget from its settings and its count of crashes (no trial is read)."""
+    if settings.max_crashes is None:
+        return None
+    return CrashBudgetOut(
+        max_crashes=settings.max_crashes,
+        crashes=study.n_failed,
+        left=max(0, settings.max_crashes - study.n_failed),
+        spent=settings.crash_budget_spent(study.n_failed),
+    )
+
+
 def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
     trials = eng.trial_view(study.id)
     best = None if study.best_number is None else trials[study.best_number]
     system = get_system(study.system)
+    settings = turbo_settings(study)
     return StudyOut.of(
         study,
-        settings=turbo_settings(study).model_dump(),
+        settings=settings.model_dump(),
         nominal={p.name: p.nominal for p in system.parameters},
         trust_region=study.turbo_state,
+        crash_budget=crash_budget(study, settings),
         best=None if best is None else BestOut.of(best, trial_id=best.number),
         trials=[trial_out(t) for t in trials],
     )

@@ -252,6 +252,17 @@ class TrustRegionOut(BaseModel):
     history: list[float] = Field(description="L after each told trial")
 
 
+class CrashBudgetOut(BaseModel):
+    """The study's crash budget (settings.max_crashes) and what is left of it."""
+
+    max_crashes: int = Field(description="crashed episodes the study may spend")
+    crashes: int = Field(description="trials told as crashed so far (every one is recorded, past the budget too)")
+    left: int = Field(description="crashes left before the budget is spent; 0 once it is")
+    spent: bool = Field(
+        description="the budget is spent: suggestions stay where no crash was seen (the constraint GP decides)"
+    )
+
+
 class StudySummaryOut(FromRow):
     """A study in a list: its trial counts and best reward."""
 
@@ -282,6 +293,7 @@ class StudyOut(FromRow):
     failure_reward: float
     nominal: dict[str, float] = Field(description="θ_nom of every MPC parameter of the system")
     trust_region: TrustRegionOut | None
+    crash_budget: CrashBudgetOut | None = Field(description="None: the study set no max_crashes")
     best: BestOut | None
     trials: list[TrialOut]
 
