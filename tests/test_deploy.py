@@ -168,3 +168,58 @@ def test_image_installs_pinned_dependencies_before_the_code_and_runs_as_a_user()
     for dep in dependencies:
         name = re.split(r"[\[<>=!~; ]", dep, maxsplit=1)[0].lower().replace("_", "-")
         assert name in pins, f"{name} is not pinned in deploy/constraints.txt"
+
+
+def _digest(root: Path, *args: str) -> str:
+    import subprocess
+
+    done = subprocess.run(["bash", "deploy/image-digest.sh", *args], cwd=root, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
+def test_image_digest_covers_what_the_image_is_built_from():
+    """deploy/image-digest.sh (CI builds the image when it differs from deploy/image-tested.sha256):
+    every COPY source of the Dockerfile, deploy/, compose, pyproject; sorted; stable; not the record."""
+    paths = [line.split("  ", 1)[1] for line in _digest(ROOT, "--list").splitlines()]
+    assert paths == sorted(paths, key=lambda p: p.encode()) and len(paths) == len(set(paths))
+    assert "deploy/image-tested.sha256" not in paths
+    for must in (
+        "deploy/Dockerfile",
+        "deploy/constraints.txt",
+        "docker-compose.yml",
+        "pyproject.toml",
+        "tests/test_image.py",
+    ):
+        assert must in paths
+    for line in (ROOT / "deploy" / "Dockerfile").read_text().splitlines():
+        if line.startswith("COPY "):
+            for src in [w for w in line.split()[1:-1] if not w.startswith("--")]:
+                assert any(p == src or p.startswith(src.rstrip("/") + "/") for p in paths), src
+    assert re.fullmatch(r"[0-9a-f]{64}\n", _digest(ROOT)) and _digest(ROOT) == _digest(ROOT)
+
+
+def test_image_digest_is_content_only(tmp_path):
+    """Outside git too: a content change or a new COPY source changes it; time stamps, the
+    record and files the image is not built from do not."""
+    import os
+    import shutil
+
+    (tmp_path / "deploy").mkdir()
+    (tmp_path / "tests").mkdir()
+    (tmp_path / "src").mkdir()
+    shutil.copy(ROOT / "deploy" / "image-digest.sh", tmp_path / "deploy")
+    (tmp_path / "deploy" / "Dockerfile").write_text("FROM x\nCOPY --chown=1:1 src a.txt ./app/\n")
+    for name in ("docker-compose.yml", "pyproject.toml", "tests/test_image.py", "a.txt", "src/m.py", "other.py"):
+        (tmp_path / name).write_text(name)
+    first = _digest(tmp_path)
+    os.utime(tmp_path / "src" / "m.py", (0, 0))
+    (tmp_path / "deploy" / "image-tested.sha256").write_text(first)
+    (tmp_path / "other.py").write_text("changed")
+    assert _digest(tmp_path) == first
+    (tmp_path / "src" / "m.py").write_text("changed")
+    assert _digest(tmp_path) != first
+    (tmp_path / "src" / "m.py").write_text("src/m.py")
+    assert _digest(tmp_path) == first
+    (tmp_path / "deploy" / "Dockerfile").write_text("FROM x\nCOPY --chown=1:1 src a.txt ./app/\nCOPY other.py ./\n")
+    assert _digest(tmp_path) != first
