@@ -175,9 +175,12 @@ class ParametricOcp:
     sensitivity step needs; all are built lazily and once per instance.
     """
 
-    def __init__(self, system: System, settings: OcpSettings | None = None) -> None:
+    def __init__(self, system: System, settings: OcpSettings | None = None, jit: bool = False) -> None:
         self.system = system
         self.settings = settings or system.ocp_settings
+        self.jit = jit
+        """Compile the solvers' NLP functions to machine code (CasADi ``jit``, the shell compiler,
+        -O1) when they are built: bench/solvers.py --jit measures what that buys."""
         st = self.settings
         if st.integrator not in INTEGRATORS:
             raise InvalidInputError("options.integrator", f"must be one of {', '.join(INTEGRATORS)}")
@@ -303,6 +306,7 @@ class ParametricOcp:
             "print_time": False,
             "error_on_fail": False,
         }
+        opts.update(self._jit_options())
         if warm:
             opts.update(
                 {
@@ -348,7 +352,13 @@ class ParametricOcp:
             "fatrop": fatrop,
             "print_time": False,
             "error_on_fail": False,
+            **self._jit_options(),
         }
+
+    def _jit_options(self) -> dict[str, object]:
+        if not self.jit:
+            return {}
+        return {"jit": True, "compiler": "shell", "jit_temp_suffix": True, "jit_options": {"flags": ["-O1"]}}
 
     @cached_property
     def fatrop_solver(self) -> ca.Function:

@@ -271,9 +271,12 @@ class Wheelbot(System):
         upper=(2.0, 0.15, 0.15, 1.0, 1.5, 1.5, 3.0, 10.0, 20.0, 150.0),
     )
     # 60 × 20 ms as in the paper; Radau IIA collocation because the yaw-friction pole
-    # (≈ −816 s⁻¹) makes explicit RK4 at 20 ms unstable (|hλ| ≈ 16 > 2.8).
+    # (≈ −816 s⁻¹) makes explicit RK4 at 20 ms unstable (|hλ| ≈ 16 > 2.8). FATROP: on the same 16
+    # states and starts as IPOPT (bench/solvers.py) 2.0× faster per converged start, 1.6× per
+    # multi-start sample, 39 against 37 of 48 starts converged, the kept cost 0.8 % lower on average
+    # (lower on 5 states, higher on 1), the same FD agreement (6 of 7).
     ocp_settings = OcpSettings(
-        dt=0.02, horizon=60, integrator="collocation", collocation_degree=2, starts=3, max_iter=150
+        dt=0.02, horizon=60, integrator="collocation", collocation_degree=2, starts=3, max_iter=150, solver="fatrop"
     )
     angle_states = ()  # ψ − ψ_ref is not wrapped (as on the robot); φ, θ stay small
     # what the robot runs: its deployed LQR stabilises, the networks add a bounded correction that
