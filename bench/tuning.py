@@ -17,6 +17,12 @@ ratios after/before are printed:
     git worktree add /tmp/turbo-base REV
     OMP_NUM_THREADS=1 .venv/bin/python bench/tuning.py --baseline /tmp/turbo-base \
         --trials 100,1000 --systems wheelbot --rounds 3
+
+With ``--peers optuna-tpe,optuna-gp`` (``pip install optuna``) one suggestion of each peer on
+the same problem is timed beside paampc's TuRBO step, each in a fresh process:
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/tuning.py --peers optuna-tpe,optuna-gp \
+        --trials 20,100,300 --systems wheelbot
 """
 
 from __future__ import annotations
@@ -61,6 +67,43 @@ def turbo_step_time(dim: int, n: int, repeats: int = 3) -> float:
     for i in range(repeats):
         t0 = time.perf_counter()
         turbo_suggest(x, y, np.zeros((0, dim)), state, st, seed=i)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+PEERS = ("optuna-tpe", "optuna-gp")
+"""Suggesters a user might pick instead (``pip install optuna``): Optuna's TPE and GP samplers."""
+
+
+def peer_step_time(peer: str, dim: int, n: int, repeats: int = 3) -> float:
+    """One suggestion of a peer with ``n`` told trials of the same problem as
+    :func:`turbo_step_time` (d parameters in [0, 1], maximised), median of ``repeats``: Optuna's
+    ask with every parameter's distribution given, so that the sampler runs in it."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(size=(n, dim))
+    y = _objective(x) + 0.01 * rng.normal(size=n)
+    dists = {f"x{i}": optuna.distributions.FloatDistribution(0.0, 1.0) for i in range(dim)}
+    times = []
+    for i in range(repeats):
+        sampler = (
+            optuna.samplers.TPESampler(seed=i, multivariate=True)
+            if peer == "optuna-tpe"
+            else optuna.samplers.GPSampler(seed=i)
+        )
+        study = optuna.create_study(direction="maximize", sampler=sampler)
+        study.add_trials(
+            [
+                optuna.trial.create_trial(
+                    params=dict(zip(dists, row, strict=True)), distributions=dists, value=float(v)
+                )
+                for row, v in zip(x, y, strict=True)
+            ]
+        )
+        t0 = time.perf_counter()
+        study.ask(fixed_distributions=dists)
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
 
@@ -160,6 +203,8 @@ def _measure(spec: str) -> dict:
     kind, *args = spec.split(":")
     if kind == "step":
         return {"step_s": turbo_step_time(int(args[0]), int(args[1]))}
+    if kind == "peer":
+        return {"step_s": peer_step_time(args[0], int(args[1]), int(args[2]))}
     return http_latencies(int(args[1]), args[0], rounds=int(args[2]))
 
 
@@ -213,12 +258,30 @@ def compare(baseline: str, sizes: list[int], systems: list[str], rounds: int) ->
             )
 
 
+def compare_peers(peers: list[str], sizes: list[int], systems: list[str]) -> None:
+    """One suggestion of paampc's TuRBO and of each peer at each size, each in a fresh process."""
+    for dim in sorted({get_system(system).n_theta for system in systems}):
+        for n in sizes:
+            ours = _measure_with(None, f"step:{dim}:{n}")["step_s"]
+            theirs = {p: _measure_with(None, f"peer:{p}:{dim}:{n}")["step_s"] for p in peers}
+            print(
+                f"one suggestion, d = {dim:2d}, {n:4d} observations: paampc TuRBO {ours * 1e3:.0f} ms, "
+                + ", ".join(f"{p} {t * 1e3:.0f} ms (TuRBO/{p} {ours / t:.2f})" for p, t in theirs.items()),
+                flush=True,
+            )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", default="20,100,300,1000", help="comma-separated study sizes")
     ap.add_argument("--systems", default="cartpole,wheelbot", help="comma-separated systems of the HTTP studies")
     ap.add_argument("--rounds", type=int, default=8, help="ask/tell rounds per HTTP study")
     ap.add_argument("--baseline", help="a checkout of the code to compare with (git worktree add DIR REV)")
+    ap.add_argument(
+        "--peers",
+        help=f"comma-separated peers ({', '.join(PEERS)}; pip install optuna): time one suggestion of each "
+        "beside paampc's TuRBO step, and nothing else",
+    )
     ap.add_argument("--measure", help=argparse.SUPPRESS)
     args = ap.parse_args()
     sizes = [int(n) for n in args.trials.split(",")]
@@ -228,6 +291,9 @@ def main() -> None:
     warnings.filterwarnings("ignore", message="A not p.d., added jitter")  # GP Cholesky jitter notices
     if args.measure:
         print(json.dumps(_measure(args.measure)))
+        return
+    if args.peers:
+        compare_peers(args.peers.split(","), sizes, systems)
         return
     if args.baseline:
         compare(args.baseline, sizes, systems, args.rounds)
