@@ -17,7 +17,7 @@ from pathlib import Path
 import ray
 from ray.exceptions import RayError, RayTaskError, TaskCancelledError
 from sqlalchemy import func, select, update
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session
 
 from services.background import BackgroundLoop
@@ -334,7 +334,18 @@ class TrainingRunner:
         done, _ = ray.wait([ref], timeout=self.poll_s)
         if not done:
             return
+        try:
+            self._record(ref, tid, row)
+        except (OperationalError, InterfaceError):
+            # the database does not answer: the task stays current, and the next step (the loop
+            # retries it) records its outcome once it does
+            raise
+        except BaseException:
+            self._current = None
+            raise
         self._current = None
+
+    def _record(self, ref: ray.ObjectRef, tid: str, row: TrainingRow) -> None:
         try:
             result = ray.get(ref)
         except TaskCancelledError:
