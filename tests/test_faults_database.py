@@ -186,3 +186,41 @@ def test_a_scheduler_back_from_an_outage_queues_only_its_shards_without_a_task(d
         assert store.requeue_running(owner="me") == 1 and store.requeue_running() == 1
     finally:
         store.engine.dispose()
+
+
+def test_sqlite_locked_past_its_busy_timeout_mid_job(ray_cluster, tmp_path):
+    """SQLite's counterpart of a database that goes away: another process holds the write lock
+    longer than the service's busy timeout (30 s). Every write of the scheduler fails meanwhile;
+    a shard that commits its file in that time is recorded once the lock is gone (its outcome
+    kept in flight, not dropped), and the job ends with exactly its rows."""
+    import sqlite3
+
+    samples, shard_size = 12, 2
+    db = tmp_path / "paampc.db"
+    settings = ServiceSettings(data_dir=tmp_path, database_url=f"sqlite:///{db}", max_in_flight=1, run_training=False)
+    service = SynthesisService(settings)
+    try:
+        with TestClient(create_app(service=service), base_url="http://127.0.0.1") as c:
+            body = {"system": "cartpole", "samples": samples, "shard_size": shard_size, "seed": 13}
+            job = c.post("/api/v1/jobs", json={**body, "check_fraction": 0.0}).json()
+            dataset = Dataset(service.store_root / job["id"])
+            _until(lambda: len(dataset.manifest()) >= 1, "a committed shard")
+            lock = sqlite3.connect(db, timeout=30, isolation_level=None)
+            try:
+                lock.execute("BEGIN EXCLUSIVE")
+                committed = len(dataset.manifest())
+                # the shard in flight commits its file meanwhile, and its record waits
+                _until(lambda: len(dataset.manifest()) > committed, "a shard committed during the lock")
+                time.sleep(35)  # past the busy timeout: the scheduler's writes fail
+                recorded = c.get(f"/api/v1/jobs/{job['id']}").json()["progress"]["shards_done"]
+                assert recorded < len(dataset.manifest())
+            finally:
+                lock.execute("COMMIT")
+                lock.close()
+            final = wait_for(c, job["id"], {"succeeded", "failed", "cancelled"})
+            assert final["state"] == "succeeded", final
+            table = dataset.read_table()
+            assert sorted(table.column("sample_index").to_pylist()) == list(range(samples))
+            assert final["progress"]["samples_done"] == samples
+    finally:
+        service.close()
