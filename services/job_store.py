@@ -244,8 +244,9 @@ class JobStore:
     def requeue_running(self, owner: str | None = None, keep: Collection[tuple[str, int]] = ()) -> int:
         """After a restart or shutdown: shards marked running have no task any more. With
         ``owner``: only the shards that ``owner`` dispatched, less those of ``keep`` ((job id,
-        shard index) of the tasks it still has in flight): what a scheduler claimed or collected
-        without being able to record it, while the database was away."""
+        shard index) of the tasks it still has in flight): what a scheduler marked running but has
+        no task for (claimed and not dispatched, or given up at its deadline, while the database
+        was away)."""
         q = update(ShardRow).where(ShardRow.state == ShardState.RUNNING.value)
         if owner is not None:
             q = q.where(ShardRow.owner == owner)
