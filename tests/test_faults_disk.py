@@ -45,7 +45,7 @@ def _mount_small(where: Path) -> str:
     image = where.with_suffix(".img")
     with open(image, "wb") as fh:
         fh.truncate(4 * 2**20)
-    mkfs = subprocess.run(["mkfs.ext4", "-q", "-F", "-m", "0", str(image)], capture_output=True)
+    mkfs = subprocess.run(["mkfs.ext4", "-q", "-F", "-m", "0", "-b", "4096", str(image)], capture_output=True)
     loop = subprocess.run(["mount", "-o", "loop", str(image), str(where)], capture_output=True)
     if mkfs.returncode == 0 and loop.returncode == 0:
         return "loop"
@@ -71,20 +71,31 @@ def small_fs(tmp_path) -> Iterator[Path]:
 
 
 def _fill(mount: Path, leave_pages: int = 0) -> Path:
-    """Fill ``mount`` up, then free ``leave_pages`` pages again; returns the filler file."""
+    """Fill ``mount`` up, then free ``leave_pages`` pages (of 4 KiB, the block size of both
+    filesystems) again; returns the filler file."""
     filler = mount / f"filler-{time.monotonic_ns()}"
     fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
     chunk = b"\xff" * (64 * PAGE)
     try:
-        while True:
-            os.write(fd, chunk)
-    except OSError as exc:
-        assert exc.errno == errno.ENOSPC, exc
+        while True:  # until the disk is full even once the filler is on it (ext4 reserves blocks
+            # for delayed allocation that it gives back at the fsync)
+            try:
+                while True:
+                    os.write(fd, chunk)
+            except OSError as exc:
+                assert exc.errno == errno.ENOSPC, exc
+            os.fsync(fd)
+            try:
+                os.write(fd, chunk[:PAGE])
+            except OSError as exc:
+                assert exc.errno == errno.ENOSPC, exc
+                break
     finally:
         os.close(fd)
     size = filler.stat().st_size
+    # writable again: ``leave_pages`` pages (ext4's statvfs shows more: the blocks it keeps back
+    # for its metadata, which no file gets either)
     os.truncate(filler, max(0, size // PAGE * PAGE - leave_pages * PAGE))
-    assert shutil.disk_usage(mount).free <= (leave_pages + 2) * PAGE
     return filler
 
 
@@ -93,15 +104,16 @@ def _no_space_left(mount: Path) -> None:
         filler.unlink()
 
 
-def _committed_files_are_whole(dataset: Dataset) -> int:
-    """Every manifest entry names a file that is there and reads back with its rows; the shard
-    directory holds nothing else (no partial or temporary file). Returns the rows."""
+def _committed_files_are_whole(dataset: Dataset, settled: bool = True) -> int:
+    """Every manifest entry names a file that is there and reads back with its rows; ``settled``
+    (no attempt under way): the shard directory holds nothing else, no partial or temporary file.
+    Returns the rows."""
     entries = dataset.manifest()
     for entry in entries.values():
         path = dataset.shard_path(entry)
         assert path.stat().st_size == entry.size_bytes
         assert pq.read_metadata(path).num_rows == entry.n_rows
-    if dataset.shard_dir.exists():
+    if settled and dataset.shard_dir.exists():
         assert {p.name for p in dataset.shard_dir.iterdir()} == {e.file for e in entries.values()}
     return sum(e.n_rows for e in entries.values())
 
@@ -160,7 +172,7 @@ def test_a_job_waits_for_space_and_finishes_once_there_is_some(ray_cluster, data
             while True:  # two attempts lost to the full store (the dispatch back-off doubled)
                 job = c.get(f"/api/v1/jobs/{job_id}").json()
                 assert job["state"] in ("queued", "running"), job
-                assert _committed_files_are_whole(dataset) == 0
+                assert _committed_files_are_whole(dataset, settled=False) == 0  # an attempt may be writing
                 if service.scheduler is not None and service.scheduler._full_backoff_s >= 2:
                     break
                 assert time.monotonic() < deadline, job
