@@ -50,9 +50,10 @@ def _meanwhile(c: TestClient, sid: str, robot: str, seconds: float) -> int:
 
 
 def test_a_robot_back_after_lease_and_grace_loses_its_episode_and_gets_a_new_trial(client):
-    sid = _study(client, lease_s=0.5, grace_s=0.5)
+    # a lease long enough that the robot that stays renews it in time on a loaded machine
+    sid = _study(client, lease_s=3.0, grace_s=1.0)
     gone = _ask(client, sid, "r1")
-    stayed = _meanwhile(client, sid, "r2", seconds=1.5)  # r1 away past lease + grace
+    stayed = _meanwhile(client, sid, "r2", seconds=4.5)  # r1 away past lease + grace
     assert _tell(client, sid, stayed, 0.3).status_code == 200
     assert _trial(client, sid, gone)["status"] == "abandoned"  # r2's asks abandoned it
 
