@@ -108,7 +108,7 @@ def _until(predicate, what: str, timeout: float = 120.0):
 
 
 def test_postgres_restarted_mid_job(ray_cluster, private_postgres, tmp_path):
-    samples, shard_size = 24, 2
+    samples, shard_size = 60, 2
     settings = ServiceSettings(
         data_dir=tmp_path, database_url=private_postgres.url, max_in_flight=1, lease_poll_s=0.2, run_training=False
     )
@@ -127,6 +127,7 @@ def test_postgres_restarted_mid_job(ray_cluster, private_postgres, tmp_path):
             _until(lambda: len(dataset.manifest()) >= 2, "two committed shards")
 
             private_postgres.stop()  # mid-job: shards are committed, queued and running
+            assert len(dataset.manifest()) < samples // shard_size
             down = c.get("/api/v1/health/ready")
             assert down.status_code == 503, down.text
             assert any("database unreachable" in r for r in down.json()["reasons"]), down.json()
