@@ -58,17 +58,25 @@ def _objective(x: np.ndarray) -> np.ndarray:
 
 
 def turbo_step_time(dim: int, n: int, repeats: int = 3) -> float:
+    """One TuRBO step's wall-clock time, median of ``repeats``: :func:`turbo_step_times`."""
+    return turbo_step_times(dim, n, repeats)[0]
+
+
+def turbo_step_times(dim: int, n: int, repeats: int = 3) -> tuple[float, float]:
+    """One TuRBO step with ``n`` observations in d = ``dim``: the medians of its wall-clock time
+    and of its process CPU time (the second is less moved by other work on a shared machine)."""
     rng = np.random.default_rng(0)
     x = rng.uniform(size=(n, dim))
     y = _objective(x) + 0.01 * rng.normal(size=n)
     st = TurboSettings()
     state = replay(list(y), dim, st)
-    times = []
+    wall, cpu = [], []
     for i in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         turbo_suggest(x, y, np.zeros((0, dim)), state, st, seed=i)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
 
 
 PEERS = ("optuna-tpe", "optuna-gp")
@@ -202,7 +210,8 @@ def _measure(spec: str) -> dict:
     ``http:SYSTEM:N:ROUNDS`` (the HTTP latencies of a study of N trials)."""
     kind, *args = spec.split(":")
     if kind == "step":
-        return {"step_s": turbo_step_time(int(args[0]), int(args[1]))}
+        wall, cpu = turbo_step_times(int(args[0]), int(args[1]))
+        return {"step_s": wall, "cpu_s": cpu}
     if kind == "peer":
         return {"step_s": peer_step_time(args[0], int(args[1]), int(args[2]))}
     return http_latencies(int(args[1]), args[0], rounds=int(args[2]))
@@ -233,19 +242,22 @@ def _report(system_or_dim: str, n: int, r: dict, step_s: float | None) -> str:
     )
 
 
-def compare(baseline: str, sizes: list[int], systems: list[str], rounds: int) -> None:
+def compare(baseline: str, sizes: list[int], systems: list[str], rounds: int, http: bool = True) -> None:
     """Every measurement on the baseline checkout and on this one, alternately, each in a fresh
-    process (the machine's load falls on both alike)."""
+    process (the machine's load falls on both alike); ``http`` False: the steps only."""
     for system in systems:
         dim = get_system(system).n_theta
         for n in sizes:
-            old = _measure_with(baseline, f"step:{dim}:{n}")["step_s"]
-            new = _measure_with(None, f"step:{dim}:{n}")["step_s"]
+            old = _measure_with(baseline, f"step:{dim}:{n}")
+            new = _measure_with(None, f"step:{dim}:{n}")
             print(
-                f"TuRBO step, d = {dim:2d}, {n:4d} observations: before {old:.3f} s, after {new:.3f} s, "
-                f"after/before {new / old:.3f}",
+                f"TuRBO step, d = {dim:2d}, {n:4d} observations: before {old['step_s']:.3f} s, after "
+                f"{new['step_s']:.3f} s, after/before {new['step_s'] / old['step_s']:.3f}; CPU before "
+                f"{old['cpu_s']:.3f} s, after {new['cpu_s']:.3f} s, after/before {new['cpu_s'] / old['cpu_s']:.3f}",
                 flush=True,
             )
+        if not http:
+            continue
         for n in sizes:
             old = _measure_with(baseline, f"http:{system}:{n}:{rounds}")
             new = _measure_with(None, f"http:{system}:{n}:{rounds}")
@@ -282,6 +294,7 @@ def main() -> None:
         help=f"comma-separated peers ({', '.join(PEERS)}; pip install optuna): time one suggestion of each "
         "beside paampc's TuRBO step, and nothing else",
     )
+    ap.add_argument("--steps-only", action="store_true", help="with --baseline: the TuRBO steps, no HTTP study")
     ap.add_argument("--measure", help=argparse.SUPPRESS)
     args = ap.parse_args()
     sizes = [int(n) for n in args.trials.split(",")]
@@ -296,7 +309,7 @@ def main() -> None:
         compare_peers(args.peers.split(","), sizes, systems)
         return
     if args.baseline:
-        compare(args.baseline, sizes, systems, args.rounds)
+        compare(args.baseline, sizes, systems, args.rounds, http=not args.steps_only)
         return
     print("== TuRBO step (GP fit + Thompson sample on the candidates), median of 3 ==")
     step_s = {}
