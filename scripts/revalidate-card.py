@@ -1,0 +1,45 @@
+"""Run a model's stored closed-loop validation again, with its stored sizes, on the plants it is
+drawn from now (the campaigns' test set, which no choice sees: workers.training.validation), and
+write it into the card; what chose the model (a seed, a weight) never saw these plants.
+
+    OMP_NUM_THREADS=1 .venv/bin/python scripts/revalidate-card.py models/wheelbot
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from services.files import write_atomic
+from workers.model_card import CARD_FILE, load_model_card
+from workers.training import ValidationSettings, validate_closed_loop
+
+
+def main() -> int:
+    if len(sys.argv) != 2 or not (Path(sys.argv[1]) / CARD_FILE).is_file():
+        print("usage: revalidate-card.py MODEL_DIR (a directory with a model.json)", file=sys.stderr)
+        return 2
+    model_dir = Path(sys.argv[1])
+    card = load_model_card(model_dir)
+    stored = (card.validation or {}).get("settings") or {}
+    sizes = ValidationSettings(stored.get("instances", 20), stored.get("random_states", 10), seed=stored.get("seed", 0))
+    t0 = time.perf_counter()
+    validation = validate_closed_loop(card, sizes)
+    data = json.loads((model_dir / CARD_FILE).read_text())
+    data["validation"] = validation
+    write_atomic(model_dir / CARD_FILE, json.dumps(data).encode())
+    told_nom, told_true = validation["instances_theta_nominal"], validation["instances_theta_true"]
+    print(
+        f"{model_dir}: {told_nom['episodes']} test plants; crashes told θ_nom {told_nom['crash_rate']:.0%}, "
+        f"told the true θ {told_true['crash_rate']:.0%}; gain {validation['adaptation_gain']:+.4f}; "
+        f"{time.perf_counter() - t0:.0f} s"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
