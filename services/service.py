@@ -20,6 +20,7 @@ from services.job_store import JobStore
 from services.leader import LeaderElection, instance_id
 from services.models import JobRow, ModelRow
 from services.scheduler import Scheduler
+from services.suggestions import warm_up
 from services.synthesis import init_ray
 from services.tokens import TokenStore
 from services.training_service import TrainingRunner, TrainingStore
@@ -130,6 +131,10 @@ class SynthesisService:
             self.leases.append(LeaderElection(engine, "campaign", campaigns.start, campaigns.stop, poll, owner))
             for lease in self.leases:
                 lease.start()
+            # the first TuRBO step's imports (torch, BoTorch: 1.7 s on a loaded machine) happen
+            # here, not in the first robots' asks; gc.freeze() after it was measured and gave
+            # nothing (no full collection in 150 ready asks either way)
+            warm_up()
 
     @property
     def is_leader(self) -> bool:

@@ -82,6 +82,28 @@ def suggest(study: StudyRow, trials: Sequence[TrialRow | Row], k: int = 1) -> np
     return np.vstack([*first, rest])
 
 
+_WARM = threading.Lock()
+_warmed = False
+
+
+def warm_up() -> None:
+    """One small TuRBO step past the design, once per process (later calls return at once).
+
+    The first step of a process imports torch, BoTorch and GPyTorch and pays their first calls:
+    1.7 s of import alone on a loaded 2-core machine, which the first robots to ask waited for
+    (bench/robots.py: 8 robots' first asks took 1.8-2.1 s). The service runs this at start-up."""
+    global _warmed
+    with _WARM:
+        if _warmed:
+            return
+        dim, n = 2, 8
+        x = np.random.default_rng(0).uniform(size=(n, dim))
+        y = -np.sum((x - 0.5) ** 2, axis=1)
+        settings = TurboSettings()
+        turbo_suggest_batch(x, y, np.zeros((0, dim)), replay(list(y), dim, settings), settings, 0, 1)
+        _warmed = True
+
+
 POOL_WORKERS = 2
 """Suggestion computations at once, across all studies (threads ``paampc-suggest-<i>``): each
 holds a GP fit and its sample paths, so this bounds the memory they take whatever the number of
