@@ -25,7 +25,7 @@ from fastapi.testclient import TestClient
 from api.app import create_app
 from services.dataset_store import Dataset
 from services.service import ServiceSettings, SynthesisService
-from tests.helpers import free_port, wait_for
+from tests.helpers import free_port, wait_for, wait_training
 
 
 def _postgres_bindir() -> Path | None:
@@ -223,5 +223,39 @@ def test_sqlite_locked_past_its_busy_timeout_mid_job(ray_cluster, tmp_path):
             table = dataset.read_table()
             assert sorted(table.column("sample_index").to_pylist()) == list(range(samples))
             assert final["progress"]["samples_done"] == samples
+    finally:
+        service.close()
+
+
+def test_a_training_that_ends_while_sqlite_is_locked_is_recorded_after(ray_cluster, tmp_path):
+    """The training runner's side of the same outage: a training whose model is saved while the
+    database refuses writes is recorded once it takes them again (its outcome used to be dropped,
+    the training left running with no task)."""
+    import sqlite3
+
+    from workers.model_card import CARD_FILE
+
+    db = tmp_path / "paampc.db"
+    settings = ServiceSettings(data_dir=tmp_path, database_url=f"sqlite:///{db}", max_in_flight=2)
+    service = SynthesisService(settings)
+    try:
+        with TestClient(create_app(service=service), base_url="http://127.0.0.1") as c:
+            body = {"system": "cartpole", "samples": 24, "shard_size": 12, "seed": 8, "check_fraction": 0.0}
+            dataset_id = wait_for(c, c.post("/api/v1/jobs", json=body).json()["id"], {"succeeded"})["id"]
+            options = {"action_hidden": [8, 8], "sensitivity_hidden": [8, 8], "epochs": 3, "validation_instances": 0}
+            tid = c.post("/api/v1/trainings", json={"dataset_id": dataset_id, **options}).json()["id"]
+            _until(lambda: c.get(f"/api/v1/trainings/{tid}").json()["state"] == "running", "the training to run")
+            lock = sqlite3.connect(db, timeout=30, isolation_level=None)
+            try:
+                lock.execute("BEGIN EXCLUSIVE")
+                _until(lambda: (service.models_root / tid / CARD_FILE).exists(), "the model saved")
+                time.sleep(35)  # past the busy timeout: recording it fails meanwhile
+                assert c.get(f"/api/v1/trainings/{tid}").json()["state"] == "running"
+            finally:
+                lock.execute("COMMIT")
+                lock.close()
+            row = wait_training(c, tid, {"succeeded", "failed", "cancelled"}, timeout=120)
+            assert row["state"] == "succeeded" and row["model_id"] == tid, row
+            assert c.get(f"/api/v1/models/{tid}").status_code == 200
     finally:
         service.close()
