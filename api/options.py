@@ -4,7 +4,7 @@ literals, and its value checked by the class itself, so that a flag says and acc
 the REST field of the same name does.
 
 An option left out keeps the field's default; a given value is parsed by pydantic (lax: "3" is
-3, "true" is True; a list is comma-separated) and refused with the flag's name and the reason."""
+3, "true" is True; a list is comma-separated, a mapping KEY=VALUE,…) and refused with the flag's name and the reason."""
 
 from __future__ import annotations
 
@@ -42,6 +42,13 @@ def _comma_list(text: str) -> list[str]:
     return [v.strip() for v in text.split(",")]
 
 
+def _key_values(text: str) -> dict[str, str]:
+    pairs = [v.strip().partition("=") for v in text.split(",")]
+    if any(not key or not sep for key, sep, _ in pairs):
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE,… got {text!r}")
+    return {key.strip(): value.strip() for key, _, value in pairs}
+
+
 def _help(info: FieldInfo) -> str:
     text = plain(info.description or "")
     default = None if info.is_required() else info.get_default(call_default_factory=True)
@@ -72,6 +79,8 @@ def add_settings_options(
             kwargs["choices"] = [str(c) for c in typing.get_args(kind)]
         elif typing.get_origin(kind) is list:
             kwargs |= {"type": _comma_list, "metavar": "A,B,…"}
+        elif typing.get_origin(kind) is dict:
+            kwargs |= {"type": _key_values, "metavar": "KEY=N,…"}
         else:
             kwargs["metavar"] = getattr(kind, "__name__", "VALUE").upper()
         group.add_argument(*flags, **kwargs)

@@ -4,7 +4,7 @@ printed per round: samples (by kind), core-hours, and the test figures; at the e
     .venv/bin/python bench/campaign.py --system cartpole [--seed 0] [--max-rounds 6] [--core-hours 5]
     .venv/bin/python bench/campaign.py --system pointmass --plugins tests/plugins
 
-The recipe and targets are the system's own (workers.systems); --first-sampling, --first-samples
+The recipe and targets are the system's own (workers.systems); --first-samples, --round-samples
 and every other field of CampaignRecipe and CampaignTargets override them, as in `paampc campaign
 start`. The service keeps its data in a fresh temporary directory unless --data-dir names one (a
 campaign there resumes).

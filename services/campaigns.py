@@ -224,8 +224,8 @@ class CampaignRunner:
         if "job_ids" not in this:
             this.setdefault("started_at", utcnow().isoformat())  # saved with the probe's or the jobs' record
             later = row.round > 0
-            kinds = recipe.round_sampling if later else recipe.first_sampling
             sizes = recipe.round_samples if later else recipe.first_samples
+            kinds = list(sizes)
             focus: list[list[float]] = []
             if later and "task" in kinds and recipe.probe_instances and recipe.focus_share > 0:
                 if "probe" not in this:
@@ -240,7 +240,7 @@ class CampaignRunner:
                 focus = this["probe"]["failed_plants"]
             policy = self.store.trainings.get_model(row.best_model_id).path if later else None
             job_ids = []
-            for i, (kind, samples) in enumerate(zip(kinds, sizes, strict=True)):
+            for i, (kind, samples) in enumerate(sizes.items()):
                 job = JobSpec(
                     spec.system,
                     samples,
@@ -390,7 +390,7 @@ class CampaignRunner:
             return f"{budget.max_rounds} rounds"
         if this["core_hours"] >= budget.core_hours:
             return f"budget of {budget.core_hours:g} core-hours spent"
-        if this["samples_total"] + sum(spec.recipe.round_samples) > budget.max_samples:
+        if this["samples_total"] + sum(spec.recipe.round_samples.values()) > budget.max_samples:
             return f"budget of {budget.max_samples} samples spent"
         recent = [r["selection_score"] for r in rounds]
         if len(recent) >= 3 and max(recent[-2:]) <= max(recent[:-2]):

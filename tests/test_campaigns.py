@@ -45,11 +45,11 @@ def test_the_failures_a_probe_finds_are_the_crashes_the_misses_and_the_worst_qua
     assert evaluation.failures() == [1, 2, 6]
 
 
-def test_recipe_sizes_go_with_their_kinds():
-    with pytest.raises(ValueError, match="first_samples needs one size for each of first_sampling"):
-        CampaignRecipe(first_sampling=["uniform", "closed_loop"], first_samples=[100])
-    with pytest.raises(ValueError, match="policy runs need a trained model"):
-        CampaignRecipe(first_sampling=["policy"], first_samples=[100])
+def test_a_recipe_refuses_policy_runs_in_round_0_and_a_round_without_jobs():
+    with pytest.raises(ValueError, match=r"first_samples\.policy"):  # round 0 has no policy to drive runs
+        CampaignRecipe.model_validate({"first_samples": {"policy": 100}})
+    with pytest.raises(ValueError, match="at least 1 item"):
+        CampaignRecipe.model_validate({"round_samples": {}})
 
 
 def _campaign(api: httpx.Client, campaign_id: str) -> dict:
@@ -81,7 +81,10 @@ def test_a_pointmass_campaign_reaches_its_targets_through_a_kill_9(tmp_path):
         created = api.post("/api/v1/campaigns", json={"system": "pointmass", "seed": 2, "budget": {"max_rounds": 3}})
         assert created.status_code == 201, created.text
         campaign = created.json()
-        assert campaign["spec"]["recipe"]["first_samples"] == [300, 100]  # the plugin's recipe, filled in
+        assert campaign["spec"]["recipe"]["first_samples"] == {
+            "task": 300,
+            "uniform": 100,
+        }  # the plugin's recipe, filled in
         assert campaign["spec"]["targets"]["gain_above"] is None  # and its targets
         # the kill lands while round 0's trainings run: its job is done, its trainings recorded
         mid = _until(api, campaign["id"], lambda c: c["step"] == "train" and "training_ids" in c["rounds"][0], 300)

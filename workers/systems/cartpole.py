@@ -97,10 +97,8 @@ class Cartpole(System):
     # rounds reached 23 % success told the true θ (issue 23's first cut). The shipped model's mix,
     # uniform states and the expert's runs from random states, then DAgger from both.
     campaign_recipe = CampaignRecipe(
-        first_sampling=["uniform", "closed_loop"],
-        first_samples=[4000, 4000],
-        round_sampling=["policy", "task"],
-        round_samples=[1000, 1000],
+        first_samples={"uniform": 4000, "closed_loop": 4000},
+        round_samples={"policy": 1000, "task": 1000},
         epochs=1500,
     )
     benchmark = BenchmarkSizes(

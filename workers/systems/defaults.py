@@ -9,12 +9,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from workers.settings import Bounded, JsonInt, Settings
 
 SamplingMode = Literal["uniform", "closed_loop", "policy", "task"]
 """How a synthesis job draws its states (see :attr:`workers.job.Sampling.sampling`)."""
+
+FirstSampling = Literal["uniform", "closed_loop", "task"]
+"""The sampling modes of a campaign's round 0, which has no trained policy to drive runs."""
 
 DRIVEN = ("policy", "task")
 """The sampling modes whose runs a trained policy drives in a campaign's later rounds."""
@@ -109,18 +112,14 @@ class CampaignBudget(Settings):
 class CampaignRecipe(Settings):
     """How each round labels and trains (a system's default: :attr:`System.campaign_recipe`)."""
 
-    first_sampling: list[SamplingMode] = Field(["task"], min_length=1, max_length=8)
-    """Kinds of round 0's synthesis jobs, one job each, all driven by the expert (the MPC): task
-    (its own task runs on random plants), closed_loop (its noisy runs from random states), uniform
-    (states uniform in the region). policy needs a trained model and is refused here."""
-    first_samples: list[Bounded(1, 10_000_000)] = Field([2000], min_length=1, max_length=8)
-    """Samples of each of round 0's jobs, in the order of first_sampling."""
-    round_sampling: list[SamplingMode] = Field(["task"], min_length=1, max_length=8)
-    """Kinds of each later round's jobs. task and policy runs are driven by the best policy so far
-    and labelled by the expert (DAgger), along the task or from random states; uniform and
+    first_samples: dict[FirstSampling, Bounded(1, 10_000_000)] = Field({"task": 2000}, min_length=1)
+    """Round 0's synthesis jobs: samples per kind of sampling, one job each, all driven by the
+    expert (the MPC). task: its own task runs on random plants; closed_loop: its noisy runs from
+    random states; uniform: states uniform in the region."""
+    round_samples: dict[SamplingMode, Bounded(1, 10_000_000)] = Field({"task": 1000}, min_length=1)
+    """Each later round's jobs, samples per kind: task and policy runs are driven by the best policy
+    so far and labelled by the expert (DAgger), along the task or from random states; uniform and
     closed_loop as in round 0."""
-    round_samples: list[Bounded(1, 10_000_000)] = Field([1000], min_length=1, max_length=8)
-    """Samples of each of a later round's jobs, in the order of round_sampling."""
     rollout_steps: JsonInt = Field(100_000, ge=1, le=100_000)
     """task: OCP intervals per task run, the whole task when at least its length (JobSpec.rollout_steps)."""
     run_steps: JsonInt = Field(40, ge=1, le=100_000)
@@ -147,12 +146,3 @@ class CampaignRecipe(Settings):
     """Random plants that pick among the seeds."""
     test_instances: JsonInt = Field(100, ge=1, le=1000)
     """Random plants the figures are reported on, which took no part in any choice."""
-
-    @model_validator(mode="after")
-    def _kinds(self) -> CampaignRecipe:
-        for kinds, sizes in (("first_sampling", "first_samples"), ("round_sampling", "round_samples")):
-            if len(getattr(self, kinds)) != len(getattr(self, sizes)):
-                raise ValueError(f"{sizes} needs one size for each of {kinds} ({len(getattr(self, kinds))})")
-        if "policy" in self.first_sampling:
-            raise ValueError("first_sampling: policy runs need a trained model, which round 0 has not")
-        return self

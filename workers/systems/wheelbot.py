@@ -324,8 +324,8 @@ class Wheelbot(System):
     # (task runs, Sobolev 0.1, smoothness 1) at the sizes that fit 5 core-hours
     campaign_targets = CampaignTargets(crash_free=0.95, success_true=0.0, gain_above=0.0, nominal_margin=0.05)
     campaign_recipe = CampaignRecipe(
-        first_samples=[6000],
-        round_samples=[3000],
+        first_samples={"task": 6000},
+        round_samples={"task": 3000},
         shard_size=100,
         epochs=200,
         batch_size=128,

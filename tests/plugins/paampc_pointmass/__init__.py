@@ -65,10 +65,8 @@ class PointMass(System):
     # on 30 instances, measured): its campaign's targets are staying up and settling, not adapting
     campaign_targets = CampaignTargets(crash_free=0.95, success_true=0.9, gain_above=None)
     campaign_recipe = CampaignRecipe(
-        first_sampling=["task", "uniform"],
-        first_samples=[300, 100],
-        round_sampling=["task", "policy"],
-        round_samples=[100, 100],
+        first_samples={"task": 300, "uniform": 100},
+        round_samples={"task": 100, "policy": 100},
         probe_instances=10,
         shard_size=100,
         epochs=150,
