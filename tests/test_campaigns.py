@@ -3,11 +3,14 @@ surviving a ``kill -9`` mid-round with no shard or training done twice."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -150,3 +153,30 @@ def test_a_campaign_flag_out_of_range_exits_2_before_any_request():
         timeout=60,
     )
     assert res.returncode == 2 and "--seeds: Input should be greater than or equal to 1" in res.stderr
+
+
+@pytest.mark.slow
+def test_a_later_round_probes_its_model_and_focuses_its_task_runs_on_the_plants_it_failed(tmp_path):
+    """bench/campaign.py on the point mass, held to two rounds by a target it cannot meet: round 1
+    runs the best model on fresh probe plants first, then labels along its task runs (a share of
+    them on the probe's failed plants) and its runs from random states (DAgger)."""
+    root = Path(__file__).resolve().parents[1]
+    res = subprocess.run(
+        [sys.executable, str(root / "bench" / "campaign.py"), "--system", "pointmass", "--plugins",
+         str(root / "tests" / "plugins"), "--max-rounds", "2", "--gain-above", "0.5", "--data-dir", str(tmp_path)],
+        capture_output=True, text=True, timeout=900, cwd=tmp_path,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    rounds = [json.loads(line) for line in res.stdout.splitlines() if line.startswith('{"round"')]
+    end = json.loads(res.stdout.splitlines()[-1])
+    assert end["state"] == "stopped" and end["stop_reason"] == "2 rounds" and len(rounds) == 2
+    assert rounds[0]["samples"] == {"task": 300, "uniform": 100} and rounds[0]["probe"] == {}
+    assert rounds[1]["samples"] == {"task": 100, "policy": 100}
+    assert rounds[1]["probe"]["instances"] == 10
+    with sqlite3.connect(tmp_path / "paampc.db") as db:
+        (row,) = db.execute("SELECT rounds FROM campaigns").fetchone()
+        probe = json.loads(row)[1]["probe"]
+        jobs = dict(db.execute("SELECT sampling, focus_plants FROM jobs WHERE policy_model IS NOT NULL").fetchall())
+    assert set(jobs) == {"task", "policy"}  # both of round 1's kinds driven by the best model
+    assert probe["failed_plants"] and json.loads(jobs["task"]) == probe["failed_plants"]
+    assert json.loads(jobs["policy"]) == []  # the focus is the task runs'
