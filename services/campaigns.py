@@ -252,6 +252,7 @@ class CampaignRunner:
                     policy_model=policy if kind in DRIVEN else None,
                     focus_plants=tuple(map(tuple, focus)) if kind == "task" else (),
                     focus_share=recipe.focus_share if kind == "task" and focus else 0.0,
+                    whole_task_share=recipe.whole_task_share if kind == "task" else 0.0,
                 )
                 key = f"campaign-{row.id}-{row.round}-label-{i}"
                 job_ids.append(self.store.jobs.create_job(job, str(self.dataset_root), key)[0].id)

@@ -68,6 +68,7 @@ JOB_SPEC_COLUMNS = (
     "warm_start",
     "focus_plants",
     "focus_share",
+    "whole_task_share",
     "region",
     "options",
 )
@@ -91,6 +92,7 @@ class JobRow(Base):
     focus_plants: Mapped[list] = mapped_column(JSON, default=list, server_default="[]")
     """task sampling: true θ of the plants a share (focus_share) of the episodes run on."""
     focus_share: Mapped[float] = mapped_column(default=0.0, server_default="0")
+    whole_task_share: Mapped[float] = mapped_column(default=0.0, server_default="0")
     region: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     options: Mapped[dict] = mapped_column(JSON, default=dict)
     priority: Mapped[int] = mapped_column(Integer, default=0)
@@ -123,6 +125,7 @@ class JobRow(Base):
             "warm_start": spec.warm_start,
             "focus_plants": [list(theta) for theta in spec.focus_plants],
             "focus_share": spec.focus_share,
+            "whole_task_share": spec.whole_task_share,
             "region": None if spec.region is None else {"lower": list(spec.region[0]), "upper": list(spec.region[1])},
             "options": dict(spec.solver_options),
         }

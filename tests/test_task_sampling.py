@@ -141,6 +141,26 @@ def test_short_episodes_start_just_before_a_setpoint_change():
         assert abs(abs(yaw_error[first + lead + 1]) - np.pi / 2) < 0.1
 
 
+def test_a_share_of_whole_episodes_among_the_short_ones():
+    """whole_task_share 1 with short rollout_steps: every episode runs the task from its start
+    (no yaw step within its first 0.4 s), where the short ones start at a turn (the test above)."""
+    spec = JobSpec(
+        "wheelbot",
+        20,
+        shard_size=20,
+        seed=4,
+        sampling="task",
+        rollout_steps=10,
+        whole_task_share=1.0,
+        check_fraction=0.0,
+    )
+    table, summary = run_shard(spec.shard("w", 0))
+    assert table.num_rows == 20 and summary.status_counts["ok"] >= 15
+    assert JobSpec.from_json(spec.to_json()) == spec and spec.to_json()["whole_task_share"] == 1.0
+    yaw_error = table.column("x0").combine_chunks().to_numpy_ndarray()[:, 0]
+    assert np.all(np.abs(yaw_error) < 0.1)  # one episode, still before the task's first turn at 5 s
+
+
 def test_focused_episodes_run_on_the_given_plants():
     """A campaign's later round runs a share of its task episodes on the plants where its last model
     failed: with the whole share on one plant, the rows are the expert's states on that plant."""

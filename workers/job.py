@@ -49,6 +49,10 @@ class Sampling(Settings):
     rollout_steps: JsonInt = Field(40, ge=1, le=100_000)
     """closed_loop, policy: samples (control steps) per run before a fresh state is drawn. task:
     OCP intervals per episode; the whole task when it is at least the task's length."""
+    whole_task_share: float = Field(0.0, ge=0.0, le=1.0)
+    """task, with ``rollout_steps`` shorter than the task: share of the episodes that run the whole
+    task all the same (the others: the short ones around a setpoint change), so that one job holds
+    both a task's long stretches and its turns."""
     warm_start: bool = False
     """closed_loop, policy: solve each later sample of a run from the solution before it, shifted
     by one interval, and by the multi-start only where that fails (task sampling always does). Much
@@ -154,7 +158,7 @@ class JobSpec(Sampling):
 
 
 _DEFAULTS = {name: f.default for name, f in JobSpec.model_fields.items()}
-_LATER_FIELDS = ("rollout_steps", "policy_model", "warm_start", "focus_plants", "focus_share")
+_LATER_FIELDS = ("rollout_steps", "policy_model", "warm_start", "focus_plants", "focus_share", "whole_task_share")
 
 
 @dataclass(frozen=True)

@@ -109,8 +109,9 @@ def _run_episode(
 def task_samples(
     spec: ShardSpec, ocp: ParametricOcp, should_stop: Callable[[], bool] | None = None
 ) -> list[SampleResult]:
-    """The samples of one task-sampling shard, in order: whole episodes of the system's task one
-    after another (the last one cut where the shard is full). Episode e starts at the shard's
+    """The samples of one task-sampling shard, in order: episodes of the system's task one after
+    another (whole, or short around a setpoint change: ``rollout_steps``, ``whole_task_share``;
+    the last one cut where the shard is full). Episode e starts at the shard's
     sample index k_e, and (seed, k_e) fix its plant, its noise and its multi-start seeds, so a
     retried shard reproduces its rows."""
     job, system = spec.job, ocp.system
@@ -142,8 +143,11 @@ def task_samples(
             should_stop,
         )
         plant = Plant(system, theta_true, control_dt=control_dt)
+        length_s = job.rollout_steps * ocp.settings.dt
+        if job.whole_task_share > 0 and rng.random() < job.whole_task_share:
+            length_s = task.duration_s
         with contextlib.suppress(_BudgetSpent):
-            _run_episode(task, plant, labeller, job.rollout_steps * ocp.settings.dt, system.episode_noise, rng)
+            _run_episode(task, plant, labeller, length_s, system.episode_noise, rng)
         samples += labeller.samples
         if not labeller.samples or (should_stop is not None and should_stop()):
             break

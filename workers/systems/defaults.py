@@ -122,6 +122,9 @@ class CampaignRecipe(Settings):
     closed_loop as in round 0."""
     rollout_steps: JsonInt = Field(100_000, ge=1, le=100_000)
     """task: OCP intervals per task run, the whole task when at least its length (JobSpec.rollout_steps)."""
+    whole_task_share: float = Field(0.0, ge=0.0, le=1.0)
+    """task, with rollout_steps shorter than the task: share of the task runs that run the whole
+    task (JobSpec.whole_task_share); a whole run needs a shard_size of at least the task's length."""
     run_steps: JsonInt = Field(40, ge=1, le=100_000)
     """closed_loop, policy: samples per run before a fresh random state is drawn."""
     focus_share: float = Field(0.5, ge=0.0, le=1.0)

@@ -323,10 +323,14 @@ class Wheelbot(System):
     # within 0.05, an adaptation whose interval lies above 0; the recipe of the shipped model's data
     # (task runs, Sobolev 0.1, smoothness 1) at the sizes that fit 5 core-hours
     campaign_targets = CampaignTargets(crash_free=0.95, success_true=0.0, gain_above=0.0, nominal_margin=0.05)
+    # the shipped model's recipe as one job a round: short runs from just before a turn on many
+    # plants (what kept it up), and now and then a whole task run (~40 % of the samples)
     campaign_recipe = CampaignRecipe(
-        first_samples={"task": 6000},
-        round_samples={"task": 3000},
-        shard_size=100,
+        first_samples={"task": 8800},
+        round_samples={"task": 4400},
+        rollout_steps=120,
+        whole_task_share=0.07,
+        shard_size=1100,
         epochs=200,
         batch_size=128,
         sobolev_weight=0.1,
