@@ -1,5 +1,5 @@
-"""The paper's simulation study: TuRBO against Sobol on random plant instances, all with the
-same networks and no retraining, under a robot's randomness.
+"""The paper's simulation study: TuRBO against Sobol (and Optuna's samplers, ``--strategies``) on
+random plant instances, all with the same networks and no retraining, under a robot's randomness.
 
 For each instance (true parameters uniform in the paper's bounds), each seed and each strategy,
 a study of E episodes: the first episode runs θ_nom, then the strategy suggests θ in the paper's
@@ -17,6 +17,7 @@ per episode for each strategy, with the θ_nom reward as a reference line.
     .venv/bin/python bench/simulation_study.py [--instances 100] [--seeds 3] [--episodes 20]
     .venv/bin/python bench/simulation_study.py --instances 12 --turbo '{"n_init": 4}' --strategies turbo
     .venv/bin/python bench/simulation_study.py --robots 4   # rounds of 4 robots (bench/batch_tuning.py compares)
+    .venv/bin/python bench/simulation_study.py --first-instance 1000 --strategies turbo,sobol,optuna-tpe,optuna-gp
 """
 
 from __future__ import annotations
@@ -34,9 +35,11 @@ from pathlib import Path
 import numpy as np
 
 from workers.model_card import load_model_card
+from workers.optuna_samplers import OPTUNA_STRATEGIES, optuna_suggest
 
 ROOT = Path(__file__).resolve().parents[1]
-STRATEGIES = ("turbo", "sobol")
+STRATEGIES = ("turbo", "sobol", *OPTUNA_STRATEGIES)
+"""paampc's two and the peers a user might pick instead (Optuna's TPE and GP samplers)."""
 CHECKPOINTS = (5, 10, 20)
 """Episodes after which the best so far is compared."""
 
@@ -95,6 +98,10 @@ def run_study(
         rest = q - len(batch)
         if rest and strategy == "sobol":
             batch += list(sobol_batch(k + len(batch) - 1, rest, nom.size, seed=study_seed))
+        elif rest and strategy in OPTUNA_STRATEGIES:  # a crash told as the failure reward, as the service does
+            told = [defaults.failure_reward if c else y for y, c in zip(ys, crashed, strict=True)]
+            x, pending = np.array(xs).reshape(-1, nom.size), np.array(batch).reshape(-1, nom.size)
+            batch += list(optuna_suggest(strategy, x, np.array(told), pending, study_seed * 100 + k, rest))
         elif rest:
             # before any reward θ_nom stands in as the observation (the service does the same)
             x, y, failed = (np.array(xs), np.array(ys), np.array(crashed)) if k else (x_nom[None], [0.0], [False])
@@ -149,15 +156,15 @@ def summarise(rewards: dict[tuple[int, int, str], list[float]], strategies: tupl
             "improved_share": float(np.mean(b[:, :, -1] > initial + 1e-3)),
             "min_final": float(b[:, :, -1].min()),
         }
-    if set(STRATEGIES) <= set(strategies):
-        rng = np.random.default_rng(0)
-        out["turbo_minus_sobol"] = {}
+    rng = np.random.default_rng(0)
+    for other in (st for st in strategies if "turbo" in strategies and st != "turbo"):
+        out[f"turbo_minus_{other}"] = {}
         for k in CHECKPOINTS:
             if k > n_ep:
                 continue
-            diff = (best["turbo"][:, :, k - 1] - best["sobol"][:, :, k - 1]).mean(axis=1)
+            diff = (best["turbo"][:, :, k - 1] - best[other][:, :, k - 1]).mean(axis=1)
             lo, hi = paired_bootstrap(diff, rng)
-            out["turbo_minus_sobol"][k] = {
+            out[f"turbo_minus_{other}"][k] = {
                 "mean": float(diff.mean()),
                 "ci95": [lo, hi],
                 "instances_ahead": int(np.sum(diff > 1e-9)),
@@ -176,7 +183,7 @@ def plot(summary: dict, system: str, path: Path, noisy: bool) -> None:
     from workers.systems import get_system
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    colours = {"turbo": "tab:blue", "sobol": "tab:brown"}
+    colours = {"turbo": "tab:blue", "sobol": "tab:brown", "optuna-tpe": "tab:green", "optuna-gp": "tab:purple"}
     for st, b in summary["_best"].items():
         flat = b.reshape(-1, b.shape[2])
         episodes = np.arange(1, flat.shape[1] + 1)
@@ -201,10 +208,16 @@ def plot(summary: dict, system: str, path: Path, noisy: bool) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--instances", type=int, default=100)
+    ap.add_argument(
+        "--first-instance",
+        type=int,
+        default=0,
+        help="instances first … first+n−1: from 1000 on, plants that no default of TuRBO was chosen on (0–99)",
+    )
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--model", type=Path, default=ROOT / "models" / "cartpole")
-    ap.add_argument("--strategies", default="turbo,sobol", help="comma-separated, of turbo and sobol")
+    ap.add_argument("--strategies", default="turbo,sobol", help=f"comma-separated, of {', '.join(STRATEGIES)}")
     ap.add_argument("--turbo", default="{}", help="TurboSettings overrides as JSON (variants)")
     ap.add_argument("--deterministic", action="store_true", help="noise-free episodes")
     ap.add_argument(
@@ -226,7 +239,7 @@ def main() -> None:
     tasks = [
         (i, s, st, args.episodes, str(args.model), turbo, noisy, args.robots)
         for st in strategies  # TuRBO's studies first: they are the long ones
-        for i in range(args.instances)
+        for i in range(args.first_instance, args.first_instance + args.instances)
         for s in range(args.seeds)
     ]
     t0 = time.perf_counter()
@@ -268,12 +281,14 @@ def main() -> None:
         r = summary[st]
         means = " / ".join(f"{v:.4f}" for v in r["mean_best"].values())
         print(
-            f"{st:<6} mean best after {'/'.join(map(str, r['mean_best']))} episodes: {means}; "
+            f"{st:<10} mean best after {'/'.join(map(str, r['mean_best']))} episodes: {means}; "
             f"improved on θ_nom in {r['improved_share']:.1%} of studies; worst final {r['min_final']:.3f}"
         )
-    for k, d in summary.get("turbo_minus_sobol", {}).items():
+    for other, k, d in (
+        (o, k, d) for o in strategies if o != "turbo" for k, d in summary.get(f"turbo_minus_{o}", {}).items()
+    ):
         print(
-            f"turbo − sobol after {k:>2}: {d['mean']:+.4f}, paired bootstrap 95 % [{d['ci95'][0]:+.4f}, "
+            f"turbo − {other} after {k:>2}: {d['mean']:+.4f}, paired bootstrap 95 % [{d['ci95'][0]:+.4f}, "
             f"{d['ci95'][1]:+.4f}]; instances ahead {d['instances_ahead']}, behind {d['instances_behind']}"
         )
     best = summary.pop("_best")

@@ -1,4 +1,4 @@
-"""The next suggestions of a study: computed from its trials (TuRBO or Sobol), and precomputed in
+"""The next suggestions of a study: computed from its trials (TuRBO, Sobol or an Optuna sampler), and precomputed in
 the background after every change so that an ask only looks them up.
 
 A robot takes seconds to run an episode, a TuRBO step (GP fit and Thompson sampling) a fraction
@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session
 from services.background import BackgroundLoop
 from services.models import StudyRow, TrialRow
 from workers.errors import ServiceBusyError
+from workers.optuna_samplers import OPTUNA_STRATEGIES, optuna_suggest
 from workers.turbo import TurboSettings, replay, sobol_batch, turbo_suggest_batch
 
 log = logging.getLogger("paampc.tuning")
@@ -65,6 +66,11 @@ def suggest(study: StudyRow, trials: Sequence[TrialRow | Row], k: int = 1) -> np
     first = [initial[None, :]] if number == 0 or (not told and not waiting) else []
     if len(first) == k:
         return first[0]
+    if study.strategy in OPTUNA_STRATEGIES:  # failed trials carry the failure reward already
+        x = np.array([t.x for t in told]).reshape(-1, dim)
+        pending = np.array([t.x for t in waiting] + [f[0] for f in first]).reshape(-1, dim)
+        rest = optuna_suggest(study.strategy, x, np.array([t.reward for t in told]), pending, seed, k - len(first))
+        return np.vstack([*first, rest])
     settings = turbo_settings(study)
     state = replay([t.reward for t in told], dim, settings)
     x = np.array([t.x for t in told]).reshape(-1, dim)

@@ -129,6 +129,15 @@ def test_a_sobol_batch_is_consecutive_sobol_points(client):
     np.testing.assert_allclose(unit[1:], sobol_batch(0, 6, 3, seed=2), atol=1e-9)
 
 
+def test_an_optuna_batch_is_distinct_points_around_the_pending_ones(client):
+    """Optuna's TPE asked for 4 robots then 3 more: 7 distinct θ, the first the initial point, each
+    asked while the earlier ones run (its constant liar)."""
+    study = _study(client, strategy="optuna-tpe", seed=2)
+    trials = _ask(client, study, q=4, robots=ROBOTS)["trials"] + _ask(client, study, client_id="more", q=3)["trials"]
+    assert trials[0]["theta"]["M"] == 0.5 and len({tuple(t["theta"].values()) for t in trials}) == 7
+    assert client.get(f"/api/v1/studies/{study}").json()["strategy"] == "optuna-tpe"
+
+
 @pytest.mark.parametrize(
     ("body", "field", "reason"),
     [

@@ -80,6 +80,22 @@ def test_same_seed_same_rewards_same_suggestions_even_across_a_restart(engine, d
         restarted.close()
 
 
+@pytest.mark.parametrize("strategy", ["optuna-tpe", "optuna-gp"])
+def test_an_optuna_strategy_starts_at_the_initial_point_and_repeats_itself(engine, strategy):
+    """Optuna's samplers under the service's semantics: trial 0 is θ_nom, the same seed and rewards
+    give the same θ sequence, and a crash reaches the sampler as the failure reward."""
+    a, _ = engine.create_study({**STUDY_SPEC, "strategy": strategy, "settings": {}})
+    b, _ = engine.create_study({**STUDY_SPEC, "strategy": strategy, "settings": {}})
+    first, second = _run(engine, a.id, 5), _run(engine, b.id, 5)
+    np.testing.assert_allclose(list(first[0].values()), get_system("cartpole").theta_nominal, atol=1e-12)
+    for x, y in zip(first, second, strict=True):
+        assert x == pytest.approx(y, abs=1e-12)
+    assert len({tuple(t.values()) for t in first}) == 5
+    crash = engine.ask(a.id, "r")
+    assert engine.tell(a.id, crash.number, None, True, "fell over", None).reward == -1.0
+    assert engine.ask(a.id, "r").theta != crash.theta
+
+
 def test_expired_lease_abandons_the_trial_and_grace_decides_a_late_tell(engine):
     study, _ = engine.create_study({**STUDY_SPEC, "lease_s": 0.05, "grace_s": 60.0})
     t = engine.ask(study.id, "slow")

@@ -79,7 +79,9 @@ def _system_enum(schema: dict[str, Any]) -> None:
 SystemName = Annotated[
     str, Field(description="a registered system (GET /systems)", examples=["cartpole"], json_schema_extra=_system_enum)
 ]
-Strategy = Literal["turbo", "sobol"]
+Strategy = Literal["turbo", "sobol", "optuna-tpe", "optuna-gp"]
+"""How a study suggests θ: paampc's TuRBO, a scrambled Sobol sequence, or Optuna's TPE or GP
+sampler (workers.optuna_samplers) under the same robot semantics."""
 
 
 UtcDatetime = Annotated[datetime, AfterValidator(as_utc)]
