@@ -221,6 +221,10 @@ class StudyRow(Base):
     grace_s: Mapped[float]
     state: Mapped[str] = mapped_column(String(16))
     turbo_state: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    warm_start: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    """The head start: {"studies": [source ids], "x": [[…]] their told trials in this study's unit
+    cube, "y": [rewards]}, copied when the study opened (so the study is rebuilt from its own
+    record); None: a cold start."""
     idempotency_key: Mapped[str | None] = mapped_column(String(200), nullable=True, unique=True)
     request_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)

@@ -77,13 +77,17 @@ def suggest(study: StudyRow, trials: Sequence[TrialRow | Row], k: int = 1) -> np
     y = np.array([t.reward for t in told])
     failed = np.array([t.status == FAILED for t in told], dtype=bool)
     pending = np.array([t.x for t in waiting]).reshape(-1, dim)
-    if not told:  # only pending points: spread around the initial point
+    ws = study.warm_start
+    source = None if not ws else (np.array(ws["x"]).reshape(-1, dim), np.array(ws["y"]))
+    if not told and source is not None:  # only pending points: the source decides
+        x, y, failed = np.zeros((0, dim)), np.zeros(0), np.zeros(0, dtype=bool)
+    elif not told:  # only pending points: spread around the initial point
         x, y, failed = initial[None, :], np.zeros(1), np.zeros(1, dtype=bool)
         # the initial point stands in as the observation; pending as well, it would count
         # twice and the design would skip its first point
         pending = np.array([t.x for t in waiting if t.number != 0]).reshape(-1, dim)
     rest = turbo_suggest_batch(
-        x, y, pending, state, settings, seed, k - len(first), failed=failed, design_seed=study.seed
+        x, y, pending, state, settings, seed, k - len(first), failed=failed, design_seed=study.seed, source=source
     )
     return np.vstack([*first, rest])
 

@@ -45,7 +45,7 @@ from services.suggestions import (
 )
 from workers.errors import ConflictError, InvalidInputError, NotFoundError
 from workers.systems import get_system
-from workers.turbo import TurboState, replay, update_state
+from workers.turbo import MIN_SOURCE_TRIALS, TurboState, replay, update_state
 
 log = logging.getLogger("paampc.tuning")
 
@@ -145,7 +145,12 @@ class TuningEngine:
             if len(set(names)) != len(names):
                 raise InvalidInputError("parameters", "a parameter is named twice")
             if spec["strategy"] != "turbo" and (spec.get("settings") or {}).get("max_crashes") is not None:
-                raise InvalidInputError("max_crashes", "a crash budget steers TuRBO; a sobol study has none")
+                raise InvalidInputError(
+                    "max_crashes", f"a crash budget steers TuRBO; a {spec['strategy']} study has none"
+                )
+            sources = spec.get("warm_start") or []
+            if sources and spec["strategy"] != "turbo":
+                raise InvalidInputError("warm_start", f"a head start steers TuRBO; a {spec['strategy']} study has none")
             study = StudyRow(
                 id=uuid.uuid4().hex[:16],
                 system=system.name,
@@ -169,6 +174,8 @@ class TuningEngine:
                 n_abandoned=0,
             )
             study.turbo_state = replay([], len(params), turbo_settings(study)).to_json()
+            if sources:
+                study.warm_start = self._source_trials(s, study, sources)
             s.add(study)
             return study
 
@@ -176,6 +183,35 @@ class TuningEngine:
         if created:
             self.suggestions.changed(study.id)
         return study, created
+
+    def _source_trials(self, s: Session, study: StudyRow, sources: list[str]) -> dict:
+        """The head start of ``study`` from the told trials of the ``sources`` (studies of its
+        system that tune at least its parameters): each trial's θ in the study's unit cube (those
+        outside its bounds left out) and its reward, a crash at the study's failure reward."""
+        xs, ys = [], []
+        for source_id in sources:
+            source = self._study(s, source_id)  # NotFoundError (404) for an unknown study
+            if source.system != study.system:
+                raise InvalidInputError("warm_start", f"study {source_id} tunes {source.system}, not {study.system}")
+            missing = sorted({p["name"] for p in study.parameters} - {p["name"] for p in source.parameters})
+            if missing:
+                raise InvalidInputError("warm_start", f"study {source_id} does not tune {', '.join(missing)}")
+            told = s.execute(
+                select(TrialRow.theta, TrialRow.status, TrialRow.reward).where(
+                    TrialRow.study_id == source_id, TrialRow.status.in_((COMPLETED, FAILED))
+                )
+            )
+            for theta, status, reward in told:
+                x = to_unit(study.parameters, theta)
+                if np.all((x >= 0.0) & (x <= 1.0)):
+                    xs.append(x.tolist())
+                    ys.append(study.failure_reward if status == FAILED else float(reward))
+        if len(xs) < MIN_SOURCE_TRIALS:
+            raise InvalidInputError(
+                "warm_start",
+                f"the sources have {len(xs)} told trials within this study's bounds; a head start needs {MIN_SOURCE_TRIALS}",
+            )
+        return {"studies": list(sources), "x": xs, "y": ys}
 
     def get_study(self, study_id: str) -> StudyRow:
         with self.session() as s:

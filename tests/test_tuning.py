@@ -391,3 +391,49 @@ def test_pathwise_samples_are_reproducible_past_the_local_gp_and_with_the_constr
     np.testing.assert_array_equal(turbo.turbo_suggest_batch(*args, 3, failed=crashed), batch)
     np.testing.assert_array_equal(turbo.turbo_suggest_batch(*args, 1, failed=crashed), batch[:1])
     assert len({tuple(p) for p in batch}) == 3 and np.all((batch >= 0) & (batch <= 1))
+
+
+def _second_theta(client, study_id: str) -> dict[str, float]:
+    """θ_nom's episode told, the θ of the study's second ask."""
+    first = client.post(f"/api/v1/studies/{study_id}/ask", json={"client_id": "r"}).json()
+    client.post(
+        f"/api/v1/studies/{study_id}/trials/{first['trial_id']}/tell", json={"reward": reward_of(first["theta"])}
+    )
+    return client.post(f"/api/v1/studies/{study_id}/ask", json={"client_id": "r"}).json()["theta"]
+
+
+def test_a_head_start_goes_where_the_source_was_best_and_is_never_the_studys_own(client):
+    """A study warm-started from another study's told trials: its second θ (after θ_nom) goes
+    towards where the source did best, where a cold study's goes to its Sobol design; the source
+    trials are the study's data, never its trials or its best; the same seed, the same θ."""
+    source = client.post("/api/v1/studies", json={"system": "cartpole", "seed": 2}).json()
+    params = {p["name"]: p for p in source["parameters"]}
+    rng = np.random.default_rng(0)
+    for _ in range(16):
+        theta = {n: float(rng.uniform(p["lower"], p["upper"])) for n, p in params.items()}
+        client.post(f"/api/v1/studies/{source['id']}/trials", json={"theta": theta, "reward": reward_of(theta)})
+    best = client.get(f"/api/v1/studies/{source['id']}").json()["best"]["theta"]
+    body = {"system": "cartpole", "seed": 2, "warm_start": [source["id"]]}
+    warm = client.post("/api/v1/studies", json=body).json()
+    assert (warm["warm_start"], warm["source_trials"], warm["trials"], warm["best"]) == ([source["id"]], 16, [], None)
+    cold = client.post("/api/v1/studies", json={"system": "cartpole", "seed": 2}).json()
+
+    def unit(theta: dict) -> np.ndarray:
+        return np.array([(theta[n] - p["lower"]) / (p["upper"] - p["lower"]) for n, p in params.items()])
+
+    w, c = _second_theta(client, warm["id"]), _second_theta(client, cold["id"])
+    assert np.linalg.norm(unit(w) - unit(best)) < np.linalg.norm(unit(c) - unit(best))
+    assert reward_of(w) > reward_of(c)
+    again = client.post("/api/v1/studies", json=body).json()
+    assert _second_theta(client, again["id"]) == pytest.approx(w, abs=1e-12)
+    got = client.get(f"/api/v1/studies/{warm['id']}").json()
+    assert [t["trial_id"] for t in got["trials"]] == [0, 1] and got["best"]["trial_id"] == 0
+    assert got["trust_region"]["best_value"] == got["trials"][0]["reward"]  # the source is not the study's best
+    # the sources are checked: unknown 404; another system, a Sobol study, a repeat, too few trials 422
+    assert client.post("/api/v1/studies", json={**body, "warm_start": ["nope"]}).status_code == 404
+    for bad in ({"system": "wheelbot"}, {"strategy": "sobol"}, {"warm_start": [source["id"]] * 2}):
+        res = client.post("/api/v1/studies", json={**body, **bad})
+        assert res.status_code == 422 and res.json()["errors"][0]["field"] == "warm_start", res.json()
+    empty = client.post("/api/v1/studies", json={"system": "cartpole"}).json()
+    res = client.post("/api/v1/studies", json={**body, "warm_start": [empty["id"]]})
+    assert res.status_code == 422 and "a head start needs 2" in res.json()["errors"][0]["reason"]

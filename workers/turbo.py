@@ -352,6 +352,7 @@ def turbo_suggest_batch(
     q: int,
     failed: np.ndarray | None = None,
     design_seed: int = 0,
+    source: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """The next ``q`` distinct points in [0, 1]^d, shape (q, d), from one GP fit.
 
@@ -367,6 +368,12 @@ def turbo_suggest_batch(
     not picked before it. ``seed`` drives the step's candidates and samples through a
     ``torch.Generator`` of its own (never the global RNG, so concurrent calls stay
     reproducible); the batch for q is the first q points of the batch for any larger q.
+
+    source: (xs (m, d), ys (m,)) told trials of related studies (a simulation, a sibling robot)
+    in this study's cube and reward units, a head start (:func:`_source_mean`): a GP on them is
+    the prior mean of this study's reward, whose own GP models what differs (the residual); the
+    Sobol design is skipped, and the region is centred on the best posterior mean among this
+    study's and the source's points. The source never enters the study's best or its state.
     """
     import torch
     from torch.quasirandom import SobolEngine
@@ -392,7 +399,10 @@ def turbo_suggest_batch(
     # a spent crash budget: the constraint decides from now on, and the design ends
     spent = settings.crash_budget_spent(int(crashed.sum()))
     constrained = settings.crashes == "constraint" or spent
+    prior = _source_mean(source, dim, settings)
     n_design = min(q, max(0, settings.n_init - design_index)) if len(xt) and not left_plateau and not spent else 0
+    if prior is not None:
+        n_design = 0
     design = torch.zeros((0, dim), dtype=torch.float64)
     if n_design:
         engine = SobolEngine(dim, scramble=True, seed=design_seed)
@@ -412,12 +422,13 @@ def turbo_suggest_batch(
         centre = xt[modelled][int(torch.argmax(yt[modelled]))]
     weights = torch.ones(dim, dtype=torch.float64)
     model = constraint = None
+    residual = yt if prior is None or not len(xt) else yt - _posterior_mean(prior, xt).reshape(-1, 1)
     if len(xt) >= 2:
         # a local GP: past MAX_GP_POINTS observations, the ones nearest the centre
         local = _nearest(xt, centre, MAX_GP_POINTS)
         modelled = modelled & local
-        model = _fit_gp(xt[modelled], yt[modelled], settings)
-        if settings.centre == "mean":
+        model = _fit_gp(xt[modelled], residual[modelled], settings)
+        if settings.centre == "mean" and prior is None:
             with torch.no_grad():
                 mean = model.posterior(xt[modelled]).mean.reshape(-1)
             centre = xt[modelled][int(torch.argmax(mean))]
@@ -431,6 +442,8 @@ def turbo_suggest_batch(
         if constrained and bool(crashed.any()):
             # c(x) ≤ 0 is feasible: +1 where it crashed, −1 where it ran
             constraint = _fit_gp(xt[local], (2.0 * crashed[local].double() - 1.0).reshape(-1, 1), settings)
+    if prior is not None:
+        centre, weights = _source_centre(prior, model, xt[modelled], residual[modelled], weights)
     lb = torch.clamp(centre - weights * state.length / 2, 0.0, 1.0)
     ub = torch.clamp(centre + weights * state.length / 2, 0.0, 1.0)
     n_cand = max(settings.candidates(dim), rest)
@@ -440,10 +453,62 @@ def turbo_suggest_batch(
     # perturb at least one coordinate
     mask[torch.arange(n_cand), torch.randint(0, dim, (n_cand,), generator=gen)] = True
     cand = torch.where(mask, pert, centre.expand(n_cand, dim))
+    offset = None if prior is None else _posterior_mean(prior, cand)
     if model is None:
+        if offset is not None:  # one observation and a source: the source's best candidates
+            return torch.cat([design, cand[torch.argsort(offset, descending=True)[:rest]]]).numpy()
         return torch.cat([design, cand[:rest]]).numpy()
-    picks = _thompson(model, constraint, cand, rest, gen)
+    picks = _thompson(model, constraint, cand, rest, gen, offset)
     return torch.cat([design, cand[picks]]).numpy()
+
+
+MIN_SOURCE_TRIALS = 2
+"""Told source trials below which a source gives no head start (a GP needs two)."""
+
+
+def _posterior_mean(model, z):
+    """(N,) posterior mean of ``model`` at (N, d) points, in reward units."""
+    import torch
+
+    with torch.no_grad():
+        return torch.cat([model.posterior(c).mean.reshape(-1) for c in z.split(CANDIDATE_CHUNK)])
+
+
+def _source_mean(source: tuple[np.ndarray, np.ndarray] | None, dim: int, settings: TurboSettings):
+    """The GP of the source trials, whose posterior mean is the study's prior mean (a residual
+    stack as in Google Vizier's transfer learning: the study's own GP then models y − μ_source),
+    or None without MIN_SOURCE_TRIALS of them; its points are the region's other candidate
+    centres (``train_inputs``). A local GP past MAX_GP_POINTS source trials, as for the study's."""
+    import torch
+
+    if source is None or len(source[0]) < MIN_SOURCE_TRIALS:
+        return None
+    xs = torch.as_tensor(np.asarray(source[0], dtype=float).reshape(-1, dim), dtype=torch.float64)
+    ys = torch.as_tensor(np.asarray(source[1], dtype=float).reshape(-1, 1), dtype=torch.float64)
+    best = xs[int(torch.argmax(ys))]
+    keep = _nearest(xs, best, MAX_GP_POINTS)
+    return _fit_gp(xs[keep], ys[keep], settings)
+
+
+def _source_centre(prior, model, x, residual, weights):
+    """With a source: the region's centre, the point of the study's (x, residual y) and of the
+    source's with the best posterior mean μ_source + μ_residual (a constant, the residual's mean,
+    while the study has one observation); and the region's shape, from the residual GP's
+    lengthscales, else the source's."""
+    import torch
+
+    (xs,) = prior.train_inputs
+    points = torch.cat([x, xs])
+    mean = _posterior_mean(prior, points)
+    if model is not None:
+        mean = mean + _posterior_mean(model, points)
+    elif len(residual):
+        mean = mean + residual.mean()
+    if model is None:
+        ls = prior.covar_module.base_kernel.lengthscale.detach().reshape(-1)
+        weights = ls / ls.mean()
+        weights = weights / torch.prod(weights.pow(1.0 / len(ls)))
+    return points[int(torch.argmax(mean))], weights
 
 
 PATH_FEATURES = 1024
@@ -511,11 +576,12 @@ def _sample_paths(model, feature_seed: int, seeds: list[int]):
     return evaluate
 
 
-def _thompson(model, constraint, cand, q: int, gen) -> list[int]:
+def _thompson(model, constraint, cand, q: int, gen, offset=None) -> list[int]:
     """Indices of ``q`` distinct candidates: sample j picks its best candidate that no earlier
     sample picked (BoTorch's MaxPosteriorSampling without replacement). With a ``constraint``
     GP (c ≤ 0 feasible), SCBO's rule: the best feasible candidate of the sample, else the one of
-    least violation (BoTorch's ConstrainedMaxPosteriorSampling)."""
+    least violation (BoTorch's ConstrainedMaxPosteriorSampling). ``offset`` (N,): a prior mean
+    added to every sample (a source's, when ``model`` is the residual's GP)."""
     import torch
 
     n = len(cand)
@@ -523,6 +589,8 @@ def _thompson(model, constraint, cand, q: int, gen) -> list[int]:
     # are those of a smaller one
     seeds = torch.randint(0, 2**62, (q + 1, 2), generator=gen).tolist()
     f = _sample_paths(model, seeds[0][0], [s[0] for s in seeds[1:]])(cand)
+    if offset is not None:
+        f = f + offset
     c = None if constraint is None else _sample_paths(constraint, seeds[0][1], [s[1] for s in seeds[1:]])(cand)
     taken = torch.zeros(n, dtype=torch.bool)
     picks: list[int] = []

@@ -79,6 +79,8 @@ def study_out(eng: TuningEngine, study: StudyRow) -> StudyOut:
         nominal={p.name: p.nominal for p in system.parameters},
         trust_region=study.turbo_state,
         crash_budget=crash_budget(study, settings),
+        warm_start=(study.warm_start or {}).get("studies", []),
+        source_trials=len((study.warm_start or {}).get("y", [])),
         best=None if best is None else BestOut.of(best, trial_id=best.number),
         trials=[trial_out(t) for t in trials],
     )

@@ -82,11 +82,26 @@ class StudyCreate(TurboOptions, Strict):
     )
     lease_s: float = Field(600.0, gt=0, le=86_400, description="a pending trial is abandoned after this")
     grace_s: float = Field(300.0, ge=0, le=86_400, description="an abandoned trial still accepts a tell this long")
+    warm_start: list[Annotated[str, Field(pattern=ID_PATTERN)]] = Field(
+        [],
+        max_length=16,
+        json_schema_extra={"uniqueItems": True},
+        description="studies of the same system (tuning at least this study's parameters) whose told trials give a "
+        "TuRBO study a head start: a simulation's, a sibling robot's; copied now, never the study's own trials "
+        "(unknown: 404; another system, a Sobol or Optuna study, or under two told trials within the bounds: 422)",
+    )
 
     @field_validator("system")
     @classmethod
     def _known_system(cls, value: str) -> str:
         return registered_system(value)
+
+    @field_validator("warm_start")
+    @classmethod
+    def _each_source_once(cls, value: list[str]) -> list[str]:
+        if len(set(value)) != len(value):
+            raise ValueError("a study is named twice")
+        return value
 
     def store_spec(self) -> dict[str, Any]:
         """The study as the tuning engine stores it: the TuRBO options under ``settings``, every
@@ -294,6 +309,8 @@ class StudyOut(FromRow):
     nominal: dict[str, float] = Field(description="θ_nom of every MPC parameter of the system")
     trust_region: TrustRegionOut | None
     crash_budget: CrashBudgetOut | None = Field(description="None: the study set no max_crashes")
+    warm_start: list[str] = Field(description="the studies whose told trials gave this one its head start")
+    source_trials: int = Field(description="their told trials within this study's bounds, the head start's data")
     best: BestOut | None
     trials: list[TrialOut]
 
