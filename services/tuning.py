@@ -209,7 +209,8 @@ class TuningEngine:
         if len(xs) < MIN_SOURCE_TRIALS:
             raise InvalidInputError(
                 "warm_start",
-                f"the sources have {len(xs)} told trials within this study's bounds; a head start needs {MIN_SOURCE_TRIALS}",
+                f"the sources have {len(xs)} told trials within this study's bounds; "
+                f"a head start needs {MIN_SOURCE_TRIALS}",
             )
         return {"studies": list(sources), "x": xs, "y": ys}
 
