@@ -34,7 +34,7 @@ _spec.loader.exec_module(study)  # type: ignore[union-attr]
 
 def _run(args: tuple) -> tuple[tuple[int, int, int], list[float]]:
     instance, seed, robots, rounds, model, turbo, noisy = args
-    ys, _ = study.run_study(instance, seed, "turbo", robots * rounds, model, turbo, noisy, robots)
+    ys, *_ = study.run_study(instance, seed, "turbo", robots * rounds, model, turbo, noisy, robots)
     return (instance, seed, robots), ys
 
 

@@ -38,8 +38,15 @@ from workers.model_card import load_model_card
 from workers.optuna_samplers import OPTUNA_STRATEGIES, optuna_suggest
 
 ROOT = Path(__file__).resolve().parents[1]
-STRATEGIES = ("turbo", "sobol", *OPTUNA_STRATEGIES)
-"""paampc's two and the peers a user might pick instead (Optuna's TPE and GP samplers)."""
+WARM_STARTS = ("turbo-nominal", "turbo-sibling")
+"""TuRBO with a head start (StudyCreate.warm_start): from a NOMINAL_EPISODES-episode TuRBO study on
+the nominal plant (a simulation, one per seed), or from another instance's SIBLING_EPISODES-episode
+TuRBO study (a sibling robot: instance i + SIBLING_OFFSET)."""
+STRATEGIES = ("turbo", "sobol", *OPTUNA_STRATEGIES, *WARM_STARTS)
+"""paampc's, the peers a user might pick instead (Optuna's TPE and GP samplers), the head starts."""
+NOMINAL_EPISODES, SIBLING_EPISODES, SIBLING_OFFSET = 100, 20, 500
+NOMINAL_STUDY = 999
+"""The study-seed stand-in for the nominal plant's instance number."""
 CHECKPOINTS = (5, 10, 20)
 """Episodes after which the best so far is compared."""
 
@@ -53,7 +60,7 @@ def _single_threaded() -> None:
 
 
 def run_study(
-    instance: int,
+    instance: int | None,
     seed: int,
     strategy: str,
     episodes: int,
@@ -61,19 +68,20 @@ def run_study(
     turbo: dict,
     noisy: bool,
     robots: int = 1,
-) -> tuple[list[float], list[bool]]:
-    """Rewards and crashes of one study on one instance (episode 0 is θ_nom), in rounds of
-    ``robots`` episodes: every round one batch of that many θ (TuRBO: one GP fit; Sobol:
-    consecutive points), all told, in the batch's order, before the next round (robots in
-    lockstep); the first round starts with θ_nom. Episode k's noise is the same for any
-    ``robots`` and strategy."""
+    source: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[list[float], list[bool], list[np.ndarray]]:
+    """Rewards, crashes and unit-cube points of one study on one instance (None: the nominal
+    plant; episode 0 is θ_nom), in rounds of ``robots`` episodes: every round one batch of that
+    many θ (TuRBO: one GP fit; Sobol: consecutive points), all told, in the batch's order, before
+    the next round (robots in lockstep); the first round starts with θ_nom. Episode k's noise is
+    the same for any ``robots`` and strategy. ``source``: TuRBO's head start, (x, told y)."""
     from api.client import load_policy
     from workers.robot_sim import SimulatedRobot
     from workers.systems import get_system
     from workers.turbo import TurboSettings, initial_state, sobol_batch, turbo_suggest_batch, update_state
 
     policy = load_policy(model_dir)
-    robot = SimulatedRobot(policy, instance_seed=10_000 + instance, noisy=noisy)
+    robot = SimulatedRobot(policy, instance_seed=None if instance is None else 10_000 + instance, noisy=noisy)
     nom = policy.theta_nominal
     bound = policy.card.theta_bound
     lo, hi = nom - bound, nom + bound
@@ -86,7 +94,7 @@ def run_study(
             **turbo,
         }
     )
-    study_seed = instance * 1000 + seed
+    study_seed = (NOMINAL_STUDY if instance is None else instance) * 1000 + seed
     x_nom = (nom - lo) / (hi - lo)
     xs: list[np.ndarray] = []
     ys: list[float] = []
@@ -108,7 +116,9 @@ def run_study(
             none = np.zeros((0, nom.size))
             seed_k = study_seed * 100 + k
             batch += list(
-                turbo_suggest_batch(x, np.array(y), none, state, settings, seed_k, rest, np.array(failed), study_seed)
+                turbo_suggest_batch(
+                    x, np.array(y), none, state, settings, seed_k, rest, np.array(failed), study_seed, source
+                )
             )
         for j, x in enumerate(batch):
             out = robot.run(lo + x * (hi - lo), seed=study_seed * 1000 + k + j)  # the same noise for all
@@ -116,12 +126,31 @@ def run_study(
             ys.append(out.reward)
             crashed.append(out.crashed)
             state = update_state(state, settings, out.reward)
-    return ys, crashed
+    return ys, crashed, xs
+
+
+def told(study: tuple[list[float], list[bool], list[np.ndarray]], model_dir: str) -> tuple[np.ndarray, np.ndarray]:
+    """A study's trials as a head start takes them: (x, rewards), a crash at the failure reward."""
+    from workers.systems import get_system
+
+    failure = get_system(load_model_card(model_dir).system).study.failure_reward
+    ys, crashed, xs = study
+    return np.array(xs), np.array([failure if c else y for y, c in zip(ys, crashed, strict=True)])
 
 
 def _run(args: tuple) -> tuple[tuple[int, int, str], list[float], list[bool]]:
-    ys, crashed = run_study(*args)
-    return (args[0], args[1], args[2]), ys, crashed
+    instance, seed, strategy, episodes, model, turbo, noisy, robots, source = args
+    if strategy == "turbo-sibling":
+        sibling = run_study(instance + SIBLING_OFFSET, seed, "turbo", SIBLING_EPISODES, model, turbo, noisy)
+        source = told(sibling, model)
+    plain = "turbo" if strategy in WARM_STARTS else strategy
+    ys, crashed, _ = run_study(instance, seed, plain, episodes, model, turbo, noisy, robots, source)
+    return (instance, seed, strategy), ys, crashed
+
+
+def _nominal_source(args: tuple) -> tuple[int, tuple[np.ndarray, np.ndarray]]:
+    seed, model, turbo, noisy = args
+    return seed, told(run_study(None, seed, "turbo", NOMINAL_EPISODES, model, turbo, noisy), model)
 
 
 def paired_bootstrap(diff: np.ndarray, rng: np.random.Generator, draws: int = 10_000) -> tuple[float, float]:
@@ -157,14 +186,18 @@ def summarise(rewards: dict[tuple[int, int, str], list[float]], strategies: tupl
             "min_final": float(b[:, :, -1].min()),
         }
     rng = np.random.default_rng(0)
-    for other in (st for st in strategies if "turbo" in strategies and st != "turbo"):
-        out[f"turbo_minus_{other}"] = {}
+    # TuRBO and each head start against every other strategy, paired per instance
+    references = [a for a in ("turbo", *WARM_STARTS) if a in strategies]
+    for a, b in ((a, b) for a in references for b in strategies if b != a):
+        if b in references and references.index(b) > references.index(a):
+            continue  # one sign of each pair: a head start minus cold TuRBO
+        out[f"{a}_minus_{b}"] = {}
         for k in CHECKPOINTS:
             if k > n_ep:
                 continue
-            diff = (best["turbo"][:, :, k - 1] - best[other][:, :, k - 1]).mean(axis=1)
+            diff = (best[a][:, :, k - 1] - best[b][:, :, k - 1]).mean(axis=1)
             lo, hi = paired_bootstrap(diff, rng)
-            out[f"turbo_minus_{other}"][k] = {
+            out[f"{a}_minus_{b}"][k] = {
                 "mean": float(diff.mean()),
                 "ci95": [lo, hi],
                 "instances_ahead": int(np.sum(diff > 1e-9)),
@@ -183,7 +216,14 @@ def plot(summary: dict, system: str, path: Path, noisy: bool) -> None:
     from workers.systems import get_system
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    colours = {"turbo": "tab:blue", "sobol": "tab:brown", "optuna-tpe": "tab:green", "optuna-gp": "tab:purple"}
+    colours = {
+        "turbo": "tab:blue",
+        "sobol": "tab:brown",
+        "optuna-tpe": "tab:green",
+        "optuna-gp": "tab:purple",
+        "turbo-nominal": "tab:cyan",
+        "turbo-sibling": "tab:olive",
+    }
     for st, b in summary["_best"].items():
         flat = b.reshape(-1, b.shape[2])
         episodes = np.arange(1, flat.shape[1] + 1)
@@ -236,16 +276,30 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     system = load_model_card(args.model).system
     noisy = not args.deterministic
-    tasks = [
-        (i, s, st, args.episodes, str(args.model), turbo, noisy, args.robots)
-        for st in strategies  # TuRBO's studies first: they are the long ones
-        for i in range(args.first_instance, args.first_instance + args.instances)
-        for s in range(args.seeds)
-    ]
+    model = str(args.model)
     t0 = time.perf_counter()
     rewards: dict[tuple[int, int, str], list[float]] = {}
     crashes: dict[tuple[int, int, str], list[bool]] = {}
     with Pool(args.workers, initializer=_single_threaded) as pool:
+        nominal: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        if "turbo-nominal" in strategies:  # the simulated sources first, one per seed
+            nominal = dict(pool.map(_nominal_source, [(s, model, turbo, noisy) for s in range(args.seeds)]))
+        tasks = [
+            (
+                i,
+                s,
+                st,
+                args.episodes,
+                model,
+                turbo,
+                noisy,
+                args.robots,
+                nominal.get(s) if st == "turbo-nominal" else None,
+            )
+            for st in strategies  # TuRBO's studies first: they are the long ones
+            for i in range(args.first_instance, args.first_instance + args.instances)
+            for s in range(args.seeds)
+        ]
         for done, (key, ys, crashed) in enumerate(pool.imap_unordered(_run, tasks), start=1):
             rewards[key], crashes[key] = ys, crashed
             # progress on stderr: a wheelbot study of 100 instances takes an hour
@@ -281,15 +335,14 @@ def main() -> None:
         r = summary[st]
         means = " / ".join(f"{v:.4f}" for v in r["mean_best"].values())
         print(
-            f"{st:<10} mean best after {'/'.join(map(str, r['mean_best']))} episodes: {means}; "
+            f"{st:<13} mean best after {'/'.join(map(str, r['mean_best']))} episodes: {means}; "
             f"improved on θ_nom in {r['improved_share']:.1%} of studies; worst final {r['min_final']:.3f}"
         )
-    for other, k, d in (
-        (o, k, d) for o in strategies if o != "turbo" for k, d in summary.get(f"turbo_minus_{o}", {}).items()
-    ):
+    for name, k, d in ((n, k, d) for n, v in summary.items() if "_minus_" in n for k, d in v.items()):
         print(
-            f"turbo − {other} after {k:>2}: {d['mean']:+.4f}, paired bootstrap 95 % [{d['ci95'][0]:+.4f}, "
-            f"{d['ci95'][1]:+.4f}]; instances ahead {d['instances_ahead']}, behind {d['instances_behind']}"
+            f"{name.replace('_minus_', ' − ')} after {k:>2}: {d['mean']:+.4f}, paired bootstrap 95 % "
+            f"[{d['ci95'][0]:+.4f}, {d['ci95'][1]:+.4f}]; "
+            f"instances ahead {d['instances_ahead']}, behind {d['instances_behind']}"
         )
     best = summary.pop("_best")
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))

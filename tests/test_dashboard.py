@@ -255,6 +255,14 @@ def test_model_and_study_pages(server, browser):
     best = browser.find_elements(By.CSS_SELECTOR, "#best-theta tbody tr")
     assert [r.find_element(By.TAG_NAME, "td").text for r in best] == ["m_add", "M", "C1", "C2", "C3"]
     browser.save_screenshot(str(ARTIFACTS / "dashboard-study.png"))
+    # a study with a head start from that one and a crash budget names its source and the budget
+    body = {"system": "cartpole", "seed": 2, "warm_start": [study["id"]], "max_crashes": 2}
+    warm = httpx.post(f"{base}/api/v1/studies", json=body, headers=h).json()
+    browser.get(f"{base}/#/studies/{warm['id']}")
+    wait_until(browser, lambda d: d.find_elements(By.ID, "warm-start"), 30, "the head start")
+    source = browser.find_element(By.CSS_SELECTOR, "#warm-start a")
+    assert source.text == study["id"] and "6 told trials" in browser.find_element(By.ID, "warm-start").text
+    assert "0 of 2" in browser.find_element(By.ID, "view").text  # the crash budget's card
     browser.get(f"{base}/#/studies")
     wait_until(browser, lambda d: study["id"] in d.find_element(By.ID, "view").text, 30, "the studies list")
     browser.save_screenshot(str(ARTIFACTS / "dashboard-studies.png"))

@@ -40,3 +40,15 @@ def test_the_bootstrap_interval_covers_the_mean_of_noisy_differences():
     diff = rng.normal(0.02, 0.05, size=100)
     lo, hi = study.paired_bootstrap(diff, rng)
     assert lo < diff.mean() < hi and hi - lo < 4 * 0.05 / np.sqrt(100) * 1.2
+
+
+def test_a_head_start_is_compared_with_cold_turbo_and_every_other_strategy():
+    rewards = _rewards(0.05)
+    for (i, s, st), ys in list(rewards.items()):
+        if st == "turbo":
+            rewards[(i, s, "turbo-nominal")] = [ys[0]] + [y + 0.02 for y in ys[1:]]
+    summary = study.summarise(rewards, ("turbo", "sobol", "turbo-nominal"))
+    pairs = sorted(k for k in summary if "_minus_" in k)
+    assert pairs == ["turbo-nominal_minus_sobol", "turbo-nominal_minus_turbo", "turbo_minus_sobol"]
+    assert np.isclose(summary["turbo-nominal_minus_turbo"][20]["mean"], 0.02)
+    assert np.isclose(summary["turbo-nominal_minus_sobol"][5]["mean"], 0.07)

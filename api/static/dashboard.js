@@ -285,7 +285,10 @@ pages.study = (id) => ({
     return h("div", {},
       h("h2", {}, `Study ${s.id} `, badge(s.state), " ", close),
       h("div", { class: "cards" }, card("system", s.system), card("strategy", s.strategy), card("episodes told", told.length),
-        card("best reward", s.best ? num(s.best.reward) : "–"), tr ? card("trust region L", num(tr.length)) : null, tr ? card("restarts", tr.restarts) : null),
+        card("best reward", s.best ? num(s.best.reward) : "–"), tr ? card("trust region L", num(tr.length)) : null, tr ? card("restarts", tr.restarts) : null,
+        s.crash_budget ? card("crash budget", `${s.crash_budget.crashes} of ${s.crash_budget.max_crashes}${s.crash_budget.spent ? ", spent" : ""}`) : null),
+      s.warm_start.length ? h("p", { id: "warm-start" }, `Head start from ${s.source_trials} told trials of `,
+        ...s.warm_start.flatMap((w, i) => [i ? ", " : "", link(`#/studies/${w}`, w)]), " (never this study's own trials)") : null,
       h("div", { class: "charts", id: "study-charts" }, charts),
       h("h3", {}, "Best θ against θ_nom"),
       table(["θ", "θ_nom", "best", "Δ", "Δ / range"], s.parameters.map((p) => {
