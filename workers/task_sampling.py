@@ -81,7 +81,8 @@ class _LabellingPolicy:
         try:
             sample = label_solution(self.ocp, sol, check_fd=checked)
         except Exception as exc:  # a solver crash is this sample's status, not the shard's failure
-            return SampleResult(np.asarray(seen, float), SampleStatus.FAILED, "exception", error=repr(exc))
+            failed = SampleStatus.FAILED
+            return SampleResult(np.asarray(seen, float), failed, "exception", error=repr(exc), solver=sol.solver)
         sample.continued = self.expert.continued
         if checked:
             compare_with_multistart(self.ocp, sample, self.expert.seed)
