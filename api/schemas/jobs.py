@@ -169,7 +169,9 @@ class JobOut(Sampling, FromRow):
     options: dict[str, bool | float] = Field(
         description="the solver overrides the job runs with (SolverOptions' names)"
     )
-    error: str | None = Field(description="why the job failed")
+    error: str | None = Field(
+        description='why the job failed; while it runs, what it waits for ("waiting for space in the dataset store: …")'
+    )
     cancel_requested: bool
     created_at: UtcDatetime
     started_at: UtcDatetime | None
