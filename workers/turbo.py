@@ -372,8 +372,8 @@ def turbo_suggest_batch(
     source: (xs (m, d), ys (m,)) told trials of related studies (a simulation, a sibling robot)
     in this study's cube and reward units, a head start (:func:`_source_mean`): a GP on them is
     the prior mean of this study's reward, whose own GP models what differs (the residual); the
-    Sobol design is skipped, and the region is centred on the best posterior mean among this
-    study's and the source's points. The source never enters the study's best or its state.
+    Sobol design is skipped, and the region is centred on the study's point of best posterior
+    mean. The source never enters the study's best or its state.
     """
     import torch
     from torch.quasirandom import SobolEngine
@@ -491,14 +491,15 @@ def _source_mean(source: tuple[np.ndarray, np.ndarray] | None, dim: int, setting
 
 
 def _source_centre(prior, model, x, residual, weights):
-    """With a source: the region's centre, the point of the study's (x, residual y) and of the
-    source's with the best posterior mean μ_source + μ_residual (a constant, the residual's mean,
-    while the study has one observation); and the region's shape, from the residual GP's
-    lengthscales, else the source's."""
+    """With a source: the region's centre, the study's point (x, residual y) with the best
+    posterior mean μ_source + μ_residual (the source's best point while the study has none); and
+    the region's shape, from the residual GP's lengthscales, else the source's. The source's
+    points are not candidate centres: on the cartpole, where the best θ moves with the plant,
+    centring on them was further behind cold TuRBO (docs/tuning.md)."""
     import torch
 
     (xs,) = prior.train_inputs
-    points = torch.cat([x, xs])
+    points = x if len(x) else xs
     mean = _posterior_mean(prior, points)
     if model is not None:
         mean = mean + _posterior_mean(model, points)
