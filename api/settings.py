@@ -36,6 +36,8 @@ class EnvSettings(BaseSettings):
     """Shards running at once; default one per CPU of the cluster."""
     max_attempts: int | None = Field(None, gt=0)
     """Attempts per shard (serve, default 3) or per training (training-service, default 2)."""
+    max_trainings: int = Field(1, gt=0, le=1024)
+    """Trainings running at once (serve, training-service), each a Ray task of one CPU."""
     host: str = "127.0.0.1"
     """Address `paampc serve` listens on."""
     port: int = Field(8000, gt=0, lt=65536)
@@ -63,6 +65,7 @@ class EnvSettings(BaseSettings):
             num_cpus=self.num_cpus,
             max_in_flight=self.max_in_flight,
             max_attempts=self.max_attempts or 3,
+            max_trainings=self.max_trainings,
             run_training=run_training,
         )
 

@@ -56,7 +56,10 @@ def main() -> int:
     recipe = settings_from_args(CampaignRecipe, args, system.campaign_recipe).model_dump()
     targets = settings_from_args(CampaignTargets, args, system.campaign_targets).model_dump()
     data_dir = args.data_dir or Path(tempfile.mkdtemp(prefix="paampc-campaign-"))
-    service = SynthesisService(ServiceSettings(data_dir=data_dir, num_cpus=args.workers, max_in_flight=args.workers))
+    settings = ServiceSettings(
+        data_dir=data_dir, num_cpus=args.workers, max_in_flight=args.workers, max_trainings=args.workers
+    )
+    service = SynthesisService(settings)
     body = {
         "system": args.system,
         "seed": args.seed,

@@ -50,6 +50,8 @@ class ServiceSettings:
     """Shards running at once; default one per CPU of the cluster."""
     max_attempts: int = 3
     """Attempts per shard before it and its job fail."""
+    max_trainings: int = 1
+    """Trainings running at once (each a Ray task of one CPU, in its own bounded memory)."""
     shard_timeout_s: float | None = 3600.0
     """An attempt still running after this long is cancelled and retried like a lost worker
     (a hung solve ends sooner, at the system's IPOPT ``max_wall_time``); None: no deadline."""
@@ -125,7 +127,7 @@ class SynthesisService:
             engine, poll = self.jobs.engine, settings.lease_poll_s
             self.leases.append(LeaderElection(engine, "synthesis", scheduler.start, scheduler.stop, poll, owner))
             if settings.run_training:
-                self.training_runner = runner = TrainingRunner(self.trainings)
+                self.training_runner = runner = TrainingRunner(self.trainings, slots=settings.max_trainings)
                 self.leases.append(LeaderElection(engine, "training", runner.start, runner.stop, poll, owner))
             campaigns = CampaignRunner(self.campaigns, self.store_root, self.models_root)
             self.leases.append(LeaderElection(engine, "campaign", campaigns.start, campaigns.stop, poll, owner))

@@ -287,14 +287,17 @@ class TrainingStore:
 
 
 class TrainingRunner:
-    """Runs queued trainings one at a time as Ray tasks (the API process only waits)."""
+    """Runs queued trainings as Ray tasks, up to ``slots`` at once (the API process only waits):
+    a campaign's k seeds train side by side where the cluster has the CPUs."""
 
-    def __init__(self, store: TrainingStore, max_attempts: int = 2, poll_s: float = 0.5) -> None:
+    def __init__(self, store: TrainingStore, max_attempts: int = 2, poll_s: float = 0.5, slots: int = 1) -> None:
         self.store = store
         self.max_attempts = max_attempts
         self.poll_s = poll_s
+        self.slots = slots
         self._loop = BackgroundLoop("training", self.step, log)
-        self._current: tuple[ray.ObjectRef, str] | None = None
+        self._running: dict[str, ray.ObjectRef] = {}
+        """Training id → its task, for the trainings this runner started."""
 
     def start(self) -> None:
         """Start running trainings (again, after a :meth:`stop`)."""
@@ -305,45 +308,46 @@ class TrainingRunner:
 
     def stop(self) -> None:
         self._loop.stop()
-        if self._current is not None:
-            ray.cancel(self._current[0], force=True)
-            self._current = None
+        for ref in self._running.values():
+            ray.cancel(ref, force=True)
+        self._running.clear()
         self.store.requeue_running()
 
     def step(self) -> None:
-        if self._current is None:
+        if len(self._running) < self.slots:
             row = self.store.next_queued()
-            if row is None:
-                self._loop.wait(self.poll_s)
+            if row is not None:
+                datasets = [row.dataset_id, *row.options.get("also_dataset_ids", [])]
+                uris = [self.store.jobs.get_job(d).dataset_uri for d in datasets]
+                if self.store.claim(row):  # else another runner took it first
+                    settings = TrainingSettings.from_record(row.options)
+                    self._running[row.id] = training_task.remote(
+                        uris, settings, self.store.round_dir(row, row.rounds + 1)
+                    )
                 return
-            datasets = [row.dataset_id, *row.options.get("also_dataset_ids", [])]
-            uris = [self.store.jobs.get_job(d).dataset_uri for d in datasets]
-            if not self.store.claim(row):
-                return  # another runner took it first
-            settings = TrainingSettings.from_record(row.options)
-            ref = training_task.remote(uris, settings, self.store.round_dir(row, row.rounds + 1))
-            self._current = (ref, row.id)
+        if not self._running:
+            self._loop.wait(self.poll_s)
             return
-        ref, tid = self._current
-        row = self.store.get(tid)
-        if row.cancel_requested:
-            ray.cancel(ref, force=True)
-            self.store._set(tid, state=TrainingState.CANCELLED.value, finished_at=utcnow())
-            self._current = None
-            return
-        done, _ = ray.wait([ref], timeout=self.poll_s)
-        if not done:
-            return
-        try:
-            self._record(ref, tid, row)
-        except (OperationalError, InterfaceError):
-            # the database does not answer: the task stays current, and the next step (the loop
-            # retries it) records its outcome once it does
-            raise
-        except BaseException:
-            self._current = None
-            raise
-        self._current = None
+        for tid, ref in list(self._running.items()):
+            if self.store.get(tid).cancel_requested:
+                ray.cancel(ref, force=True)
+                self.store._set(tid, state=TrainingState.CANCELLED.value, finished_at=utcnow())
+                del self._running[tid]
+        done, _ = (
+            ray.wait(list(self._running.values()), num_returns=1, timeout=self.poll_s) if self._running else ([], [])
+        )
+        for ref in done:
+            tid = next(t for t, r in self._running.items() if r == ref)
+            try:
+                self._record(ref, tid, self.store.get(tid))
+            except (OperationalError, InterfaceError):
+                # the database does not answer: the task stays running here, and the next step
+                # (the loop retries it) records its outcome once it does
+                raise
+            except BaseException:
+                del self._running[tid]
+                raise
+            del self._running[tid]
 
     def _record(self, ref: ray.ObjectRef, tid: str, row: TrainingRow) -> None:
         try:

@@ -25,7 +25,8 @@ TINY = {
 
 @pytest.fixture(scope="module")
 def client(ray_cluster, tmp_path_factory):
-    svc = SynthesisService(ServiceSettings(data_dir=tmp_path_factory.mktemp("trainsvc"), max_in_flight=2))
+    settings = ServiceSettings(data_dir=tmp_path_factory.mktemp("trainsvc"), max_in_flight=2, max_trainings=2)
+    svc = SynthesisService(settings)
     with TestClient(create_app(service=svc)) as c:
         yield c
     svc.close()
@@ -114,6 +115,20 @@ def test_follow_mode_retrains_as_shards_commit(client):
     assert len(versions) == row["rounds"] and row["model_id"] in {m["id"] for m in versions}
     first = client.get(f"/api/v1/models/{row['id']}").json()
     assert first["metrics"]["n_train"] < client.get(f"/api/v1/models/{row['model_id']}").json()["metrics"]["n_train"]
+
+
+def test_trainings_run_side_by_side_up_to_max_trainings(client, dataset_id):
+    """max_trainings 2: two queued trainings (a campaign's two seeds) run at once; a third waits."""
+    body = {"dataset_id": dataset_id, **TINY, "epochs": 100000, "patience": 10000}
+    ids = [client.post("/api/v1/trainings", json={**body, "seed": 10 + k}).json()["id"] for k in range(3)]
+    for tid in ids[:2]:
+        wait_training(client, tid, {"running"})
+    assert client.get(f"/api/v1/trainings/{ids[2]}").json()["state"] == "queued"
+    client.post(f"/api/v1/trainings/{ids[0]}/cancel")
+    wait_training(client, ids[2], {"running"})  # a slot freed: the third starts
+    for tid in ids:
+        client.post(f"/api/v1/trainings/{tid}/cancel")
+        assert wait_training(client, tid, {"cancelled", "failed", "succeeded"})["state"] == "cancelled"
 
 
 def test_training_survives_a_service_restart(ray_cluster, tmp_path):

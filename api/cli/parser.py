@@ -167,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of the local Ray instance")
     serve.add_argument("--max-in-flight", type=_positive_int, default=None, help="shards at once (default: CPUs)")
     serve.add_argument("--max-attempts", type=_positive_int, default=None, help="attempts per shard (default 3)")
+    serve.add_argument("--max-trainings", type=_positive_int, default=None, help="trainings at once (default 1)")
     serve.add_argument(
         "--no-access-log", dest="access_log", action="store_false", default=None, help="no log line per request"
     )
@@ -195,6 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     trainer.add_argument("--num-cpus", type=_positive_int, default=None, help="CPUs of a local Ray instance")
     trainer.add_argument("--max-attempts", type=_positive_int, default=None, help="attempts per training (default 2)")
+    trainer.add_argument("--max-trainings", type=_positive_int, default=None, help="trainings at once (default 1)")
 
     add_campaign_parser(sub)
 

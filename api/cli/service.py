@@ -133,7 +133,7 @@ def cmd_training_service(args: argparse.Namespace) -> int:
     with database(settings.resolved_database_url):
         jobs = JobStore(settings.resolved_database_url)
     init_ray(settings.ray_address, num_cpus=env.num_cpus)
-    runner = TrainingRunner(TrainingStore(jobs), max_attempts=env.max_attempts or 2)
+    runner = TrainingRunner(TrainingStore(jobs), max_attempts=env.max_attempts or 2, slots=env.max_trainings)
     # one runner per database at a time; another training service waits as a standby
     lease = LeaderElection(jobs.engine, "training", runner.start, runner.stop)
     stop = threading.Event()
