@@ -96,6 +96,11 @@ class Scheduler:
         """Whether the dispatch thread runs."""
         return self._loop.alive
 
+    @property
+    def in_flight(self) -> list[tuple[str, int]]:
+        """(job id, shard index) of each attempt dispatched and not yet recorded."""
+        return list(self._in_flight.values())
+
     # -- one tick ---------------------------------------------------------------------------
 
     def capacity(self) -> int:

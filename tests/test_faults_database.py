@@ -208,15 +208,25 @@ def test_sqlite_locked_past_its_busy_timeout_mid_job(ray_cluster, tmp_path):
             _until(lambda: len(dataset.manifest()) >= 1, "a committed shard")
             lock = sqlite3.connect(db, timeout=30, isolation_level=None)
             try:
-                lock.execute("BEGIN EXCLUSIVE")
-                committed = len(dataset.manifest())
+                # locked while a shard is in flight: locked between a commit and the next claim,
+                # the scheduler would have nothing running to commit meanwhile
+                deadline = time.monotonic() + 120
+                while True:
+                    lock.execute("BEGIN EXCLUSIVE")
+                    committed = len(dataset.manifest())
+                    if any(index not in dataset.manifest() for _, index in service.scheduler.in_flight):
+                        break
+                    lock.execute("COMMIT")
+                    assert time.monotonic() < deadline, "no shard in flight to lock the database under"
+                    time.sleep(0.05)
                 # the shard in flight commits its file meanwhile, and its record waits
                 _until(lambda: len(dataset.manifest()) > committed, "a shard committed during the lock")
                 time.sleep(35)  # past the busy timeout: the scheduler's writes fail
                 recorded = c.get(f"/api/v1/jobs/{job['id']}").json()["progress"]["shards_done"]
                 assert recorded < len(dataset.manifest())
             finally:
-                lock.execute("COMMIT")
+                if lock.in_transaction:
+                    lock.execute("COMMIT")
                 lock.close()
             final = wait_for(c, job["id"], {"succeeded", "failed", "cancelled"})
             assert final["state"] == "succeeded", final
