@@ -57,14 +57,17 @@ FINISHED = ("succeeded", "stopped", "failed", "cancelled")
 def run_evaluation(model_dir: str, seed: int, which: int, n: int, round: int | None = None) -> dict[str, Any]:
     """Body of an evaluation task: the model on the n instances of set ``which`` (a probe's: of
     ``round``); its figures, the seconds it took (counted in the campaign's core-hours), and for a
-    probe the true θ of the plants where it did worst (:meth:`Evaluation.failures`)."""
+    probe the true θ of the plants where it did worst (:meth:`Evaluation.failures`) and when it
+    crashed there told θ_nom (None: it did not)."""
     t0 = time.perf_counter()
     card = load_model_card(model_dir)
     thetas = instance_thetas(get_system(card.system), seed, which, n, round)
     evaluation = evaluate(card, thetas)
     out = evaluation.figures(seed)
     if which == PROBE:
-        out["failed_plants"] = [thetas[i].tolist() for i in evaluation.failures()]
+        failed = evaluation.failures()
+        out["failed_plants"] = [thetas[i].tolist() for i in failed]
+        out["failed_crash_s"] = [evaluation.crash_s_nominal[i] for i in failed]
     return {**out, "seconds": time.perf_counter() - t0}
 
 
@@ -227,17 +230,21 @@ class CampaignRunner:
             sizes = recipe.round_samples if later else recipe.first_samples
             kinds = list(sizes)
             focus: list[list[float]] = []
+            crash_s: list[float | None] = []
             if later and "task" in kinds and recipe.probe_instances and recipe.focus_share > 0:
                 if "probe" not in this:
                     probe = self._evaluate(row, spec, PROBE, [row.best_model_id], round=row.round)
                     if probe is None:
                         return True
                     this["probe"] = {
-                        k: probe[0][k] for k in ("instances", "crash_free", "success_true", "failed_plants")
+                        k: probe[0][k]
+                        for k in ("instances", "crash_free", "success_true", "failed_plants", "failed_crash_s")
                     }
                     this["evaluation_seconds"] = this.get("evaluation_seconds", 0.0) + probe[0]["seconds"]
                     self.store.save(row.id, rounds=rounds)
                 focus = this["probe"]["failed_plants"]
+                # a probe recorded before crash times were: its focus runs as the others
+                crash_s = this["probe"].get("failed_crash_s", [])
             policy = self.store.trainings.get_model(row.best_model_id).path if later else None
             job_ids = []
             for i, (kind, samples) in enumerate(sizes.items()):
@@ -252,6 +259,7 @@ class CampaignRunner:
                     policy_model=policy if kind in DRIVEN else None,
                     focus_plants=tuple(map(tuple, focus)) if kind == "task" else (),
                     focus_share=recipe.focus_share if kind == "task" and focus else 0.0,
+                    focus_crash_s=tuple(crash_s) if kind == "task" else (),
                     whole_task_share=recipe.whole_task_share if kind == "task" else 0.0,
                 )
                 key = f"campaign-{row.id}-{row.round}-label-{i}"

@@ -68,6 +68,7 @@ JOB_SPEC_COLUMNS = (
     "warm_start",
     "focus_plants",
     "focus_share",
+    "focus_crash_s",
     "whole_task_share",
     "region",
     "options",
@@ -92,6 +93,8 @@ class JobRow(Base):
     focus_plants: Mapped[list] = mapped_column(JSON, default=list, server_default="[]")
     """task sampling: true θ of the plants a share (focus_share) of the episodes run on."""
     focus_share: Mapped[float] = mapped_column(default=0.0, server_default="0")
+    focus_crash_s: Mapped[list] = mapped_column(JSON, default=list, server_default="[]")
+    """task sampling: per focus plant, when the last model crashed there (null: it did not)."""
     whole_task_share: Mapped[float] = mapped_column(default=0.0, server_default="0")
     region: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     options: Mapped[dict] = mapped_column(JSON, default=dict)
@@ -125,6 +128,7 @@ class JobRow(Base):
             "warm_start": spec.warm_start,
             "focus_plants": [list(theta) for theta in spec.focus_plants],
             "focus_share": spec.focus_share,
+            "focus_crash_s": list(spec.focus_crash_s),
             "whole_task_share": spec.whole_task_share,
             "region": None if spec.region is None else {"lower": list(spec.region[0]), "upper": list(spec.region[1])},
             "options": dict(spec.solver_options),

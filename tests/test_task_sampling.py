@@ -18,7 +18,7 @@ from workers.policy import AmpcPolicy
 from workers.sample import WORSE_OPTIMUM_TOL, sample_rng, solve_sample
 from workers.shard import cached_ocp, run_shard
 from workers.systems import get_system
-from workers.task_sampling import NOMINAL_SHARE, TOLD_TRUE_SHARE
+from workers.task_sampling import NOMINAL_SHARE, TOLD_TRUE_SHARE, crash_phase
 
 CARTPOLE_MODEL = Path(__file__).resolve().parents[1] / "models" / "cartpole"
 
@@ -187,3 +187,40 @@ def test_focused_episodes_run_on_the_given_plants():
     with pytest.raises(InvalidInputError, match="5 parameters") as err:
         JobSpec("cartpole", 4, sampling="task", focus_plants=((1.0, 2.0),), focus_share=0.5).validate()
     assert err.value.field == "focus_plants"
+
+
+def test_a_focused_episode_runs_through_the_phase_where_the_model_crashed():
+    """A focus plant with a crash time: its episode starts just before the setpoint change before
+    that time and runs past it in one piece (short episodes of rollout_steps would start again at
+    a turn every 10 samples)."""
+    system = get_system("wheelbot")
+    task = system.task()
+    assert crash_phase(task, 9.5) == pytest.approx((4.9, 5.6))
+    assert crash_phase(task, 3.0) == pytest.approx((0.0, 4.0))  # before the first turn: from the start
+    assert crash_phase(task, 21.5) == pytest.approx((19.9, 2.1))  # cut at the task's end
+    plant = tuple(float(v) for v in system.theta_nominal)
+    spec = JobSpec(
+        "wheelbot",
+        20,
+        shard_size=20,
+        seed=4,
+        sampling="task",
+        rollout_steps=10,
+        check_fraction=0.0,
+        focus_plants=(plant, plant),
+        focus_share=1.0,
+        focus_crash_s=(9.5, 9.5),
+    )
+    spec.validate()
+    assert JobSpec.from_json(spec.to_json()) == spec
+    table, summary = run_shard(spec.shard("w", 0))
+    assert table.num_rows == 20 and summary.status_counts["ok"] >= 15
+    yaw_error = np.abs(table.column("x0").combine_chunks().to_numpy_ndarray()[:, 0])
+    lead = round(0.1 / cached_ocp("wheelbot").settings.dt)
+    assert np.all(yaw_error[:lead] < 0.1) and abs(yaw_error[lead + 1] - np.pi / 2) < 0.1  # the turn at 5 s
+    assert np.all(yaw_error[10:] > 0.3)  # still turning: one episode, not a fresh one at sample 10
+    for crash_s, why in (((9.5,), "one entry per focus plant"), ((9.5, 30.0), "within the task's 22 s")):
+        with pytest.raises(InvalidInputError, match=why) as err:
+            JobSpec("wheelbot", 4, sampling="task", focus_plants=(plant, plant), focus_crash_s=crash_s).validate()
+        assert err.value.field == "focus_crash_s"
+    JobSpec("wheelbot", 4, sampling="task", focus_plants=(plant, plant), focus_crash_s=(None, 9.5)).validate()

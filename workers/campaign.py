@@ -47,6 +47,8 @@ class Evaluation:
     succeeded_true: tuple[bool, ...]
     nominal_plant_reward: float
     """The task on the nominal plant, told θ_nom."""
+    crash_s_nominal: tuple[float | None, ...] = ()
+    """Per instance, the task time [s] of the crash told θ_nom; None: it stayed up."""
 
     def failures(self) -> list[int]:
         """The instances where the policy did worst: it crashed told θ_nom, missed the task told the
@@ -86,17 +88,18 @@ def evaluate(card: ModelCard, thetas: np.ndarray) -> Evaluation:
     def run(theta_true: np.ndarray | None, told: np.ndarray | None):
         plant = Plant(system, theta_true, control_dt=card.control_dt)
         episode = task.run(plant, lambda s: policy(s, told), task.initial_state(), task.duration_s)
-        return task.outcome(episode), task.succeeded(episode)
+        return task.outcome(episode), task.succeeded(episode), (len(episode.states) - 1) * episode.dt
 
-    nominal, _ = run(None, None)
+    nominal, _, _ = run(None, None)
     told_nom = [run(theta, None) for theta in thetas]
     told_true = [run(theta, theta) for theta in thetas]
     return Evaluation(
-        tuple(o.reward for o, _ in told_nom),
-        tuple(o.reward for o, _ in told_true),
-        tuple(o.crashed for o, _ in told_nom),
-        tuple(ok for _, ok in told_true),
+        tuple(o.reward for o, _, _ in told_nom),
+        tuple(o.reward for o, _, _ in told_true),
+        tuple(o.crashed for o, _, _ in told_nom),
+        tuple(ok for _, ok, _ in told_true),
         nominal.reward,
+        tuple(t if o.crashed else None for o, _, t in told_nom),
     )
 
 

@@ -74,6 +74,10 @@ class JobSpec(Sampling):
     round's model failed); each such episode draws one of them."""
     focus_share: float = Field(0.0, ge=0.0, le=1.0)
     """task: share of the episodes on ``focus_plants`` (the others: nominal and random plants)."""
+    focus_crash_s: tuple[float | None, ...] = ()
+    """task: per plant of ``focus_plants``, the task time [s] at which the last model crashed there
+    (None: it did not); its episodes then run from just before the setpoint change before that
+    time to a little past it, the phase that failed. Empty: every focused episode as the others."""
     solver_options: tuple[tuple[str, bool | int | float | str], ...] = ()
     """Overrides of the system's :class:`OcpSettings` as sorted (name, value) pairs (JSON and
     REST: ``options``, a mapping)."""
@@ -111,6 +115,11 @@ class JobSpec(Sampling):
             load_model_card(self.policy_model, self.system, field="policy_model")
         if any(len(theta) != len(system.theta_nominal) for theta in self.focus_plants):
             raise InvalidInputError("focus_plants", f"each plant needs {len(system.theta_nominal)} parameters")
+        if self.focus_crash_s and len(self.focus_crash_s) != len(self.focus_plants):
+            raise InvalidInputError("focus_crash_s", f"needs one entry per focus plant ({len(self.focus_plants)})")
+        duration = system.task().duration_s
+        if any(t is not None and not 0.0 <= t <= duration for t in self.focus_crash_s):
+            raise InvalidInputError("focus_crash_s", f"each time lies within the task's {duration:g} s (or is null)")
 
     def sampling_region(self, system: System) -> SamplingRegion:
         """The validated sampling box of the job (the system's default for None)."""
@@ -158,7 +167,15 @@ class JobSpec(Sampling):
 
 
 _DEFAULTS = {name: f.default for name, f in JobSpec.model_fields.items()}
-_LATER_FIELDS = ("rollout_steps", "policy_model", "warm_start", "focus_plants", "focus_share", "whole_task_share")
+_LATER_FIELDS = (
+    "rollout_steps",
+    "policy_model",
+    "warm_start",
+    "focus_plants",
+    "focus_share",
+    "whole_task_share",
+    "focus_crash_s",
+)
 
 
 @dataclass(frozen=True)

@@ -91,6 +91,16 @@ class _LabellingPolicy:
 
 SETPOINT_LEAD_S = 0.1
 """A short task episode starts this long [s] before one of the task's setpoint changes."""
+CRASH_MARGIN_S = 1.0
+"""An episode through the phase where a model crashed runs this long [s] past the crash."""
+
+
+def crash_phase(task: EpisodeTask, crash_s: float) -> tuple[float, float]:
+    """(start, length) [s] of the piece of the task that led to a crash at ``crash_s``: from just
+    before the last setpoint change before it (the task's start if none) to a little past it."""
+    before = [t for t in task.setpoint_changes() if t <= crash_s]
+    start = max(0.0, before[-1] - SETPOINT_LEAD_S) if before else 0.0
+    return start, min(task.duration_s, crash_s + CRASH_MARGIN_S) - start
 
 
 def _run_episode(
@@ -112,7 +122,8 @@ def task_samples(
 ) -> list[SampleResult]:
     """The samples of one task-sampling shard, in order: episodes of the system's task one after
     another (whole, or short around a setpoint change: ``rollout_steps``, ``whole_task_share``;
-    the last one cut where the shard is full). Episode e starts at the shard's
+    on a focus plant with a crash time, through the phase that led to it; the last one cut where
+    the shard is full). Episode e starts at the shard's
     sample index k_e, and (seed, k_e) fix its plant, its noise and its multi-start seeds, so a
     retried shard reproduces its rows."""
     job, system = spec.job, ocp.system
@@ -123,8 +134,11 @@ def task_samples(
     samples: list[SampleResult] = []
     while len(samples) < spec.n_samples:
         rng = sample_rng(job.seed, spec.first_sample + len(samples))
+        crash_s = None
         if job.focus_plants and rng.random() < job.focus_share:
-            theta_true = np.asarray(job.focus_plants[rng.integers(len(job.focus_plants))], float)
+            j = rng.integers(len(job.focus_plants))
+            theta_true = np.asarray(job.focus_plants[j], float)
+            crash_s = job.focus_crash_s[j] if job.focus_crash_s else None
         elif rng.random() < NOMINAL_SHARE:
             theta_true = system.theta_nominal
         else:
@@ -148,7 +162,11 @@ def task_samples(
         if job.whole_task_share > 0 and rng.random() < job.whole_task_share:
             length_s = task.duration_s
         with contextlib.suppress(_BudgetSpent):
-            _run_episode(task, plant, labeller, length_s, system.episode_noise, rng)
+            if crash_s is None:
+                _run_episode(task, plant, labeller, length_s, system.episode_noise, rng)
+            else:
+                start_s, length_s = crash_phase(task, crash_s)
+                task.run(plant, labeller, duration_s=length_s, noise=system.episode_noise, rng=rng, start_s=start_s)
         samples += labeller.samples
         if not labeller.samples or (should_stop is not None and should_stop()):
             break
