@@ -12,8 +12,10 @@ rebuilt exactly from its stored trials.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
@@ -400,9 +402,8 @@ def turbo_suggest_batch(
     spent = settings.crash_budget_spent(int(crashed.sum()))
     constrained = settings.crashes == "constraint" or spent
     prior = _source_mean(source, dim, settings)
-    n_design = min(q, max(0, settings.n_init - design_index)) if len(xt) and not left_plateau and not spent else 0
-    if prior is not None:
-        n_design = 0
+    designing = len(xt) > 0 and not left_plateau and not spent and prior is None  # a source skips the design
+    n_design = min(q, max(0, settings.n_init - design_index)) if designing else 0
     design = torch.zeros((0, dim), dtype=torch.float64)
     if n_design:
         engine = SobolEngine(dim, scramble=True, seed=design_seed)
@@ -432,9 +433,7 @@ def turbo_suggest_batch(
             with torch.no_grad():
                 mean = model.posterior(xt[modelled]).mean.reshape(-1)
             centre = xt[modelled][int(torch.argmax(mean))]
-        ls = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
-        weights = ls / ls.mean()
-        weights = weights / torch.prod(weights.pow(1.0 / dim))
+        weights = _region_shape(model)
         if len(pt):
             with torch.no_grad():
                 believed = model.posterior(pt).mean
@@ -483,11 +482,28 @@ def _source_mean(source: tuple[np.ndarray, np.ndarray] | None, dim: int, setting
 
     if source is None or len(source[0]) < MIN_SOURCE_TRIALS:
         return None
-    xs = torch.as_tensor(np.asarray(source[0], dtype=float).reshape(-1, dim), dtype=torch.float64)
-    ys = torch.as_tensor(np.asarray(source[1], dtype=float).reshape(-1, 1), dtype=torch.float64)
-    best = xs[int(torch.argmax(ys))]
-    keep = _nearest(xs, best, MAX_GP_POINTS)
-    return _fit_gp(xs[keep], ys[keep], settings)
+    x, y = np.asarray(source[0], dtype=float).reshape(-1, dim), np.asarray(source[1], dtype=float).reshape(-1)
+    # a study's source trials never change: its GP is fitted once, not at every suggestion
+    key = hashlib.sha256(x.tobytes() + y.tobytes() + settings.model_dump_json().encode()).hexdigest()
+    with _SOURCE_GPS_LOCK:
+        if key in _SOURCE_GPS:
+            _SOURCE_GPS.move_to_end(key)
+            return _SOURCE_GPS[key]
+        xs, ys = torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(y.reshape(-1, 1), dtype=torch.float64)
+        keep = _nearest(xs, xs[int(torch.argmax(ys))], MAX_GP_POINTS)
+        model = _fit_gp(xs[keep], ys[keep], settings)
+        _posterior_mean(model, xs[:1])  # builds the prediction caches here, not in concurrent readers
+        _SOURCE_GPS[key] = model
+        if len(_SOURCE_GPS) > SOURCE_GP_CACHE:
+            _SOURCE_GPS.popitem(last=False)
+        return model
+
+
+SOURCE_GP_CACHE = 32
+"""Source GPs kept fitted (the most recently used): at most MAX_GP_POINTS trials and their
+prediction caches, under 1 MB each."""
+_SOURCE_GPS: OrderedDict = OrderedDict()
+_SOURCE_GPS_LOCK = threading.Lock()
 
 
 def _source_centre(prior, model, x, residual, weights):
@@ -506,10 +522,18 @@ def _source_centre(prior, model, x, residual, weights):
     elif len(residual):
         mean = mean + residual.mean()
     if model is None:
-        ls = prior.covar_module.base_kernel.lengthscale.detach().reshape(-1)
-        weights = ls / ls.mean()
-        weights = weights / torch.prod(weights.pow(1.0 / len(ls)))
+        weights = _region_shape(prior)
     return points[int(torch.argmax(mean))], weights
+
+
+def _region_shape(model):
+    """(d,) side lengths of the trust region per unit of its length, from the GP's lengthscales:
+    proportional to them, geometric mean 1 (TuRBO's)."""
+    import torch
+
+    ls = model.covar_module.base_kernel.lengthscale.detach().reshape(-1)
+    weights = ls / ls.mean()
+    return weights / torch.prod(weights.pow(1.0 / len(ls)))
 
 
 PATH_FEATURES = 1024
