@@ -18,7 +18,8 @@ early stop, no fallback):
 
 The solvers alternate per state (which goes first flips), so the 2 loaded cores' drift hits
 both alike: the ratios are what counts. ``--jit`` adds each solver with its NLP functions
-compiled (CasADi ``jit``, the shell compiler, built once and cached in the process).
+compiled (workers.compiled: C generated and compiled once per machine, loaded by every later
+process).
 
     .venv/bin/python bench/solvers.py [--systems cartpole,wheelbot] [--states 12] [--fd-states 6] [--jit]
 """

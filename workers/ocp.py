@@ -20,6 +20,7 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
+from workers.compiled import compiled_nlpsol
 from workers.errors import InvalidInputError
 from workers.structures import LqrResidualStructure
 from workers.systems.base import OcpSettings, System
@@ -179,8 +180,9 @@ class ParametricOcp:
         self.system = system
         self.settings = settings or system.ocp_settings
         self.jit = jit
-        """Compile the solvers' NLP functions to machine code (CasADi ``jit``, the shell compiler,
-        -O1) when they are built: bench/solvers.py --jit measures what that buys."""
+        """Compile the solvers' NLP functions to machine code when they are built, once per
+        machine (:func:`workers.compiled.compiled_nlpsol`): bench/solvers.py --jit measures what
+        that buys."""
         st = self.settings
         if st.integrator not in INTEGRATORS:
             raise InvalidInputError("options.integrator", f"must be one of {', '.join(INTEGRATORS)}")
@@ -306,7 +308,6 @@ class ParametricOcp:
             "print_time": False,
             "error_on_fail": False,
         }
-        opts.update(self._jit_options())
         if warm:
             opts.update(
                 {
@@ -326,12 +327,12 @@ class ParametricOcp:
     @cached_property
     def solver(self) -> ca.Function:
         """IPOPT from a cold start (the multi-start's with ``solver`` ipopt, the fallback with fatrop)."""
-        return ca.nlpsol("ocp", "ipopt", self._nlp(), self._ipopt_options(warm=False))
+        return self._nlpsol("ocp", "ipopt", self._nlp(), self._ipopt_options(warm=False))
 
     @cached_property
     def warm_solver(self) -> ca.Function:
         """IPOPT warm-started from a primal-dual point (finite-difference re-solves, closed loop)."""
-        return ca.nlpsol("ocp_warm", "ipopt", self._nlp(), self._ipopt_options(warm=True))
+        return self._nlpsol("ocp_warm", "ipopt", self._nlp(), self._ipopt_options(warm=True))
 
     def _fatrop_options(self, warm: bool) -> dict[str, object]:
         st = self.settings
@@ -352,23 +353,20 @@ class ParametricOcp:
             "fatrop": fatrop,
             "print_time": False,
             "error_on_fail": False,
-            **self._jit_options(),
         }
 
-    def _jit_options(self) -> dict[str, object]:
-        if not self.jit:
-            return {}
-        return {"jit": True, "compiler": "shell", "jit_temp_suffix": True, "jit_options": {"flags": ["-O1"]}}
+    def _nlpsol(self, name: str, plugin: str, nlp: dict[str, ca.SX], options: dict[str, object]) -> ca.Function:
+        return (compiled_nlpsol if self.jit else ca.nlpsol)(name, plugin, nlp, options)
 
     @cached_property
     def fatrop_solver(self) -> ca.Function:
         """FATROP on :attr:`stagewise` from a cold primal start."""
-        return ca.nlpsol("ocp_fatrop", "fatrop", self.stagewise.nlp(), self._fatrop_options(warm=False))
+        return self._nlpsol("ocp_fatrop", "fatrop", self.stagewise.nlp(), self._fatrop_options(warm=False))
 
     @cached_property
     def fatrop_warm_solver(self) -> ca.Function:
         """FATROP on :attr:`stagewise` warm-started from a primal point (small barrier and bound push)."""
-        return ca.nlpsol("ocp_fatrop_warm", "fatrop", self.stagewise.nlp(), self._fatrop_options(warm=True))
+        return self._nlpsol("ocp_fatrop_warm", "fatrop", self.stagewise.nlp(), self._fatrop_options(warm=True))
 
     @cached_property
     def derivatives(self) -> ca.Function:

@@ -1,0 +1,85 @@
+"""NLP solvers whose functions are compiled C, built once per machine and kept on disk.
+
+CasADi's own ``jit`` compiles a solver's functions in every process that builds it (213–261 s
+for the cartpole's, docs/synthesis.md), so a shard worker would pay it again each time. Here
+the solver's functions are generated as C once (``Function.generate_dependencies``), compiled by
+the system's C compiler into a shared library named by the hash of that source, and every later
+process of the machine loads the library (``nlpsol(name, plugin, "lib.so", opts)``) in
+milliseconds. Two processes that miss the cache together compile it once: the second waits on
+the first's file lock. Without a C compiler the interpreted solver is used.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+
+log = logging.getLogger("paampc.compiled")
+
+CACHE_ENV = "PAAMPC_COMPILED_CACHE"
+"""Environment variable naming the directory of the compiled libraries (default
+``~/.cache/paampc/compiled``)."""
+COMPILE_FLAGS = ("-O1", "-fPIC", "-shared")
+"""-O1: -O2 and above take several times as long to compile the generated code for little more
+speed (CasADi's own advice for large generated NLPs)."""
+
+
+def cache_dir() -> Path:
+    """Where the compiled libraries of this machine are kept."""
+    return Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "paampc" / "compiled")
+
+
+def compiler() -> str | None:
+    """The C compiler used (``CC``, else cc or gcc), None if there is none."""
+    for name in (os.environ.get("CC"), "cc", "gcc"):
+        if name and shutil.which(name):
+            return name
+    return None
+
+
+def compiled_nlpsol(name: str, plugin: str, nlp: dict[str, ca.SX], options: dict[str, object]) -> ca.Function:
+    """``nlpsol(name, plugin, nlp, options)`` with its functions compiled (see the module); the
+    interpreted solver where no C compiler is found or the compilation fails (logged)."""
+    interpreted = ca.nlpsol(name, plugin, nlp, options)
+    cc = compiler()
+    if cc is None:
+        log.warning("no C compiler (cc, gcc or $CC): %s runs interpreted", name)
+        return interpreted
+    # the library holds the NLP's functions only: a cold and a warm solver of one NLP share it,
+    # and the serialized NLP is the same in every process that builds it
+    problem = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize()
+    key = " ".join((problem, plugin, cc, *COMPILE_FLAGS, ca.__version__))
+    library = cache_dir() / f"{plugin}-{hashlib.sha256(key.encode()).hexdigest()[:24]}.so"
+    library.parent.mkdir(parents=True, exist_ok=True)
+    with open(f"{library}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # one process compiles; the others wait, then load
+        if not library.exists() and not _compile(interpreted.serialize(), cc, library):
+            return interpreted
+    return ca.nlpsol(name, plugin, str(library), options)
+
+
+def _compile(solver: str, cc: str, library: Path) -> bool:
+    """Generate the C of the NLP functions of the serialized ``solver`` and compile it into ``library``."""
+    with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
+        (Path(tmp) / "solver.casadi").write_text(solver)
+        # generate_dependencies writes into the working directory: a process of its own there
+        generate = "import casadi; casadi.Function.deserialize(open('solver.casadi').read())"
+        generate += ".generate_dependencies('nlp.c', {'with_header': False})"
+        log.info("compiling the NLP's functions into %s", library)
+        steps = ([sys.executable, "-c", generate], [cc, *COMPILE_FLAGS, "nlp.c", "-o", library.name, "-lm"])
+        for step in steps:
+            run = subprocess.run(step, cwd=tmp, capture_output=True)
+            if run.returncode != 0:
+                log.warning("compiling %s failed, it runs interpreted: %s", library, run.stderr.decode()[-500:])
+                return False
+        os.replace(Path(tmp) / library.name, library)  # whole or absent, never half written
+    return True
