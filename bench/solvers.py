@@ -91,7 +91,7 @@ def chain(ocp: ParametricOcp, x0: np.ndarray, path: list[np.ndarray], w0: np.nda
 def build(system, solver: str, jit: bool, ipopt_of: ParametricOcp | None = None) -> ParametricOcp:
     """The OCP with ``solver``, every solver built (with jit: compiled) before anything is timed;
     a FATROP OCP shares the IPOPT solvers (its fallback) of ``ipopt_of``, built alike."""
-    ocp = ParametricOcp(system, system.ocp_settings.model_copy(update={"solver": solver}), jit=jit)
+    ocp = ParametricOcp(system, system.ocp_settings.model_copy(update={"solver": solver, "compiled": jit}))
     names = ("fatrop_solver", "fatrop_warm_solver") if solver == "fatrop" else ("solver", "warm_solver")
     for name in names:
         getattr(ocp, name)

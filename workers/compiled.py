@@ -59,11 +59,15 @@ def compiled_nlpsol(name: str, plugin: str, nlp: dict[str, ca.SX], options: dict
     problem = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize()
     key = " ".join((problem, plugin, cc, *COMPILE_FLAGS, ca.__version__))
     library = cache_dir() / f"{plugin}-{hashlib.sha256(key.encode()).hexdigest()[:24]}.so"
-    library.parent.mkdir(parents=True, exist_ok=True)
-    with open(f"{library}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # one process compiles; the others wait, then load
-        if not library.exists() and not _compile(interpreted.serialize(), cc, library):
-            return interpreted
+    try:
+        library.parent.mkdir(parents=True, exist_ok=True)
+        with open(f"{library}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # one process compiles; the others wait, then load
+            if not library.exists() and not _compile(interpreted.serialize(), cc, library):
+                return interpreted
+    except OSError as exc:  # a cache that cannot be written (a read-only home, a full disk)
+        log.warning("no compiled-solver cache at %s (%s): %s runs interpreted", library.parent, exc, name)
+        return interpreted
     return ca.nlpsol(name, plugin, str(library), options)
 
 

@@ -176,13 +176,9 @@ class ParametricOcp:
     sensitivity step needs; all are built lazily and once per instance.
     """
 
-    def __init__(self, system: System, settings: OcpSettings | None = None, jit: bool = False) -> None:
+    def __init__(self, system: System, settings: OcpSettings | None = None) -> None:
         self.system = system
         self.settings = settings or system.ocp_settings
-        self.jit = jit
-        """Compile the solvers' NLP functions to machine code when they are built, once per
-        machine (:func:`workers.compiled.compiled_nlpsol`): bench/solvers.py --jit measures what
-        that buys."""
         st = self.settings
         if st.integrator not in INTEGRATORS:
             raise InvalidInputError("options.integrator", f"must be one of {', '.join(INTEGRATORS)}")
@@ -356,7 +352,7 @@ class ParametricOcp:
         }
 
     def _nlpsol(self, name: str, plugin: str, nlp: dict[str, ca.SX], options: dict[str, object]) -> ca.Function:
-        return (compiled_nlpsol if self.jit else ca.nlpsol)(name, plugin, nlp, options)
+        return (compiled_nlpsol if self.settings.compiled else ca.nlpsol)(name, plugin, nlp, options)
 
     @cached_property
     def fatrop_solver(self) -> ca.Function:
