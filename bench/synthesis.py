@@ -8,7 +8,7 @@ and where the time of a sample goes (IPOPT's own timers, sensitivities, the chec
     .venv/bin/python bench/synthesis.py [--system cartpole] [--samples 80] [--check-fraction 0.25]
     .venv/bin/python bench/synthesis.py --system wheelbot   (smaller defaults: a sample takes seconds)
     .venv/bin/python bench/synthesis.py --sampling closed_loop --warm-start [--rollout-steps 40]
-    .venv/bin/python bench/synthesis.py --solver fatrop   (a job option: the system's default otherwise)
+    .venv/bin/python bench/synthesis.py --solver fatrop [--compiled]   (job options: the system's otherwise)
 
 With --warm-start (closed_loop) or --sampling task the later samples of a run continue the solve
 before them; the run prints how many did and, of those the checks re-solved by the full multi-start, how
@@ -52,7 +52,7 @@ def _phase(
         sampling=args.sampling,
         rollout_steps=args.rollout_steps,
         warm_start=args.warm_start,
-        solver_options={"solver": args.solver} if args.solver else {},
+        solver_options=_overrides(args),
     )
     t0 = time.perf_counter()
     progress = run_synthesis(name, spec, root / name, max_in_flight=workers)
@@ -61,12 +61,17 @@ def _phase(
     return progress, wall, table
 
 
-def _ipopt_split(system_name: str, n: int, solver: str | None) -> dict[str, float]:
+def _overrides(args: argparse.Namespace) -> dict[str, object]:
+    """The job's solver options from --solver and --compiled (the system's where not given)."""
+    return {k: v for k, v in (("solver", args.solver), ("compiled", args.compiled or None)) if v is not None}
+
+
+def _ipopt_split(system_name: str, n: int, overrides: dict[str, object]) -> dict[str, float]:
     """Mean per-sample wall time in the solver's timers over n cold multi-start solves, each start
     along the system's homotopy as :func:`workers.solve.solve_ocp` does it (every start, not
     stopping at agreement, no fallback), and of the sensitivity step of the best converged start."""
     system = get_system(system_name)
-    ocp = ParametricOcp(system, system.ocp_settings.model_copy(update={"solver": solver} if solver else {}))
+    ocp = ParametricOcp(system, system.ocp_settings.model_copy(update=overrides))
     rng = np.random.default_rng(99)
     keys = ("t_wall_nlp_hess_l", "t_wall_nlp_jac_g", "t_wall_nlp_grad_f", "t_wall_nlp_g", "t_wall_nlp_f")
     totals = dict.fromkeys((*keys, "t_wall_total", "iterations", "sensitivity"), 0.0)
@@ -119,6 +124,7 @@ def main() -> None:
     ap.add_argument("--shard-size", type=int, default=None, help="default: the system's benchmark size")
     ap.add_argument("--warm-start", action="store_true", help="closed_loop: continue each run's solves")
     ap.add_argument("--solver", choices=("ipopt", "fatrop"), default=None, help="default: the system's")
+    ap.add_argument("--compiled", action="store_true", help="the NLP's functions compiled (default: the system's)")
     args = ap.parse_args()
     name = args.system
     sizes = get_system(name).benchmark
@@ -144,12 +150,12 @@ def main() -> None:
     thr2 = p2.accepted / wall2
     per_core_hour_1 = thr1 * 3600
     per_core_hour_2 = thr2 * 3600 / 2
-    split = _ipopt_split(name, sizes.split_samples, args.solver)
-    settings = get_system(name).ocp_settings.model_copy(update={"solver": args.solver} if args.solver else {})
+    split = _ipopt_split(name, sizes.split_samples, _overrides(args))
+    settings = get_system(name).ocp_settings.model_copy(update=_overrides(args))
     target, versus, rate = sizes.target_rate, sizes.reference, sizes.reference_rate
     print(
         f"== paampc synthesis benchmark ({name}, N={settings.horizon}, dt={settings.dt} s, {settings.integrator}, "
-        f"{settings.solver}) =="
+        f"{settings.solver}{', compiled' if settings.compiled else ''}) =="
     )
     print(
         f"1 worker : {p1.samples_done} samples in {wall1:.1f} s, {p1.accepted} accepted "
