@@ -22,6 +22,20 @@ sys.path.insert(0, str(PLUGINS))
 os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(PLUGINS), str(ROOT), os.environ.get("PYTHONPATH")]))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_solvers():
+    """The shipped systems' solvers compiled (OcpSettings.compiled) before any test runs, side by
+    side: a test's first solve otherwise waits minutes for a compilation (once per machine)."""
+    import subprocess
+
+    builds = ("cached_ocp('cartpole').solver", "cached_ocp('wheelbot').fatrop_solver", "cached_ocp('wheelbot').solver")
+    procs = [
+        subprocess.Popen([sys.executable, "-c", f"from workers.shard import cached_ocp; {build}"], cwd=ROOT)
+        for build in builds
+    ]
+    assert all(p.wait() == 0 for p in procs), "building the compiled solvers failed"
+
+
 @pytest.fixture(scope="session")
 def ray_cluster():
     """A real local Ray instance with 2 CPUs, started once for the whole test run."""

@@ -99,11 +99,13 @@ class OcpSettings(Settings):
     a small barrier); its solution is mapped back, so the sensitivities do not depend on the solver.
     Where FATROP does not converge, IPOPT repeats that call from the same start, and every sample
     records the solver that found it. ``ipopt_tol`` and ``max_iter`` apply to both."""
-    compiled: bool = False
+    compiled: bool = True
     """Compile the NLP's functions to C, once per machine into a cache of shared libraries that
     every later worker process loads (:mod:`workers.compiled`; ``PAAMPC_COMPILED_CACHE``, default
-    ~/.cache/paampc/compiled): the same solutions, each iteration's evaluations several times
-    faster. Needs a C compiler; without one, or where the cache cannot be written, interpreted."""
+    ~/.cache/paampc/compiled): the same solutions and iterations, a multi-start 1.4× (wheelbot,
+    FATROP) to 1.9× (cartpole, IPOPT) faster (bench/solvers.py --jit). The first solve of an NLP
+    on a machine compiles it (cartpole 35 s, wheelbot 2–4 min a solver). Needs a C compiler;
+    without one, or where the cache cannot be written, interpreted."""
     ipopt_tol: float = Field(1e-10, ge=1e-14, le=1e-6)
     """IPOPT's ``tol`` (FATROP's too): tight, because sensitivities read the active set off the solution."""
     max_iter: JsonInt = Field(400, ge=5, le=5000)
