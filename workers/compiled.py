@@ -3,10 +3,11 @@
 CasADi's own ``jit`` compiles a solver's functions in every process that builds it (213–261 s
 for the cartpole's, docs/synthesis.md), so a shard worker would pay it again each time. Here
 the solver's functions are generated as C once (``Function.generate_dependencies``), compiled by
-the system's C compiler into a shared library named by the hash of that source, and every later
-process of the machine loads the library (``nlpsol(name, plugin, "lib.so", opts)``) in
-milliseconds. Two processes that miss the cache together compile it once: the second waits on
-the first's file lock. Without a C compiler the interpreted solver is used.
+the system's C compiler into a shared library named by the hash of the serialized NLP (with the
+plugin, compiler, flags and CasADi's version), and every later process of the machine loads the
+library (``nlpsol(name, plugin, "lib.so", opts)``) in milliseconds. Two processes that miss the
+cache together compile it once: the second waits on the first's file lock. Without a C compiler
+the interpreted solver is used.
 """
 
 from __future__ import annotations
@@ -29,8 +30,7 @@ CACHE_ENV = "PAAMPC_COMPILED_CACHE"
 """Environment variable naming the directory of the compiled libraries (default
 ``~/.cache/paampc/compiled``)."""
 COMPILE_FLAGS = ("-O1", "-fPIC", "-shared")
-"""-O1: -O2 and above take several times as long to compile the generated code for little more
-speed (CasADi's own advice for large generated NLPs)."""
+"""-O1, as the in-process jit measured before (docs/synthesis.md); higher levels were not measured."""
 
 
 def cache_dir() -> Path:
