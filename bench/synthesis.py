@@ -8,7 +8,7 @@ and where the time of a sample goes (IPOPT's own timers, sensitivities, the chec
     .venv/bin/python bench/synthesis.py [--system cartpole] [--samples 80] [--check-fraction 0.25]
     .venv/bin/python bench/synthesis.py --system wheelbot   (smaller defaults: a sample takes seconds)
     .venv/bin/python bench/synthesis.py --sampling closed_loop --warm-start [--rollout-steps 40]
-    .venv/bin/python bench/synthesis.py --solver fatrop [--compiled]   (job options: the system's otherwise)
+    .venv/bin/python bench/synthesis.py --solver fatrop [--no-compiled]   (job options: the system's otherwise)
 
 With --warm-start (closed_loop) or --sampling task the later samples of a run continue the solve
 before them; the run prints how many did and, of those the checks re-solved by the full multi-start, how
@@ -63,7 +63,7 @@ def _phase(
 
 def _overrides(args: argparse.Namespace) -> dict[str, object]:
     """The job's solver options from --solver and --compiled (the system's where not given)."""
-    return {k: v for k, v in (("solver", args.solver), ("compiled", args.compiled or None)) if v is not None}
+    return {k: v for k, v in (("solver", args.solver), ("compiled", args.compiled)) if v is not None}
 
 
 def _ipopt_split(system_name: str, n: int, overrides: dict[str, object]) -> dict[str, float]:
@@ -124,7 +124,12 @@ def main() -> None:
     ap.add_argument("--shard-size", type=int, default=None, help="default: the system's benchmark size")
     ap.add_argument("--warm-start", action="store_true", help="closed_loop: continue each run's solves")
     ap.add_argument("--solver", choices=("ipopt", "fatrop"), default=None, help="default: the system's")
-    ap.add_argument("--compiled", action="store_true", help="the NLP's functions compiled (default: the system's)")
+    ap.add_argument(
+        "--compiled",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="compiled NLP functions (default: the system's)",
+    )
     args = ap.parse_args()
     name = args.system
     sizes = get_system(name).benchmark
