@@ -49,11 +49,10 @@ def compiler() -> str | None:
 def compiled_nlpsol(name: str, plugin: str, nlp: dict[str, ca.SX], options: dict[str, object]) -> ca.Function:
     """``nlpsol(name, plugin, nlp, options)`` with its functions compiled (see the module); the
     interpreted solver where no C compiler is found or the compilation fails (logged)."""
-    interpreted = ca.nlpsol(name, plugin, nlp, options)
     cc = compiler()
     if cc is None:
         log.warning("no C compiler (cc, gcc or $CC): %s runs interpreted", name)
-        return interpreted
+        return ca.nlpsol(name, plugin, nlp, options)
     # the library holds the NLP's functions only: a cold and a warm solver of one NLP share it,
     # and the serialized NLP is the same in every process that builds it
     problem = ca.Function("nlp", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]]).serialize()
@@ -63,11 +62,12 @@ def compiled_nlpsol(name: str, plugin: str, nlp: dict[str, ca.SX], options: dict
         library.parent.mkdir(parents=True, exist_ok=True)
         with open(f"{library}.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # one process compiles; the others wait, then load
-            if not library.exists() and not _compile(interpreted.serialize(), cc, library):
-                return interpreted
+            # the interpreted solver is built only where it is needed: to generate the C, or instead
+            if not library.exists() and not _compile(ca.nlpsol(name, plugin, nlp, options).serialize(), cc, library):
+                return ca.nlpsol(name, plugin, nlp, options)
     except OSError as exc:  # a cache that cannot be written (a read-only home, a full disk)
         log.warning("no compiled-solver cache at %s (%s): %s runs interpreted", library.parent, exc, name)
-        return interpreted
+        return ca.nlpsol(name, plugin, nlp, options)
     return ca.nlpsol(name, plugin, str(library), options)
 
 
