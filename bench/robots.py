@@ -16,8 +16,6 @@ import argparse
 import os
 import random
 import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -30,32 +28,13 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from tests.helpers import free_port, serve, wait_up  # noqa: E402 - the tests' way to start `paampc serve`
 
 
 def _reward(theta: dict[str, float]) -> float:
     """A smooth stand-in for an episode's reward: a quadratic about the middle of the θ seen."""
     return -sum((v - 1.0) ** 2 for v in theta.values())
-
-
-def _serve(data_dir: Path, port: int) -> subprocess.Popen:
-    args = [sys.executable, "-m", "api.cli", "serve", "--data-dir", str(data_dir), "--port", str(port)]
-    args += ["--num-cpus", "2", "--database-url", f"sqlite:///{data_dir / 'jobs.db'}"]
-    log = open(data_dir / "serve.log", "w")  # noqa: SIM115 - lives with the process
-    return subprocess.Popen(args, cwd=ROOT, start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
-
-
-def _wait_up(base: str, proc: subprocess.Popen, timeout: float = 180) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError("paampc serve exited")
-        try:
-            if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError("paampc serve did not come up")
 
 
 class Tally:
@@ -96,13 +75,11 @@ def main() -> None:
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="paampc-robots-") as tmp:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
+        port = free_port()
         base = f"http://127.0.0.1:{port}"
-        proc = _serve(Path(tmp), port)
+        proc = serve(Path(tmp), port, f"sqlite:///{Path(tmp) / 'jobs.db'}")
         try:
-            _wait_up(base, proc)
+            wait_up(base, proc, timeout=180)
             with httpx.Client(base_url=f"{base}/api/v1", timeout=60) as api:
                 res = api.post("/studies", json={"system": args.system, "seed": 0})
                 res.raise_for_status()

@@ -36,7 +36,6 @@ import random
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -49,6 +48,8 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from tests.helpers import free_port, serve, wait_up  # noqa: E402 - the tests' way to start `paampc serve`
 
 PARAMETERS = [
     {"name": "M", "lower": 0.3, "upper": 0.7, "initial": 0.5},
@@ -69,12 +70,6 @@ TEMPLATES = [
     (re.compile(r"^/api/v1/jobs/[^/]+$"), "/api/v1/jobs/{id}"),
     (re.compile(r"^/api/v1/trainings/[^/]+$"), "/api/v1/trainings/{id}"),
 ]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def endpoint(method: str, path: str) -> str:
@@ -295,42 +290,6 @@ def dashboard(rec: Recorder, base: str, sid: str, stop: threading.Event, state: 
 # -- the run ----------------------------------------------------------------------------------------
 
 
-def start_serve(args: argparse.Namespace, data_dir: Path, port: int, database_url: str) -> subprocess.Popen:
-    cmd = [
-        sys.executable,
-        "-m",
-        "api.cli",
-        "serve",
-        "--data-dir",
-        str(data_dir),
-        "--port",
-        str(port),
-        "--num-cpus",
-        str(args.num_cpus),
-        "--database-url",
-        database_url,
-    ]
-    if not args.access_log:
-        cmd.append("--no-access-log")
-    log = open(data_dir / "serve.log", "w")  # noqa: SIM115 - lives with the process
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-
-
-def wait_up(base: str, proc: subprocess.Popen, timeout_s: float = 180) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            return False
-        try:
-            if httpx.get(f"{base}/api/v1/health/ready", timeout=2).status_code == 200:
-                return True
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.5)
-    return False
-
-
 def stop_serve(proc: subprocess.Popen) -> None:
     if proc.poll() is not None:
         return
@@ -392,13 +351,17 @@ def main(argv: list[str] | None = None) -> int:
     database_url = args.database_url or f"sqlite:///{db_file}"
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    proc = start_serve(args, data_dir, port, database_url)
+    proc = serve(
+        data_dir, port, database_url, *([] if args.access_log else ["--no-access-log"]), num_cpus=args.num_cpus
+    )
     rec, stop, state, counts = Recorder(), threading.Event(), {}, {}
     threads: list[threading.Thread] = []
     sampler = None
     try:
-        if not wait_up(base, proc):
-            print(f"serve did not come up; see {data_dir / 'serve.log'}", file=sys.stderr)
+        try:
+            wait_up(base, proc, timeout=180, ready=True)
+        except RuntimeError as exc:
+            print(f"{exc}; see the serve-*.log in {data_dir}", file=sys.stderr)
             return 2
         sampler = Sampler(proc.pid, database_url, None if args.database_url else db_file, args.sample_s)
         with httpx.Client(base_url=base, timeout=60) as http:
@@ -444,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
         stop_serve(proc)
 
     result = report(rec, sampler.samples if sampler else [], state, counts, warmup_s, args, database_url)
-    log_text = (data_dir / "serve.log").read_text(errors="replace")
+    log_text = "".join(p.read_text(errors="replace") for p in data_dir.glob("serve-*.log"))
     result["serve_log"] = {"tracebacks": log_text.count("Traceback"), "error_lines": log_text.count(" ERROR ")}
     print(
         f"serve.log: {result['serve_log']['tracebacks']} tracebacks, {result['serve_log']['error_lines']} ERROR lines"

@@ -53,8 +53,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def serve(data_dir: Path, port: int, database_url: str, *extra: str) -> subprocess.Popen:
-    """``paampc serve`` on ``port`` as its own process group, logging to a file in ``data_dir``."""
+def serve(data_dir: Path, port: int, database_url: str, *extra: str, num_cpus: int = 2) -> subprocess.Popen:
+    """``paampc serve`` on ``port`` as its own process group, logging to a file in ``data_dir``
+    (the tests' and the benches' one way to start it)."""
     args = [
         sys.executable,
         "-m",
@@ -65,34 +66,31 @@ def serve(data_dir: Path, port: int, database_url: str, *extra: str) -> subproce
         "--port",
         str(port),
         "--num-cpus",
-        "2",
+        str(num_cpus),
         "--database-url",
         database_url,
         *extra,
     ]
     log = open(data_dir / f"serve-{time.monotonic_ns()}.log", "w")  # noqa: SIM115 - lives with the process
-    return subprocess.Popen(
-        args,
-        cwd=ROOT,
-        env=dict(os.environ),
-        start_new_session=True,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    return subprocess.Popen(args, cwd=ROOT, env=env, start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
 
 
-def wait_up(base: str, proc: subprocess.Popen, timeout: float = 120) -> None:
-    """Until ``base``'s health check answers 200; fails at once if ``proc`` exits first."""
+def wait_up(base: str, proc: subprocess.Popen, timeout: float = 120, ready: bool = False) -> None:
+    """Until ``base``'s health check (``ready``: the readiness check, the database too) answers
+    200; raises RuntimeError at once if ``proc`` exits first, or at the timeout."""
     deadline = time.monotonic() + timeout
+    path = "/api/v1/health/ready" if ready else "/api/v1/health"
     while time.monotonic() < deadline:
-        assert proc.poll() is None, "serve exited"
+        if proc.poll() is not None:
+            raise RuntimeError("serve exited")
         try:
-            if httpx.get(f"{base}/api/v1/health", timeout=1).status_code == 200:
+            if httpx.get(f"{base}{path}", timeout=2).status_code == 200:
                 return
         except httpx.HTTPError:
             pass
         time.sleep(0.2)
-    raise AssertionError("serve did not come up")
+    raise RuntimeError("serve did not come up")
 
 
 # -- waiting on the API ---------------------------------------------------------------------------

@@ -63,3 +63,15 @@ def test_without_a_working_compiler_the_solver_runs_interpreted(tmp_path, monkey
     interpreted = ca.nlpsol("s", "ipopt", _rosenbrock(), OPTIONS)
     np.testing.assert_allclose(_solve(solver, [1.0, 100.0]), _solve(interpreted, [1.0, 100.0]), atol=1e-12)
     assert not list(tmp_path.glob("*.so"))
+    # the failure is kept: a later build does not generate and compile again
+    (marker,) = tmp_path.glob("ipopt-*.failed")
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="paampc.compiled"):
+        compiled_nlpsol("s", "ipopt", _rosenbrock(), OPTIONS)
+    assert not any("compiling the NLP" in r.message for r in caplog.records)
+    assert any("failed before" in r.message for r in caplog.records)
+    marker.unlink()  # deleted, the next build tries again
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="paampc.compiled"):
+        compiled_nlpsol("s", "ipopt", _rosenbrock(), OPTIONS)
+    assert any("compiling the NLP" in r.message for r in caplog.records)

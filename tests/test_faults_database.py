@@ -16,6 +16,7 @@ import subprocess
 import tempfile
 import time
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -253,11 +254,23 @@ def test_a_training_that_ends_while_sqlite_is_locked_is_recorded_after(ray_clust
             body = {"system": "cartpole", "samples": 24, "shard_size": 12, "seed": 8, "check_fraction": 0.0}
             dataset_id = wait_for(c, c.post("/api/v1/jobs", json=body).json()["id"], {"succeeded"})["id"]
             options = {"action_hidden": [8, 8], "sensitivity_hidden": [8, 8], "epochs": 3, "validation_instances": 0}
-            tid = c.post("/api/v1/trainings", json={"dataset_id": dataset_id, **options}).json()["id"]
-            _until(lambda: c.get(f"/api/v1/trainings/{tid}").json()["state"] == "running", "the training to run")
+
+            def started(tid: str) -> bool:
+                return c.get(f"/api/v1/trainings/{tid}").json()["state"] != "queued"
+
             lock = sqlite3.connect(db, timeout=30, isolation_level=None)
-            try:
+            for seed in range(5):
+                tid = c.post("/api/v1/trainings", json={"dataset_id": dataset_id, "seed": seed, **options}).json()["id"]
+                _until(partial(started, tid), "the training to run")
                 lock.execute("BEGIN EXCLUSIVE")
+                # under the lock nothing is recorded; a training that ended before it is no test: again
+                (state,) = lock.execute("SELECT state FROM trainings WHERE id = ?", (tid,)).fetchone()
+                if state == "running":
+                    break
+                lock.execute("COMMIT")
+            else:
+                pytest.fail("every training ended before the database could be locked")
+            try:
                 _until(lambda: (service.models_root / tid / CARD_FILE).exists(), "the model saved")
                 time.sleep(35)  # past the busy timeout: recording it fails meanwhile
                 assert c.get(f"/api/v1/trainings/{tid}").json()["state"] == "running"

@@ -7,7 +7,9 @@ the system's C compiler into a shared library named by the hash of the serialize
 plugin, compiler, flags and CasADi's version), and every later process of the machine loads the
 library (``nlpsol(name, plugin, "lib.so", opts)``) in milliseconds. Two processes that miss the
 cache together compile it once: the second waits on the first's file lock. Without a C compiler
-the interpreted solver is used.
+the interpreted solver is used; a compilation that failed leaves a ``.failed`` file with the
+compiler's message beside where the library would be, so later processes run interpreted at
+once instead of paying the C generation again (delete it to try again).
 """
 
 from __future__ import annotations
@@ -62,6 +64,10 @@ def compiled_nlpsol(name: str, plugin: str, nlp: dict[str, ca.SX], options: dict
         library.parent.mkdir(parents=True, exist_ok=True)
         with open(f"{library}.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)  # one process compiles; the others wait, then load
+            failed = _failure_marker(library)
+            if not library.exists() and failed.exists():
+                log.warning("compiling %s failed before (%s): %s runs interpreted", library, failed, name)
+                return ca.nlpsol(name, plugin, nlp, options)
             # the interpreted solver is built only where it is needed: to generate the C, or instead
             if not library.exists() and not _compile(ca.nlpsol(name, plugin, nlp, options).serialize(), cc, library):
                 return ca.nlpsol(name, plugin, nlp, options)
@@ -71,8 +77,14 @@ def compiled_nlpsol(name: str, plugin: str, nlp: dict[str, ca.SX], options: dict
     return ca.nlpsol(name, plugin, str(library), options)
 
 
+def _failure_marker(library: Path) -> Path:
+    """The file that says the compilation of ``library`` failed, with the compiler's message."""
+    return library.with_suffix(".failed")
+
+
 def _compile(solver: str, cc: str, library: Path) -> bool:
-    """Generate the C of the NLP functions of the serialized ``solver`` and compile it into ``library``."""
+    """Generate the C of the NLP functions of the serialized ``solver`` and compile it into
+    ``library``; False, with the failure marker written, where a step fails."""
     with tempfile.TemporaryDirectory(dir=library.parent) as tmp:
         (Path(tmp) / "solver.casadi").write_text(solver)
         # generate_dependencies writes into the working directory: a process of its own there
@@ -83,7 +95,9 @@ def _compile(solver: str, cc: str, library: Path) -> bool:
         for step in steps:
             run = subprocess.run(step, cwd=tmp, capture_output=True)
             if run.returncode != 0:
-                log.warning("compiling %s failed, it runs interpreted: %s", library, run.stderr.decode()[-500:])
+                message = run.stderr.decode()[-500:]
+                log.warning("compiling %s failed, it runs interpreted: %s", library, message)
+                _failure_marker(library).write_text(f"{' '.join(map(str, step))}\n{message}")
                 return False
         os.replace(Path(tmp) / library.name, library)  # whole or absent, never half written
     return True
