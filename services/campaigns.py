@@ -34,9 +34,11 @@ from workers.campaign import (
     SELECTION,
     TEST,
     CampaignSpec,
+    Evaluation,
     evaluate,
     expert_nominal_reward,
     instance_thetas,
+    joined,
     selection_score,
     targets_met,
 )
@@ -54,21 +56,32 @@ ACTIVE = ("queued", "running")
 FINISHED = ("succeeded", "stopped", "failed", "cancelled")
 
 
-def run_evaluation(model_dir: str, seed: int, which: int, n: int, round: int | None = None) -> dict[str, Any]:
-    """Body of an evaluation task: the model on the n instances of set ``which`` (a probe's: of
-    ``round``); its figures, the seconds it took (counted in the campaign's core-hours), and for a
-    probe the true θ of the plants where it did worst (:meth:`Evaluation.failures`) and when it
-    crashed there told θ_nom (None: it did not)."""
+def run_evaluation(
+    model_dir: str, seed: int, which: int, n: int, round: int | None, part: int, parts: int
+) -> tuple[Evaluation, float]:
+    """Body of an evaluation task: the model on part ``part`` of ``parts`` (a contiguous slice) of
+    the n instances of set ``which`` (a probe's: of ``round``), the nominal plant with the first
+    part; the evaluation and the seconds it took (counted in the campaign's core-hours)."""
     t0 = time.perf_counter()
     card = load_model_card(model_dir)
-    thetas = instance_thetas(get_system(card.system), seed, which, n, round)
-    evaluation = evaluate(card, thetas)
-    out = evaluation.figures(seed)
+    thetas = np.array_split(instance_thetas(get_system(card.system), seed, which, n, round), parts)[part]
+    return evaluate(card, thetas, nominal_plant=part == 0), time.perf_counter() - t0
+
+
+def evaluation_figures(
+    parts: list[tuple[Evaluation, float]], system: str, seed: int, which: int, n: int, round: int | None
+) -> dict[str, Any]:
+    """The figures of an evaluation run in parts, the seconds they took together, and for a probe
+    the true θ of the plants where the model did worst (:meth:`Evaluation.failures`) and when it
+    crashed there told θ_nom (None: it did not)."""
+    evaluation = joined([e for e, _ in parts])
+    out: dict[str, Any] = evaluation.figures(seed)
     if which == PROBE:
         failed = evaluation.failures()
+        thetas = instance_thetas(get_system(system), seed, which, n, round)
         out["failed_plants"] = [thetas[i].tolist() for i in failed]
         out["failed_crash_s"] = [evaluation.crash_s_nominal[i] for i in failed]
-    return {**out, "seconds": time.perf_counter() - t0}
+    return {**out, "seconds": sum(t for _, t in parts)}
 
 
 evaluation_task = ray.remote(num_cpus=1, max_retries=1)(run_evaluation)
@@ -170,16 +183,17 @@ class CampaignRunner:
     def __init__(self, store: CampaignStore, dataset_root: Path, models_root: Path, poll_s: float = 0.5) -> None:
         self.store, self.dataset_root, self.models_root, self.poll_s = store, dataset_root, models_root, poll_s
         self._loop = BackgroundLoop("campaign", self.step, log)
-        self._evaluations: dict[tuple[str, int, str, str], ray.ObjectRef] = {}
-        """In-flight evaluations by (campaign, round, set, model); recomputed after a restart."""
+        self._evaluations: dict[tuple[str, int, str, str], list[ray.ObjectRef]] = {}
+        """In-flight evaluations (their parts) by (campaign, round, set, model); recomputed after a restart."""
 
     def start(self) -> None:
         self._loop.start()
 
     def stop(self) -> None:
         self._loop.stop()
-        for ref in self._evaluations.values():
-            ray.cancel(ref, force=True)
+        for refs in self._evaluations.values():
+            for ref in refs:
+                ray.cancel(ref, force=True)
         self._evaluations.clear()
 
     def step(self) -> None:
@@ -313,20 +327,25 @@ class CampaignRunner:
         self, row: CampaignRow, spec: CampaignSpec, which: int, models: list[str], round: int | None = None
     ) -> list[dict] | None:
         """The figures of ``models`` on instance set ``which`` (a probe's: of ``round``), None while
-        any is still running."""
+        any is still running. Each model's instances run in as many parts as the cluster has CPUs
+        (the figures do not depend on the split: every instance's episodes are deterministic)."""
         recipe = spec.recipe
         n = {SELECTION: recipe.selection_instances, TEST: recipe.test_instances, PROBE: recipe.probe_instances}[which]
         keys = [(row.id, row.round, str(which), m) for m in models]
+        parts = max(1, min(n, int(ray.cluster_resources().get("CPU", 1)) // len(models)))
         for key, model in zip(keys, models, strict=True):
             if key not in self._evaluations:
                 path = self.store.trainings.get_model(model).path
-                self._evaluations[key] = evaluation_task.remote(path, spec.seed, which, n, round)
-        refs = [self._evaluations[k] for k in keys]
+                self._evaluations[key] = [
+                    evaluation_task.remote(path, spec.seed, which, n, round, part, parts) for part in range(parts)
+                ]
+        refs = [ref for k in keys for ref in self._evaluations[k]]
         done, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s)
         if len(done) < len(refs):
             return None
         try:
-            return ray.get(refs)
+            parts_of = [ray.get(self._evaluations[k]) for k in keys]
+            return [evaluation_figures(p, row.system, spec.seed, which, n, round) for p in parts_of]
         except RayError as exc:
             raise _CampaignFailed(f"round {row.round}: an evaluation failed: {exc}") from None
         finally:
@@ -337,12 +356,12 @@ class CampaignRunner:
         """The expert's nominal-plant reward (once a campaign, in round 0's test), None while it runs."""
         key = (row.id, 0, "expert", "")
         if key not in self._evaluations:
-            self._evaluations[key] = expert_task.remote(spec.system)
-        done, _ = ray.wait([self._evaluations[key]], timeout=self.poll_s)
+            self._evaluations[key] = [expert_task.remote(spec.system)]
+        done, _ = ray.wait(self._evaluations[key], timeout=self.poll_s)
         if not done:
             return None
         try:
-            return ray.get(self._evaluations.pop(key))
+            return ray.get(self._evaluations.pop(key)[0])
         except RayError as exc:
             raise _CampaignFailed(f"the expert's nominal episode failed: {exc}") from None
 

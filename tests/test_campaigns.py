@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from tests.helpers import free_port, serve, wait_up
-from workers.campaign import SELECTION, TEST, Evaluation, instance_thetas, targets_met
+from workers.campaign import PROBE, SELECTION, TEST, Evaluation, instance_thetas, targets_met
 from workers.systems import CampaignRecipe, CampaignTargets, get_system
 
 
@@ -46,6 +46,20 @@ def test_the_failures_a_probe_finds_are_the_crashes_the_misses_and_the_worst_qua
     evaluation = Evaluation(rewards, rewards, crashed, succeeded, 0.9)
     # instance 1 crashed, 2 missed the task (and has the worst reward), 6 is in the worst quarter
     assert evaluation.failures() == [1, 2, 6]
+
+
+def test_an_evaluation_in_parts_has_the_figures_of_the_whole():
+    """The runner splits a set across the cluster's CPUs: the figures, and a probe's failed plants,
+    do not depend on the split."""
+    from services.campaigns import evaluation_figures, run_evaluation
+
+    model = str(Path(__file__).resolve().parents[1] / "models" / "cartpole")
+    whole = [run_evaluation(model, 4, PROBE, 3, 1, 0, 1)]
+    parts = [run_evaluation(model, 4, PROBE, 3, 1, part, 2) for part in range(2)]
+    assert [len(e.reward_true) for e, _ in parts] == [2, 1] and np.isnan(parts[1][0].nominal_plant_reward)
+    a, b = (evaluation_figures(e, "cartpole", 4, PROBE, 3, 1) for e in (whole, parts))
+    assert a.pop("seconds") > 0 and b.pop("seconds") > 0
+    assert a == b and a["instances"] == 3 and np.isfinite(a["nominal_plant_reward"])
 
 
 def test_a_recipe_refuses_policy_runs_in_round_0_and_a_round_without_jobs():

@@ -79,9 +79,10 @@ class Evaluation:
         }
 
 
-def evaluate(card: ModelCard, thetas: np.ndarray) -> Evaluation:
+def evaluate(card: ModelCard, thetas: np.ndarray, nominal_plant: bool = True) -> Evaluation:
     """The system's whole task, noise-free, from its start, on each plant of ``thetas`` (n, n_theta)
-    and on the nominal plant, the policy told θ_nom and told each plant's true θ."""
+    and (``nominal_plant``, else its reward is NaN) on the nominal plant, the policy told θ_nom and
+    told each plant's true θ."""
     system = get_system(card.system)
     task, policy = system.task(), AmpcPolicy(card)
 
@@ -90,7 +91,7 @@ def evaluate(card: ModelCard, thetas: np.ndarray) -> Evaluation:
         episode = task.run(plant, lambda s: policy(s, told), task.initial_state(), task.duration_s)
         return task.outcome(episode), task.succeeded(episode), (len(episode.states) - 1) * episode.dt
 
-    nominal, _, _ = run(None, None)
+    nominal = run(None, None)[0].reward if nominal_plant else float("nan")
     told_nom = [run(theta, None) for theta in thetas]
     told_true = [run(theta, theta) for theta in thetas]
     return Evaluation(
@@ -98,8 +99,25 @@ def evaluate(card: ModelCard, thetas: np.ndarray) -> Evaluation:
         tuple(o.reward for o, _, _ in told_true),
         tuple(o.crashed for o, _, _ in told_nom),
         tuple(ok for _, ok, _ in told_true),
-        nominal.reward,
+        nominal,
         tuple(t if o.crashed else None for o, _, t in told_nom),
+    )
+
+
+def joined(parts: list[Evaluation]) -> Evaluation:
+    """One evaluation of the instances of ``parts`` in order (each a slice of one set), with the
+    first part's nominal-plant reward."""
+
+    def chained(name: str) -> tuple:
+        return tuple(v for part in parts for v in getattr(part, name))
+
+    return Evaluation(
+        chained("reward_nominal"),
+        chained("reward_true"),
+        chained("crashed_nominal"),
+        chained("succeeded_true"),
+        parts[0].nominal_plant_reward,
+        chained("crash_s_nominal"),
     )
 
 
