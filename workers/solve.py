@@ -292,23 +292,33 @@ def shifted_multipliers(ocp: ParametricOcp, previous: OcpSolution) -> tuple[np.n
 
 def solve_continued(ocp: ParametricOcp, x0: np.ndarray, theta: np.ndarray, previous: OcpSolution) -> OcpSolution:
     """Solve at (x0, θ) from ``previous`` (the solution one control step earlier) shifted by one
-    interval, primal-dual, then primal alone; if that fails, follow the system's homotopy from it. One start, no
-    multi-start: the returned solution may not have converged (see :attr:`OcpSolution.converged`),
-    and then the caller falls back to :func:`solve_ocp`."""
+    interval. One start, no multi-start, tried in turn until one converges: warm from the shifted
+    primal-dual point (FATROP takes the primal point only, and IPOPT repeats a failed FATROP call
+    from the primal-dual point); the system's homotopy from the shifted start; the shifted primal
+    start alone, cold. The returned solution may not have converged (see
+    :attr:`OcpSolution.converged`), and then the caller falls back to :func:`solve_ocp`.
+
+    The homotopy comes before the cold start: on the wheelbot's turns, where the warm start
+    failed, the cold start from the same point failed too (7 of 7, 44 % of a task run's
+    solver time) and the homotopy converged; 1.53× less CPU on such runs (docs/synthesis.md,
+    "Continuation")."""
     x0 = np.asarray(x0, float)
     w0 = shifted_start(ocp, previous, x0)
     p = ocp.parameter_vector(x0, theta)
-    # primal-dual first: on a turn of a mismatched plant it takes ~17 IPOPT iterations where the
-    # primal start alone takes ~70 (0.2 against 1.6 s per step on the wheelbot)
-    res = call_nlp(ocp, p, w0, shifted_multipliers(ocp, previous), warm=True)
-    iterations, elapsed, fallbacks = res.iterations, res.time_s, res.fallbacks
-    if not res.converged:
-        res = call_nlp(ocp, p, w0)
-        iterations, elapsed, fallbacks = iterations + res.iterations, elapsed + res.time_s, fallbacks + res.fallbacks
     path = ocp.system.homotopy(theta)
-    if not res.converged and len(path) > 1:
-        res = solve_along(ocp, x0, path, w0)
+    attempts = [
+        # primal-dual first: on a turn of a mismatched plant IPOPT takes ~17 iterations where the
+        # primal start alone takes ~70 (0.2 against 1.6 s per step on the wheelbot)
+        lambda: call_nlp(ocp, p, w0, shifted_multipliers(ocp, previous), warm=True),
+        (lambda: solve_along(ocp, x0, path, w0)) if len(path) > 1 else None,
+        lambda: call_nlp(ocp, p, w0),
+    ]
+    iterations, elapsed, fallbacks = 0, 0.0, 0
+    for attempt in filter(None, attempts):
+        res = attempt()
         iterations, elapsed, fallbacks = iterations + res.iterations, elapsed + res.time_s, fallbacks + res.fallbacks
+        if res.converged:
+            break
     res.iterations, res.time_s, res.fallbacks = iterations, elapsed, fallbacks
     return _one_start(x0, theta, res)
 
