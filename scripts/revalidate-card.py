@@ -1,12 +1,14 @@
-"""Run a model's stored closed-loop validation again, with its stored sizes, on the plants it is
-drawn from now (the campaigns' test set, which no choice sees: workers.training.validation), and
-write it into the card; what chose the model (a seed, a weight) never saw these plants.
+"""Run a model's stored closed-loop validation again, with its stored sizes (or ``--instances``
+plants, where a model has none stored, e.g. a campaign's), on the plants it is drawn from now
+(the campaigns' test set, which no choice sees: workers.training.validation), and write it into
+the card; what chose the model (a seed, a weight) never saw these plants.
 
-    OMP_NUM_THREADS=1 .venv/bin/python scripts/revalidate-card.py models/wheelbot
+    OMP_NUM_THREADS=1 .venv/bin/python scripts/revalidate-card.py models/wheelbot [--instances 100]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
@@ -20,13 +22,19 @@ from workers.training import ValidationSettings, validate_closed_loop
 
 
 def main() -> int:
-    if len(sys.argv) != 2 or not (Path(sys.argv[1]) / CARD_FILE).is_file():
-        print("usage: revalidate-card.py MODEL_DIR (a directory with a model.json)", file=sys.stderr)
-        return 2
-    model_dir = Path(sys.argv[1])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("model_dir", type=Path, help="a directory with a model.json")
+    ap.add_argument("--instances", type=int, default=None, help="plants (default: the stored validation's, else 20)")
+    args = ap.parse_args()
+    model_dir = args.model_dir
+    if not (model_dir / CARD_FILE).is_file():
+        ap.error(f"{model_dir} has no {CARD_FILE}")  # exits 2
+    if args.instances is not None and args.instances < 1:
+        ap.error("--instances: must be at least 1")
     card = load_model_card(model_dir)
     stored = (card.validation or {}).get("settings") or {}
-    sizes = ValidationSettings(stored.get("instances", 20), stored.get("random_states", 10), seed=stored.get("seed", 0))
+    instances = args.instances or stored.get("instances", 20)
+    sizes = ValidationSettings(instances, stored.get("random_states", 10), seed=stored.get("seed", 0))
     t0 = time.perf_counter()
     validation = validate_closed_loop(card, sizes)
     data = json.loads((model_dir / CARD_FILE).read_text())
