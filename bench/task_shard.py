@@ -7,7 +7,8 @@ comparisons of the solver path on the same samples (docs/synthesis.md, "Continua
         /tmp/base/bench/task_shard.py ... --json before-7.json)      # a worktree of the old commit
     .venv/bin/python bench/task_shard.py --compare before-7.json after-7.json
 
-A run prints the CPU time, the statuses and the iterations; --compare prints the CPU ratio and
+``--option continued_max_iter=20`` runs the same shard with a setting overridden, for an A/B in one
+tree. A run prints the CPU time, the statuses and the iterations; --compare prints the CPU ratio and
 how many rows are the same state with the same cost (1e-6 relative), and the first that is not.
 """
 
@@ -36,9 +37,17 @@ def run(args: argparse.Namespace) -> None:
         check_fraction=0.0,
         sampling="task",
         rollout_steps=args.rollout_steps,
+        solver_options=dict(args.option),
     )
-    ocp = cached_ocp(args.system)
-    for solver in ("solver", "warm_solver", "fatrop_solver", "fatrop_warm_solver"):
+    ocp = cached_ocp(args.system, job.solver_options)
+    for solver in (
+        "solver",
+        "warm_solver",
+        "fatrop_solver",
+        "fatrop_warm_solver",
+        "continued_solver",
+        "fatrop_continued_solver",
+    ):
         getattr(ocp, solver)  # built (or compiled) before the clock starts
     t0 = time.process_time()
     table, summary = run_shard(ShardSpec("bench", job, 0))
@@ -66,6 +75,16 @@ def compare(before_path: Path, after_path: Path) -> None:
     )
 
 
+def _option(text: str) -> tuple[str, object]:
+    name, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=VALUE")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--system", default="wheelbot")
@@ -73,6 +92,14 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--rollout-steps", type=int, default=120)
     ap.add_argument("--json", type=Path, help="where a run writes its rows")
+    ap.add_argument(
+        "--option",
+        type=_option,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="an OCP setting the job overrides (JSON value), e.g. continued_max_iter=20; repeatable",
+    )
     ap.add_argument("--compare", nargs=2, type=Path, metavar=("BEFORE", "AFTER"))
     args = ap.parse_args()
     if args.compare:

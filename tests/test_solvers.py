@@ -14,7 +14,7 @@ from workers.ocp import ParametricOcp
 from workers.sample import FD_TOLERANCE, SampleStatus, solve_sample
 from workers.sensitivity import compute_sensitivities, finite_difference_check
 from workers.shard import arrow_schema, rows_to_table
-from workers.solve import resolve_warm, solve_ocp
+from workers.solve import call_nlp, resolve_warm, shifted_start, solve_continued, solve_ocp
 from workers.systems import get_system
 
 X0 = np.array([-0.17, -0.35, 0.01, 1.07])
@@ -98,3 +98,19 @@ def test_where_fatrop_fails_ipopt_solves_and_the_row_and_the_dataset_say_so(cart
     assert table.column("solver").to_pylist() == ["ipopt"]
     meta = json.loads(table.schema.metadata[b"paampc"])
     assert meta["solver"] == "fatrop" and meta["solver_options"]["solver"] == "fatrop"
+
+
+def test_a_capped_warm_start_goes_on_to_the_next_attempt_and_the_solve_still_converges(cartpole):
+    ocp = ParametricOcp(cartpole)
+    theta = cartpole.theta_nominal
+    previous = solve_ocp(ocp, X0, theta)
+    x1 = ocp.layout.split(previous.w)[0][1] + 0.05  # one interval on, off the prediction
+    free = solve_continued(ocp, x1, theta, previous)
+    assert free.converged and free.iterations > 1 and ocp.continued_solver is ocp.warm_solver
+    capped_ocp = ParametricOcp(cartpole, cartpole.ocp_settings.model_copy(update={"continued_max_iter": 1}))
+    capped = solve_continued(capped_ocp, x1, theta, previous)
+    # the warm attempt stops after its one iteration; the cold primal start from the same point
+    # (the cartpole has no homotopy) then converges, and the sample counts both
+    cold = call_nlp(ocp, ocp.parameter_vector(x1, theta), shifted_start(ocp, previous, x1))
+    assert capped.converged and capped.iterations == 1 + cold.iterations
+    assert capped.cost == pytest.approx(cold.cost, rel=1e-9)

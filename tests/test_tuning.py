@@ -15,7 +15,15 @@ from services.tuning import TuningEngine
 from tests.helpers import STUDY_SPEC, reward_of
 from workers.errors import ConflictError, NotFoundError
 from workers.systems import get_system
-from workers.turbo import TurboSettings, initial_state, replay, sobol_suggest, turbo_suggest, update_state
+from workers.turbo import (
+    TurboSettings,
+    initial_state,
+    replay,
+    sobol_suggest,
+    turbo_suggest,
+    turbo_suggest_batch,
+    update_state,
+)
 
 
 @pytest.fixture
@@ -437,3 +445,23 @@ def test_a_head_start_goes_where_the_source_was_best_and_is_never_the_studys_own
     empty = client.post("/api/v1/studies", json={"system": "cartpole"}).json()
     res = client.post("/api/v1/studies", json={**body, "warm_start": [empty["id"]]})
     assert res.status_code == 422 and "a head start needs 2" in res.json()["errors"][0]["reason"]
+
+
+def test_a_kernel_head_start_takes_the_sources_shape_and_not_its_optimum():
+    """``head_start: kernel``: the source's GP shapes the study's (the region is widest where the
+    source's reward varies least) but does not pull it to the source's best, as ``residual`` does;
+    the same seed, the same points."""
+    rng = np.random.default_rng(0)
+    xs = rng.uniform(size=(40, 3))
+    ys = -(((xs - 0.9) ** 2) * np.array([30.0, 3.0, 0.1])).sum(axis=1)  # best at 0.9; dim 2 hardly matters
+    x, y, none = np.full((1, 3), 0.5), np.array([0.0]), np.zeros((0, 3))
+
+    def batch(head_start: str) -> np.ndarray:
+        settings = TurboSettings(head_start=head_start)
+        return turbo_suggest_batch(x, y, none, initial_state(3, settings), settings, 7, 16, source=(xs, ys))
+
+    kernel, residual = batch("kernel"), batch("residual")
+    assert np.linalg.norm(residual.mean(axis=0) - 0.9) < np.linalg.norm(kernel.mean(axis=0) - 0.9)
+    spread = np.abs(kernel - 0.5).max(axis=0)
+    assert spread[2] > 2 * spread[0]
+    np.testing.assert_array_equal(batch("kernel"), kernel)

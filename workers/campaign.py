@@ -124,11 +124,23 @@ def joined(parts: list[Evaluation]) -> Evaluation:
 def expert_nominal_reward(system_name: str) -> float:
     """The expert's (the MPC's, every OCP interval) reward through the whole task on the nominal
     plant, from the task's start: what the policy's nominal reward is measured against."""
+    return expert_outcomes(system_name, [None])[0][0]
+
+
+def expert_outcomes(system_name: str, thetas) -> list[tuple[float, float | None]]:
+    """The expert's whole task, noise-free, told θ_nom, on the plant of each true θ of ``thetas``
+    (None: the nominal plant): per plant (reward, task time [s] of the crash or None). Whether a
+    policy's crash is the plant's or the imitation's (scripts/compare-models.py --expert)."""
     system = get_system(system_name)
     ocp = ParametricOcp(system)
     task = system.task()
-    episode = task.run(Plant(system, control_dt=ocp.settings.dt), MpcPolicy(ocp), task.initial_state(), task.duration_s)
-    return task.outcome(episode).reward
+    out = []
+    for theta in thetas:
+        plant = Plant(system, theta, control_dt=ocp.settings.dt)
+        episode = task.run(plant, MpcPolicy(ocp), task.initial_state(), task.duration_s)
+        outcome = task.outcome(episode)
+        out.append((outcome.reward, (len(episode.states) - 1) * episode.dt if outcome.crashed else None))
+    return out
 
 
 def selection_score(figures: dict[str, float]) -> float:

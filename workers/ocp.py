@@ -293,10 +293,10 @@ class ParametricOcp:
         """The same NLP in stage order for a structure-exploiting solver (FATROP)."""
         return StagewiseNlp(self)
 
-    def _ipopt_options(self, warm: bool) -> dict[str, object]:
+    def _ipopt_options(self, warm: bool, max_iter: int | None = None) -> dict[str, object]:
         opts: dict[str, object] = {
             "ipopt.tol": self.settings.ipopt_tol,
-            "ipopt.max_iter": self.settings.max_iter,
+            "ipopt.max_iter": max_iter or self.settings.max_iter,
             "ipopt.max_wall_time": self.settings.max_wall_time,
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
@@ -330,14 +330,22 @@ class ParametricOcp:
         """IPOPT warm-started from a primal-dual point (finite-difference re-solves, closed loop)."""
         return self._nlpsol("ocp_warm", "ipopt", self._nlp(), self._ipopt_options(warm=True))
 
-    def _fatrop_options(self, warm: bool) -> dict[str, object]:
+    @cached_property
+    def continued_solver(self) -> ca.Function:
+        """:attr:`warm_solver` with ``continued_max_iter`` iterations (a continued solve's first attempt)."""
+        cap = self.settings.continued_max_iter
+        if cap is None:
+            return self.warm_solver
+        return self._nlpsol("ocp_continued", "ipopt", self._nlp(), self._ipopt_options(warm=True, max_iter=cap))
+
+    def _fatrop_options(self, warm: bool, max_iter: int | None = None) -> dict[str, object]:
         st = self.settings
         fatrop: dict[str, object] = {
             "tol": st.ipopt_tol,
-            "max_iter": st.max_iter,
+            "max_iter": max_iter or st.max_iter,
             "print_level": 0,
             # no early exit at FATROP's looser acceptable level: the active set must be clear
-            "acceptable_iter": st.max_iter + 1,
+            "acceptable_iter": (max_iter or st.max_iter) + 1,
         }
         if warm:
             # CasADi hands FATROP the primal start only; with its default barrier and bound push
@@ -363,6 +371,15 @@ class ParametricOcp:
     def fatrop_warm_solver(self) -> ca.Function:
         """FATROP on :attr:`stagewise` warm-started from a primal point (small barrier and bound push)."""
         return self._nlpsol("ocp_fatrop_warm", "fatrop", self.stagewise.nlp(), self._fatrop_options(warm=True))
+
+    @cached_property
+    def fatrop_continued_solver(self) -> ca.Function:
+        """:attr:`fatrop_warm_solver` with ``continued_max_iter`` iterations (a continued solve's first attempt)."""
+        cap = self.settings.continued_max_iter
+        if cap is None:
+            return self.fatrop_warm_solver
+        options = self._fatrop_options(warm=True, max_iter=cap)
+        return self._nlpsol("ocp_fatrop_continued", "fatrop", self.stagewise.nlp(), options)
 
     @cached_property
     def derivatives(self) -> ca.Function:

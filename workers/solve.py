@@ -106,8 +106,10 @@ def call_solver(solver, ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam_g
     return out, stats, elapsed
 
 
-def _ipopt(ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam=None, warm: bool = False) -> NlpResult:
-    solver = ocp.warm_solver if warm else ocp.solver
+def _ipopt(
+    ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam=None, warm: bool = False, capped: bool = False
+) -> NlpResult:
+    solver = ocp.continued_solver if capped else ocp.warm_solver if warm else ocp.solver
     out, stats, elapsed = call_solver(solver, ocp, p, w0, *(lam if lam is not None else (None, None)))
     return NlpResult(
         np.asarray(out["x"]).ravel(),
@@ -122,11 +124,11 @@ def _ipopt(ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, lam=None, warm: bo
     )
 
 
-def _fatrop(ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, warm: bool = False) -> NlpResult:
+def _fatrop(ocp: ParametricOcp, p: np.ndarray, w0: np.ndarray, warm: bool = False, capped: bool = False) -> NlpResult:
     """One FATROP call on the stage-order NLP (a primal start only: CasADi passes FATROP no
     multipliers), its solution mapped back to the OCP's layout."""
     nlp = ocp.stagewise
-    solver = ocp.fatrop_warm_solver if warm else ocp.fatrop_solver
+    solver = ocp.fatrop_continued_solver if capped else ocp.fatrop_warm_solver if warm else ocp.fatrop_solver
     t0 = time.perf_counter()
     out = solver(x0=nlp.to_stage(w0), p=p, **nlp.bounds())
     elapsed = time.perf_counter() - t0
@@ -147,25 +149,26 @@ def call_nlp(
     warm: bool = False,
     fallback: bool = True,
     solver: str | None = None,
+    capped: bool = False,
 ) -> NlpResult:
     """One NLP call at p from the primal start w0 (and, warm, the multipliers lam = (lam_g,
     lam_x), which IPOPT uses) with ``solver`` (default: the OCP's); a FATROP call that fails is
     repeated by IPOPT from the same start unless ``fallback`` is False, its iterations and time
-    added to the result."""
+    added to the result. ``capped``: a warm call with ``continued_max_iter`` iterations."""
     if (solver or ocp.settings.solver) == "fatrop":
         try:
-            first = _fatrop(ocp, p, w0, warm)
+            first = _fatrop(ocp, p, w0, warm, capped)
         except RuntimeError as exc:  # a structure FATROP rejects, an evaluation error
             zeros_g, zeros_w = np.zeros(ocp.n_g), np.zeros(ocp.layout.n_w)
             first = NlpResult(w0, zeros_g, zeros_w, float("nan"), f"fatrop_{exc}"[:80], 0, 0.0, "fatrop")
         if first.converged or not fallback:
             return first
-        fallback = _ipopt(ocp, p, w0, lam, warm)
+        fallback = _ipopt(ocp, p, w0, lam, warm, capped)
         fallback.iterations += max(first.iterations, 0)
         fallback.time_s += first.time_s
         fallback.fallbacks = 1
         return fallback
-    return _ipopt(ocp, p, w0, lam, warm)
+    return _ipopt(ocp, p, w0, lam, warm, capped)
 
 
 def solve_along(
@@ -309,7 +312,7 @@ def solve_continued(ocp: ParametricOcp, x0: np.ndarray, theta: np.ndarray, previ
     attempts = [
         # primal-dual first: on a turn of a mismatched plant IPOPT takes ~17 iterations where the
         # primal start alone takes ~70 (0.2 against 1.6 s per step on the wheelbot)
-        lambda: call_nlp(ocp, p, w0, shifted_multipliers(ocp, previous), warm=True),
+        lambda: call_nlp(ocp, p, w0, shifted_multipliers(ocp, previous), warm=True, capped=True),
         (lambda: solve_along(ocp, x0, path, w0)) if len(path) > 1 else None,
         lambda: call_nlp(ocp, p, w0),
     ]

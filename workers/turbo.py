@@ -66,6 +66,12 @@ class TurboOptions(Settings):
     ``constraint`` (the reward GP on the episodes that did not crash, a second GP on the crash
     indicator, candidates sampled feasible first: SCBO's constrained Thompson sampling)."""
 
+    head_start: Literal["residual", "kernel"] = "residual"
+    """How a head start's source trials (``warm_start``) enter: ``residual`` (a GP on them is the
+    prior mean of the study's reward, and the study's own GP models what differs) or ``kernel``
+    (the source GP's kernel, noise and reward scale are the study's GP's, fixed, and only its
+    constant mean is the study's own: the source says how the reward varies with θ, not where it
+    is best; a pre-trained GP prior as in HyperBO, without its mean)."""
     max_crashes: Bounded(0, 100_000) | None = None
     """Crashed episodes the study may spend (hardware that falls over is a budget); None: no
     budget. Once as many trials were told as crashed, suggestions stay where no crash was seen:
@@ -402,6 +408,8 @@ def turbo_suggest_batch(
     spent = settings.crash_budget_spent(int(crashed.sum()))
     constrained = settings.crashes == "constraint" or spent
     prior = _source_mean(source, dim, settings)
+    # a kernel-only head start: the source's GP shapes the study's, its mean plays no part
+    kernel_only = prior is not None and settings.head_start == "kernel"
     designing = len(xt) > 0 and not left_plateau and not spent and prior is None  # a source skips the design
     n_design = min(q, max(0, settings.n_init - design_index)) if designing else 0
     design = torch.zeros((0, dim), dtype=torch.float64)
@@ -423,13 +431,17 @@ def turbo_suggest_batch(
         centre = xt[modelled][int(torch.argmax(yt[modelled]))]
     weights = torch.ones(dim, dtype=torch.float64)
     model = constraint = None
-    residual = yt if prior is None or not len(xt) else yt - _posterior_mean(prior, xt).reshape(-1, 1)
-    if len(xt) >= 2:
+    stacked = prior is not None and not kernel_only
+    residual = yt - _posterior_mean(prior, xt).reshape(-1, 1) if stacked and len(xt) else yt
+    if len(xt) >= 2 or (kernel_only and len(xt)):  # with the source's kernel, one point is a GP
         # a local GP: past MAX_GP_POINTS observations, the ones nearest the centre
         local = _nearest(xt, centre, MAX_GP_POINTS)
         modelled = modelled & local
-        model = _fit_gp(xt[modelled], residual[modelled], settings)
-        if settings.centre == "mean" and prior is None:
+        if kernel_only:
+            model = _gp_with_kernel_of(prior, xt[modelled], residual[modelled])
+        else:
+            model = _fit_gp(xt[modelled], residual[modelled], settings)
+        if settings.centre == "mean" and not stacked:
             with torch.no_grad():
                 mean = model.posterior(xt[modelled]).mean.reshape(-1)
             centre = xt[modelled][int(torch.argmax(mean))]
@@ -438,10 +450,10 @@ def turbo_suggest_batch(
             with torch.no_grad():
                 believed = model.posterior(pt).mean
             model = model.condition_on_observations(pt, believed)
-        if constrained and bool(crashed.any()):
+        if constrained and bool(crashed.any()) and len(xt) >= 2:
             # c(x) ≤ 0 is feasible: +1 where it crashed, −1 where it ran
             constraint = _fit_gp(xt[local], (2.0 * crashed[local].double() - 1.0).reshape(-1, 1), settings)
-    if prior is not None:
+    if stacked:
         centre, weights = _source_centre(prior, model, xt[modelled], residual[modelled], weights)
     lb = torch.clamp(centre - weights * state.length / 2, 0.0, 1.0)
     ub = torch.clamp(centre + weights * state.length / 2, 0.0, 1.0)
@@ -452,7 +464,7 @@ def turbo_suggest_batch(
     # perturb at least one coordinate
     mask[torch.arange(n_cand), torch.randint(0, dim, (n_cand,), generator=gen)] = True
     cand = torch.where(mask, pert, centre.expand(n_cand, dim))
-    offset = None if prior is None else _posterior_mean(prior, cand)
+    offset = _posterior_mean(prior, cand) if stacked else None
     if model is None:
         if offset is not None:  # one observation and a source: the source's best candidates
             return torch.cat([design, cand[torch.argsort(offset, descending=True)[:rest]]]).numpy()
@@ -504,6 +516,30 @@ SOURCE_GP_CACHE = 32
 prediction caches, under 1 MB each."""
 _SOURCE_GPS: OrderedDict = OrderedDict()
 _SOURCE_GPS_LOCK = threading.Lock()
+
+
+def _gp_with_kernel_of(source, x, y):
+    """A GP on the study's (x (n, d), y (n, 1)) with the ``source`` GP's hyperparameters (kernel,
+    noise, and its reward standardisation), fixed; its constant mean is the mean of the study's own
+    rewards in those units. Eval mode, no fit: n = 1 is a GP too."""
+    import copy
+
+    import torch
+    from botorch.models import SingleTaskGP
+
+    scale = source.outcome_transform
+    z = (y - scale.means.reshape(1, 1)) / scale.stdvs.reshape(1, 1)
+    model = SingleTaskGP(
+        x,
+        z,
+        covar_module=copy.deepcopy(source.covar_module),
+        likelihood=copy.deepcopy(source.likelihood),
+        outcome_transform=None,
+    )
+    with torch.no_grad():
+        model.mean_module.raw_constant.fill_(float(z.mean()))
+    model.eval()
+    return model
 
 
 def _source_centre(prior, model, x, residual, weights):

@@ -110,6 +110,12 @@ class OcpSettings(Settings):
     """IPOPT's ``tol`` (FATROP's too): tight, because sensitivities read the active set off the solution."""
     max_iter: JsonInt = Field(400, ge=5, le=5000)
     """IPOPT's ``max_iter`` per start (FATROP's too)."""
+    continued_max_iter: JsonInt | None = Field(None, ge=1, le=5000)
+    """Iteration cap of a continued solve's first attempt, the warm start from the previous
+    control step's solution (FATROP's call and IPOPT's primal-dual repeat each): a warm start that
+    has not converged by then goes on to the homotopy. None: ``max_iter``. On the wheelbot's turns
+    converging warm starts take ≤ 18 iterations and failing ones all of ``max_iter``
+    (docs/synthesis.md, "Continuation")."""
     max_wall_time: float = Field(60.0, gt=0)
     """IPOPT's ``max_wall_time`` per start [s]: a solve that hangs ends as a failed start
     (status ``Maximum_WallTime_Exceeded``, recorded with the sample) instead of holding its worker."""
@@ -133,7 +139,7 @@ class OcpSettings(Settings):
 
 SolverOverrides = overrides_of(
     OcpSettings,
-    ("solver", "compiled", "starts", "max_iter", "ipopt_tol", "bound_residual"),
+    ("solver", "compiled", "starts", "max_iter", "continued_max_iter", "ipopt_tol", "bound_residual"),
     "Overrides of the system's OCP solver settings a synthesis job may make (REST options).",
 )
 """The fields of :class:`OcpSettings` a synthesis job may override (REST ``options``)."""
