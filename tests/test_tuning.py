@@ -411,7 +411,7 @@ def _second_theta(client, study_id: str) -> dict[str, float]:
 
 
 def test_a_head_start_goes_where_the_source_was_best_and_is_never_the_studys_own(client):
-    """A study warm-started from another study's told trials: its second θ (after θ_nom) goes
+    """A study warm-started (``residual``) from another study's told trials: its second θ (after θ_nom) goes
     towards where the source did best, where a cold study's goes to its Sobol design; the source
     trials are the study's data, never its trials or its best; the same seed, the same θ."""
     source = client.post("/api/v1/studies", json={"system": "cartpole", "seed": 2}).json()
@@ -421,8 +421,10 @@ def test_a_head_start_goes_where_the_source_was_best_and_is_never_the_studys_own
         theta = {n: float(rng.uniform(p["lower"], p["upper"])) for n, p in params.items()}
         client.post(f"/api/v1/studies/{source['id']}/trials", json={"theta": theta, "reward": reward_of(theta)})
     best = client.get(f"/api/v1/studies/{source['id']}").json()["best"]["theta"]
-    body = {"system": "cartpole", "seed": 2, "warm_start": [source["id"]]}
+    # the residual head start (the kernel one, the default, takes no location from the source)
+    body = {"system": "cartpole", "seed": 2, "warm_start": [source["id"]], "head_start": "residual"}
     warm = client.post("/api/v1/studies", json=body).json()
+    assert warm["settings"]["head_start"] == "residual" and source["settings"]["head_start"] == "kernel"
     assert (warm["warm_start"], warm["source_trials"], warm["trials"], warm["best"]) == ([source["id"]], 16, [], None)
     cold = client.post("/api/v1/studies", json={"system": "cartpole", "seed": 2}).json()
 

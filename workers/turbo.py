@@ -66,12 +66,14 @@ class TurboOptions(Settings):
     ``constraint`` (the reward GP on the episodes that did not crash, a second GP on the crash
     indicator, candidates sampled feasible first: SCBO's constrained Thompson sampling)."""
 
-    head_start: Literal["residual", "kernel"] = "residual"
-    """How a head start's source trials (``warm_start``) enter: ``residual`` (a GP on them is the
-    prior mean of the study's reward, and the study's own GP models what differs) or ``kernel``
-    (the source GP's kernel, noise and reward scale are the study's GP's, fixed, and only its
-    constant mean is the study's own: the source says how the reward varies with θ, not where it
-    is best; a pre-trained GP prior as in HyperBO, without its mean)."""
+    head_start: Literal["residual", "kernel"] = "kernel"
+    """How a head start's source trials (``warm_start``) enter: ``kernel`` (the source GP's kernel,
+    noise and reward scale are the study's GP's, fixed, and only its constant mean is the study's
+    own: the source says how the reward varies with θ, not where it is best; a pre-trained GP
+    prior as in HyperBO, without its mean) or ``residual`` (a GP on them is the prior mean of the
+    study's reward, and the study's own GP models what differs). ``kernel`` was ahead of
+    ``residual`` from both sources after 5, 10 and 20 episodes on the cartpole, where the best θ
+    moves with the plant (docs/tuning.md)."""
     max_crashes: Bounded(0, 100_000) | None = None
     """Crashed episodes the study may spend (hardware that falls over is a budget); None: no
     budget. Once as many trials were told as crashed, suggestions stay where no crash was seen:
