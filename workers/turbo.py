@@ -380,10 +380,12 @@ def turbo_suggest_batch(
     reproducible); the batch for q is the first q points of the batch for any larger q.
 
     source: (xs (m, d), ys (m,)) told trials of related studies (a simulation, a sibling robot)
-    in this study's cube and reward units, a head start (:func:`_source_mean`): a GP on them is
-    the prior mean of this study's reward, whose own GP models what differs (the residual); the
-    Sobol design is skipped, and the region is centred on the study's point of best posterior
-    mean. The source never enters the study's best or its state.
+    in this study's cube and reward units, a head start (:func:`_source_mean`, a GP on them),
+    as ``settings.head_start`` says: ``kernel``, the study's GP has that GP's hyperparameters
+    (:func:`_gp_with_kernel_of`); ``residual``, that GP's mean is the prior mean of this study's
+    reward, whose own GP models what differs, and the region is centred on the study's point of
+    best posterior mean. Either way the Sobol design is skipped, and the source never enters the
+    study's best or its state.
     """
     import torch
     from torch.quasirandom import SobolEngine
