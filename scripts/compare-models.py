@@ -74,7 +74,11 @@ def main() -> int:
             t0 = time.perf_counter()
             runs = pool.map(expert_outcomes, [system] * len(crashed), [[thetas[i]] for i in crashed])
             expert = {i: run[0] for i, run in zip(crashed, runs, strict=True)}
-            out["expert"] = {"crashes": {i: t for i, (_, t) in expert.items() if t is not None}, "plants": crashed}
+            out["expert"] = {
+                "plants": crashed,
+                "crashes": {i: t for i, (_, t) in expert.items() if t is not None},
+                "rewards": {i: r for i, (r, _) in expert.items()},
+            }
             said = [
                 f"{i}: " + ("up" if t is None else f"crashed at {t:.2f}") + f" (R {r:.3f})"
                 for i, (r, t) in expert.items()
