@@ -15,7 +15,7 @@ from pydantic import Field
 
 from workers.episode import EpisodeNoise
 from workers.errors import InvalidInputError
-from workers.settings import JsonInt, Settings, overrides_of
+from workers.settings import Bounded, JsonInt, Settings, overrides_of
 from workers.structures import AmpcStructure, PolicyStructure
 from workers.systems.defaults import BenchmarkSizes, CampaignRecipe, CampaignTargets, NetworkDefaults, StudyDefaults
 from workers.tasks import EpisodeTask
@@ -110,7 +110,7 @@ class OcpSettings(Settings):
     """IPOPT's ``tol`` (FATROP's too): tight, because sensitivities read the active set off the solution."""
     max_iter: JsonInt = Field(400, ge=5, le=5000)
     """IPOPT's ``max_iter`` per start (FATROP's too)."""
-    continued_max_iter: JsonInt | None = Field(None, ge=1, le=5000)
+    continued_max_iter: Bounded(1, 5000) | None = None
     """Iteration cap of a continued solve's first attempt, the warm start from the previous
     control step's solution (FATROP's call and IPOPT's primal-dual repeat each): a warm start that
     has not converged by then goes on to the homotopy. None: ``max_iter``. On the wheelbot's turns
