@@ -77,7 +77,9 @@ def test_schemathesis_finds_no_failure(served, tmp_path):
             "--max-examples",
             str(EXAMPLES),
             "--seed",
-            "14",
+            # the walk follows the schema: when it grows, a seed may no longer reach a tell (14 did
+            # not once head_start and continued_max_iter were added; 15 and 16 both pass)
+            "15",
             "--workers",
             "1",
             "--no-shrink",
