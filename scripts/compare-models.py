@@ -1,9 +1,10 @@
 """Models of one system side by side on the same plants: a campaign's test evaluation
-(workers.campaign.evaluate: the whole task, told θ_nom and told the true θ, and the nominal plant)
-on the test set of campaign seed ``--seed``, the plants split across ``--workers`` processes.
+(workers.campaign.evaluate_set: the whole task with the robot's noise, told θ_nom and told the true
+θ, and the nominal plant) on the test set of campaign seed ``--seed``, the plants split across
+``--workers`` processes.
 With a seed no campaign ran, the plants took no part in any choice. Each model's crashed plants
 are listed; ``--expert`` runs the expert (the MPC, told θ_nom) on those plants too, to tell a
-crash the imitation causes from a plant no controller told θ_nom holds.
+crash the imitation causes from a plant no controller told θ_nom holds (on the same noise).
 
     OMP_NUM_THREADS=1 .venv/bin/python scripts/compare-models.py --seed 1 --instances 100 \
         models/wheelbot DIR [DIR ...] [--expert] [--json out.json]
@@ -18,17 +19,15 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from workers.campaign import TEST, Evaluation, evaluate, expert_outcomes, instance_thetas, joined
+from workers.campaign import TEST, Evaluation, evaluate_set, expert_outcomes, instance_thetas, joined, noise_seeds
 from workers.model_card import CARD_FILE, load_model_card
 from workers.systems import get_system
 
 
-def _part(model_dir: str, thetas: list[list[float]], nominal_plant: bool) -> Evaluation:
-    return evaluate(load_model_card(model_dir), np.asarray(thetas), nominal_plant=nominal_plant)
+def _part(model_dir: str, seed: int, n: int, part: int, parts: int, nominal_episodes: int) -> Evaluation:
+    return evaluate_set(load_model_card(model_dir), seed, TEST, n, None, part, parts, nominal_episodes)
 
 
 def main() -> int:
@@ -37,25 +36,30 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1, help="campaign seed whose test set is used")
     ap.add_argument("--instances", type=int, default=100)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--nominal-episodes", type=int, default=2, help="noisy episodes on the nominal plant")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here")
     ap.add_argument("--expert", action="store_true", help="run the expert on every plant a model crashed on")
     args = ap.parse_args()
     for model in args.models:
         if not (model / CARD_FILE).is_file():
             ap.error(f"{model} has no {CARD_FILE}")
-    if args.instances < 1 or args.workers < 1:
-        ap.error("--instances and --workers: at least 1")
+    if args.instances < 1 or args.workers < 1 or args.nominal_episodes < 1:
+        ap.error("--instances, --workers and --nominal-episodes: at least 1")
     systems = {load_model_card(m).system for m in args.models}
     if len(systems) != 1:
         ap.error(f"the models are of several systems: {sorted(systems)}")
     system = systems.pop()
     thetas = instance_thetas(get_system(system), args.seed, TEST, args.instances)
-    parts = np.array_split(thetas, min(args.workers, args.instances))
+    noise = noise_seeds(args.seed, TEST, args.instances)
+    parts = min(args.workers, args.instances)
     out = {}
     with ProcessPoolExecutor(args.workers) as pool:
         for model in args.models:
             t0 = time.perf_counter()
-            futures = [pool.submit(_part, str(model), p.tolist(), i == 0) for i, p in enumerate(parts)]
+            futures = [
+                pool.submit(_part, str(model), args.seed, args.instances, i, parts, args.nominal_episodes)
+                for i in range(parts)
+            ]
             evaluation = joined([f.result() for f in futures])
             figures = evaluation.figures(args.seed)
             crashes = {i: t for i, t in enumerate(evaluation.crash_s_nominal) if t is not None}
@@ -72,7 +76,9 @@ def main() -> int:
         if args.expert:
             crashed = sorted({i for figures in out.values() for i in figures["crashes"]})
             t0 = time.perf_counter()
-            runs = pool.map(expert_outcomes, [system] * len(crashed), [[thetas[i]] for i in crashed])
+            runs = pool.map(
+                expert_outcomes, [system] * len(crashed), [[thetas[i]] for i in crashed], [[noise[i]] for i in crashed]
+            )
             expert = {i: run[0] for i, run in zip(crashed, runs, strict=True)}
             out["expert"] = {
                 "plants": crashed,

@@ -30,15 +30,17 @@ from services.job_store import JobStore
 from services.models import CampaignRow, RunState, ShardRow, TrainingRow, get_or_not_found, next_seq, utcnow
 from services.training_service import TrainingStore
 from workers.campaign import (
+    NOMINAL,
     PROBE,
     SELECTION,
     TEST,
     CampaignSpec,
     Evaluation,
-    evaluate,
-    expert_nominal_reward,
+    evaluate_set,
+    expert_outcomes,
     instance_thetas,
     joined,
+    noise_seeds,
     selection_score,
     targets_met,
 )
@@ -57,15 +59,13 @@ FINISHED = ("succeeded", "stopped", "failed", "cancelled")
 
 
 def run_evaluation(
-    model_dir: str, seed: int, which: int, n: int, round: int | None, part: int, parts: int
+    model_dir: str, seed: int, which: int, n: int, round: int | None, part: int, parts: int, nominal_episodes: int = 0
 ) -> tuple[Evaluation, float]:
-    """Body of an evaluation task: the model on part ``part`` of ``parts`` (a contiguous slice) of
-    the n instances of set ``which`` (a probe's: of ``round``), the nominal plant with the first
-    part; the evaluation and the seconds it took (counted in the campaign's core-hours)."""
+    """Body of an evaluation task (:func:`workers.campaign.evaluate_set`): the evaluation and the
+    seconds it took (counted in the campaign's core-hours)."""
     t0 = time.perf_counter()
     card = load_model_card(model_dir)
-    thetas = np.array_split(instance_thetas(get_system(card.system), seed, which, n, round), parts)[part]
-    return evaluate(card, thetas, nominal_plant=part == 0), time.perf_counter() - t0
+    return evaluate_set(card, seed, which, n, round, part, parts, nominal_episodes), time.perf_counter() - t0
 
 
 def evaluation_figures(
@@ -87,10 +87,13 @@ def evaluation_figures(
 evaluation_task = ray.remote(num_cpus=1, max_retries=1)(run_evaluation)
 
 
-def run_expert(system: str) -> dict[str, Any]:
-    """Body of the expert's task: its nominal-plant reward and the seconds it took."""
+def run_expert(system: str, seed: int, episode: int) -> dict[str, Any]:
+    """Body of one of the expert's nominal-plant episodes (the noise of ``episode`` of the
+    campaign's :data:`NOMINAL` seeds): its reward and the seconds it took."""
     t0 = time.perf_counter()
-    return {"expert_nominal_reward": expert_nominal_reward(system), "seconds": time.perf_counter() - t0}
+    noise = noise_seeds(seed, NOMINAL, episode + 1)[episode:]
+    ((reward, _),) = expert_outcomes(system, [None], noise)
+    return {"reward": reward, "seconds": time.perf_counter() - t0}
 
 
 expert_task = ray.remote(num_cpus=1, max_retries=1)(run_expert)
@@ -332,12 +335,14 @@ class CampaignRunner:
         recipe = spec.recipe
         n = {SELECTION: recipe.selection_instances, TEST: recipe.test_instances, PROBE: recipe.probe_instances}[which]
         keys = [(row.id, row.round, str(which), m) for m in models]
-        parts = max(1, min(n, int(ray.cluster_resources().get("CPU", 1)) // len(models)))
         for key, model in zip(keys, models, strict=True):
             if key not in self._evaluations:
+                parts = max(1, min(n, int(ray.cluster_resources().get("CPU", 1)) // len(models)))
+                nominal = recipe.nominal_episodes
                 path = self.store.trainings.get_model(model).path
                 self._evaluations[key] = [
-                    evaluation_task.remote(path, spec.seed, which, n, round, part, parts) for part in range(parts)
+                    evaluation_task.remote(path, spec.seed, which, n, round, part, parts, nominal)
+                    for part in range(parts)
                 ]
         refs = [ref for k in keys for ref in self._evaluations[k]]
         done, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s)
@@ -353,17 +358,26 @@ class CampaignRunner:
                 self._evaluations.pop(k, None)
 
     def _expert(self, row: CampaignRow, spec: CampaignSpec) -> dict | None:
-        """The expert's nominal-plant reward (once a campaign, in round 0's test), None while it runs."""
+        """The expert's nominal-plant reward, on the noise of the model's (once a campaign, from
+        round 0's test; its episodes run side by side), None while any runs."""
         key = (row.id, 0, "expert", "")
         if key not in self._evaluations:
-            self._evaluations[key] = [expert_task.remote(spec.system)]
-        done, _ = ray.wait(self._evaluations[key], timeout=self.poll_s)
-        if not done:
+            n = spec.recipe.nominal_episodes
+            self._evaluations[key] = [expert_task.remote(spec.system, spec.seed, j) for j in range(n)]
+        refs = self._evaluations[key]
+        done, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s)
+        if len(done) < len(refs):
             return None
         try:
-            return ray.get(self._evaluations.pop(key)[0])
+            episodes = ray.get(self._evaluations.pop(key))
         except RayError as exc:
-            raise _CampaignFailed(f"the expert's nominal episode failed: {exc}") from None
+            raise _CampaignFailed(f"the expert's nominal episodes failed: {exc}") from None
+        rewards = [e["reward"] for e in episodes]
+        return {
+            "expert_nominal_reward": float(np.mean(rewards)),
+            "rewards": rewards,
+            "seconds": sum(e["seconds"] for e in episodes),
+        }
 
     def _select(self, row: CampaignRow, spec: CampaignSpec) -> bool:
         rounds = self._rounds(row)

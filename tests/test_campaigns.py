@@ -17,7 +17,20 @@ import numpy as np
 import pytest
 
 from tests.helpers import free_port, serve, wait_up
-from workers.campaign import PROBE, SELECTION, TEST, Evaluation, instance_thetas, targets_met
+from workers.campaign import (
+    NOMINAL,
+    PROBE,
+    SELECTION,
+    TEST,
+    Evaluation,
+    evaluate,
+    evaluate_set,
+    expert_outcomes,
+    instance_thetas,
+    noise_seeds,
+    targets_met,
+)
+from workers.model_card import load_model_card
 from workers.systems import CampaignRecipe, CampaignTargets, get_system
 
 
@@ -54,12 +67,30 @@ def test_an_evaluation_in_parts_has_the_figures_of_the_whole():
     from services.campaigns import evaluation_figures, run_evaluation
 
     model = str(Path(__file__).resolve().parents[1] / "models" / "cartpole")
-    whole = [run_evaluation(model, 4, PROBE, 3, 1, 0, 1)]
-    parts = [run_evaluation(model, 4, PROBE, 3, 1, part, 2) for part in range(2)]
+    whole = [run_evaluation(model, 4, PROBE, 3, 1, 0, 1, 2)]
+    parts = [run_evaluation(model, 4, PROBE, 3, 1, part, 2, 2) for part in range(2)]
     assert [len(e.reward_true) for e, _ in parts] == [2, 1] and np.isnan(parts[1][0].nominal_plant_reward)
     a, b = (evaluation_figures(e, "cartpole", 4, PROBE, 3, 1) for e in (whole, parts))
     assert a.pop("seconds") > 0 and b.pop("seconds") > 0
     assert a == b and a["instances"] == 3 and np.isfinite(a["nominal_plant_reward"])
+
+
+def test_an_evaluation_runs_with_the_robots_noise_seeded_per_plant_and_the_expert_on_the_same():
+    """The campaign's episodes carry the system's EpisodeNoise: the same seeds repeat an
+    evaluation figure for figure, other seeds change it, and the expert's nominal episode on a
+    seed is not its noise-free one (a noise-free wheelbot expert never leaves the upright rest)."""
+    card = load_model_card(Path(__file__).resolve().parents[1] / "models" / "cartpole")
+    system = get_system("cartpole")
+    thetas = instance_thetas(system, 5, TEST, 2)
+    noise = noise_seeds(5, TEST, 2)
+    noisy = evaluate(card, thetas, noise, noise_seeds(5, NOMINAL, 1))
+    assert evaluate(card, thetas, noise, noise_seeds(5, NOMINAL, 1)) == noisy
+    assert evaluate(card, thetas, None, noise_seeds(5, NOMINAL, 1)).reward_nominal != noisy.reward_nominal
+    assert evaluate(card, thetas, noise_seeds(6, TEST, 2)).reward_true != noisy.reward_true
+    assert np.isnan(evaluate(card, thetas[:1], noise[:1]).nominal_plant_reward)
+    assert evaluate_set(card, 5, TEST, 2, nominal_episodes=1) == noisy
+    (quiet, _), (loud, _) = expert_outcomes("cartpole", [None, None], [None, noise_seeds(5, NOMINAL, 1)[0]])
+    assert np.isfinite(quiet) and np.isfinite(loud) and quiet != loud
 
 
 def test_a_recipe_refuses_policy_runs_in_round_0_and_a_round_without_jobs():

@@ -9,11 +9,13 @@ the *test* instances, which no choice ever sees (their seeds are disjoint by con
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field
 
+from workers.episode import Policy
 from workers.model_card import ModelCard
 from workers.mpc import MpcPolicy
 from workers.ocp import ParametricOcp
@@ -22,18 +24,32 @@ from workers.policy import AmpcPolicy
 from workers.settings import INT32_MAX, JsonInt, Settings
 from workers.systems import CampaignBudget, CampaignRecipe, CampaignTargets, System, get_system
 
-SELECTION, TEST, PROBE = 1, 2, 3
+SELECTION, TEST, PROBE, NOMINAL = 1, 2, 3, 4
 """The instance sets, as the second entry of each instance's seed: never the same plant. A
 round's probe set (its plants then also carry the round) finds where the next round's task runs
-focus; the selection set picks among a round's seeds; the test set only reports."""
+focus; the selection set picks among a round's seeds; the test set only reports. NOMINAL seeds
+the noise of the nominal plant's episodes."""
+
+
+def instance_seeds(campaign_seed: int, which: int, n: int, round: int | None = None) -> list[list[int]]:
+    """The seeds of the n instances of set ``which``: [campaign_seed, which, i], a probe's
+    [campaign_seed, PROBE, round, i]. An instance's plant is drawn from its seed, the noise of its
+    episodes from the seed with a 0 appended."""
+    prefix = [campaign_seed, which] if round is None else [campaign_seed, which, round]
+    return [[*prefix, i] for i in range(n)]
 
 
 def instance_thetas(system: System, campaign_seed: int, which: int, n: int, round: int | None = None) -> np.ndarray:
     """(n, n_theta) true parameters of the instances of set ``which`` (:data:`SELECTION`,
-    :data:`TEST`, or round ``round``'s :data:`PROBE`): instance i is drawn from the seed
-    [campaign_seed, which, i], a probe's from [campaign_seed, PROBE, round, i]."""
-    prefix = [campaign_seed, which] if round is None else [campaign_seed, which, round]
-    return np.array([system.random_instance(np.random.default_rng([*prefix, i])) for i in range(n)])
+    :data:`TEST`, or round ``round``'s :data:`PROBE`), each drawn from its :func:`instance_seeds`."""
+    seeds = instance_seeds(campaign_seed, which, n, round)
+    return np.array([system.random_instance(np.random.default_rng(seed)) for seed in seeds])
+
+
+def noise_seeds(campaign_seed: int, which: int, n: int, round: int | None = None) -> list[list[int]]:
+    """The seeds of the episodes' noise on the n instances of set ``which`` (:data:`NOMINAL`: the
+    nominal plant's episodes)."""
+    return [[*seed, 0] for seed in instance_seeds(campaign_seed, which, n, round)]
 
 
 @dataclass(frozen=True)
@@ -46,7 +62,7 @@ class Evaluation:
     crashed_nominal: tuple[bool, ...]
     succeeded_true: tuple[bool, ...]
     nominal_plant_reward: float
-    """The task on the nominal plant, told θ_nom."""
+    """The task on the nominal plant, told θ_nom: the mean reward of its noisy episodes."""
     crash_s_nominal: tuple[float | None, ...] = ()
     """Per instance, the task time [s] of the crash told θ_nom; None: it stayed up."""
 
@@ -79,29 +95,64 @@ class Evaluation:
         }
 
 
-def evaluate(card: ModelCard, thetas: np.ndarray, nominal_plant: bool = True) -> Evaluation:
-    """The system's whole task, noise-free, from its start, on each plant of ``thetas`` (n, n_theta)
-    and (``nominal_plant``, else its reward is NaN) on the nominal plant, the policy told θ_nom and
-    told each plant's true θ."""
+def _run_task(system: System, plant: Plant, policy: Policy, seed: Sequence[int] | None):
+    """The system's whole task from its start, with the robot's noise drawn from ``seed`` (None:
+    noise-free): its outcome, whether it succeeded, and the task time [s] it ran."""
+    task = system.task()
+    noise, rng = (None, None) if seed is None else (system.episode_noise, np.random.default_rng(seed))
+    episode = task.run(plant, policy, task.initial_state(), task.duration_s, noise=noise, rng=rng)
+    return task.outcome(episode), task.succeeded(episode), (len(episode.states) - 1) * episode.dt
+
+
+def evaluate(
+    card: ModelCard,
+    thetas: np.ndarray,
+    noise: Sequence[Sequence[int]] | None = None,
+    nominal_noise: Sequence[Sequence[int]] = (),
+) -> Evaluation:
+    """The system's whole task, from its start, on each plant of ``thetas`` (n, n_theta), the
+    policy told θ_nom and told each plant's true θ, both on the same noise (the robot's, drawn from
+    ``noise[i]`` on plant i; None: noise-free), and on the nominal plant once per seed of
+    ``nominal_noise`` told θ_nom (its mean reward; none: NaN)."""
     system = get_system(card.system)
-    task, policy = system.task(), AmpcPolicy(card)
+    policy = AmpcPolicy(card)
 
-    def run(theta_true: np.ndarray | None, told: np.ndarray | None):
+    def run(theta_true: np.ndarray | None, told: np.ndarray | None, seed: Sequence[int] | None):
         plant = Plant(system, theta_true, control_dt=card.control_dt)
-        episode = task.run(plant, lambda s: policy(s, told), task.initial_state(), task.duration_s)
-        return task.outcome(episode), task.succeeded(episode), (len(episode.states) - 1) * episode.dt
+        return _run_task(system, plant, lambda s: policy(s, told), seed)
 
-    nominal = run(None, None)[0].reward if nominal_plant else float("nan")
-    told_nom = [run(theta, None) for theta in thetas]
-    told_true = [run(theta, theta) for theta in thetas]
+    seeds = noise if noise is not None else [None] * len(thetas)
+    nominal = [run(None, None, seed)[0].reward for seed in nominal_noise]
+    told_nom = [run(theta, None, seed) for theta, seed in zip(thetas, seeds, strict=True)]
+    told_true = [run(theta, theta, seed) for theta, seed in zip(thetas, seeds, strict=True)]
     return Evaluation(
         tuple(o.reward for o, _, _ in told_nom),
         tuple(o.reward for o, _, _ in told_true),
         tuple(o.crashed for o, _, _ in told_nom),
         tuple(ok for _, ok, _ in told_true),
-        nominal,
+        float(np.mean(nominal)) if nominal else float("nan"),
         tuple(t if o.crashed else None for o, _, t in told_nom),
     )
+
+
+def evaluate_set(
+    card: ModelCard,
+    campaign_seed: int,
+    which: int,
+    n: int,
+    round: int | None = None,
+    part: int = 0,
+    parts: int = 1,
+    nominal_episodes: int = 0,
+) -> Evaluation:
+    """A campaign's evaluation of ``card`` on part ``part`` of ``parts`` (a contiguous slice) of the
+    n instances of set ``which`` (a probe's: of ``round``), with the robot's noise seeded per
+    instance (:func:`noise_seeds`), and with the first part ``nominal_episodes`` noisy episodes on
+    the nominal plant."""
+    thetas = np.array_split(instance_thetas(get_system(card.system), campaign_seed, which, n, round), parts)[part]
+    noise = np.array_split(np.array(noise_seeds(campaign_seed, which, n, round)), parts)[part].tolist()
+    nominal = noise_seeds(campaign_seed, NOMINAL, nominal_episodes) if part == 0 else []
+    return evaluate(card, thetas, noise, nominal)
 
 
 def joined(parts: list[Evaluation]) -> Evaluation:
@@ -121,25 +172,22 @@ def joined(parts: list[Evaluation]) -> Evaluation:
     )
 
 
-def expert_nominal_reward(system_name: str) -> float:
-    """The expert's (the MPC's, every OCP interval) reward through the whole task on the nominal
-    plant, from the task's start: what the policy's nominal reward is measured against."""
-    return expert_outcomes(system_name, [None])[0][0]
-
-
-def expert_outcomes(system_name: str, thetas) -> list[tuple[float, float | None]]:
-    """The expert's whole task, noise-free, told θ_nom, on the plant of each true θ of ``thetas``
-    (None: the nominal plant): per plant (reward, task time [s] of the crash or None). Whether a
-    policy's crash is the plant's or the imitation's (scripts/compare-models.py --expert)."""
+def expert_outcomes(
+    system_name: str, thetas, noise: Sequence[Sequence[int]] | None = None
+) -> list[tuple[float, float | None]]:
+    """The expert's (the MPC's, every OCP interval, told θ_nom) whole task on the plant of each
+    true θ of ``thetas`` (None: the nominal plant), with the robot's noise drawn from ``noise[i]``
+    (None: noise-free): per plant (reward, task time [s] of the crash or None). What a policy's
+    nominal reward is measured against (on the noise of :data:`NOMINAL`'s seeds: noise-free, the
+    MPC warm-started at the upright rest stays there and never turns), and whether a policy's crash
+    is the plant's or the imitation's (scripts/compare-models.py --expert)."""
     system = get_system(system_name)
     ocp = ParametricOcp(system)
-    task = system.task()
+    seeds = noise if noise is not None else [None] * len(thetas)
     out = []
-    for theta in thetas:
-        plant = Plant(system, theta, control_dt=ocp.settings.dt)
-        episode = task.run(plant, MpcPolicy(ocp), task.initial_state(), task.duration_s)
-        outcome = task.outcome(episode)
-        out.append((outcome.reward, (len(episode.states) - 1) * episode.dt if outcome.crashed else None))
+    for theta, seed in zip(thetas, seeds, strict=True):
+        outcome, _, ran_s = _run_task(system, Plant(system, theta, control_dt=ocp.settings.dt), MpcPolicy(ocp), seed)
+        out.append((outcome.reward, ran_s if outcome.crashed else None))
     return out
 
 

@@ -162,7 +162,7 @@ def _train_and_select(data, settings: TrainingSettings, seeds: list[int], out: P
     import torch
 
     from services.model_store import save_model, train_validate_save
-    from workers.campaign import SELECTION, evaluate, instance_thetas, selection_score
+    from workers.campaign import SELECTION, evaluate_set, selection_score
     from workers.training import validate_closed_loop
 
     places = {seed: out.parent / f".{out.name}.seed{seed}" for seed in seeds}
@@ -171,10 +171,8 @@ def _train_and_select(data, settings: TrainingSettings, seeds: list[int], out: P
         for seed in seeds:
             only = settings.model_copy(update={"seed": seed, "validation_instances": 0})
             cards[seed], _ = train_validate_save(data, only, places[seed], on_epoch=show)
-            thetas = instance_thetas(
-                get_system(cards[seed].system), 0, SELECTION, max(1, settings.validation_instances)
-            )
-            figures[seed] = evaluate(cards[seed], thetas).figures()
+            n = max(1, settings.validation_instances)
+            figures[seed] = evaluate_set(cards[seed], 0, SELECTION, n).figures()
             print(f"seed {seed}: selection score {selection_score(figures[seed]):.4f}", flush=True)
         chosen = max(seeds, key=lambda k: selection_score(figures[k]))
         card, where = cards[chosen], places[chosen]

@@ -340,7 +340,12 @@ pages.campaign = (id) => ({
     const at = (key) => tested.map((r) => [r.core_hours, r.test[key]]);
     const charts = tested.length ? [Charts.lines("test instances against core-hours", "core-hours", [
       { label: "crash-free told θ_nom", color: "#16a34a", dots: true, points: at("crash_free") },
-      { label: "success told the true θ", color: "#2563eb", dots: true, points: at("success_true") }])] : [];
+      { label: "success told the true θ", color: "#2563eb", dots: true, points: at("success_true") }]),
+    Charts.lines("mean reward against core-hours", "core-hours", [
+      { label: "told θ_nom", color: "#9333ea", dots: true, points: at("mean_reward_nominal") },
+      { label: "told the true θ", color: "#2563eb", dots: true, points: at("mean_reward_true") },
+      { label: "nominal plant", color: "#ea580c", dots: true, points: at("nominal_plant_reward") },
+      { label: "the expert, nominal plant", color: "#6b7280", points: at("expert_nominal_reward") }])] : [];
     const cancel = h("button", { class: "danger", id: "cancel-campaign", disabled: !ACTIVE.has(c.state), onclick: () => act(() => api(`/campaigns/${id}/cancel`, { method: "POST" })) }, "Cancel");
     const study = h("button", { id: "study-on-best", disabled: !c.best_model_id, onclick: async () => {
       const s = await act(() => api("/studies", { method: "POST", json: { system: c.system, model_id: c.best_model_id } }));
@@ -354,7 +359,7 @@ pages.campaign = (id) => ({
         card("ended", c.stop_reason || c.error || "–")),
       h("div", { class: "charts", id: "campaign-charts" }, charts),
       h("h3", {}, "Rounds"),
-      table(["round", "labelled", "samples", "jobs", "trainings", "model", "crash-free", "success (true θ)", "gain [95 %]", "core-h"],
+      table(["round", "labelled", "samples", "jobs", "trainings", "model", "crash-free", "success (true θ)", "gain [95 %]", "nominal plant (expert)", "core-h"],
         c.rounds.map((r) => h("tr", { dataset: { round: r.round } },
           h("td", { class: "num" }, r.round), h("td", {}, r.kind || "–"), h("td", { class: "num", title: r.samples_by_kind ? Object.entries(r.samples_by_kind).map(([k, n]) => `${k} ${n}`).join(", ") : "" }, r.samples_by_kind ? Object.values(r.samples_by_kind).join(" + ") : (r.samples ?? "–")),
           h("td", {}, ...((r.job_ids || []).length ? r.job_ids.flatMap((j, i) => [i ? ", " : "", link(`#/jobs/${j}`, j)]) : ["–"])), h("td", {}, (r.training_ids || []).join(", ") || "–"),
@@ -362,6 +367,7 @@ pages.campaign = (id) => ({
           h("td", { class: "num" }, r.test ? `${num(100 * r.test.crash_free)} %` : "–"),
           h("td", { class: "num" }, r.test ? `${num(100 * r.test.success_true)} %` : "–"),
           h("td", { class: "num" }, r.test ? `${num(r.test.gain)} [${num(r.test.gain_low)}, ${num(r.test.gain_high)}]` : "–"),
+          h("td", { class: "num" }, r.test ? `${num(r.test.nominal_plant_reward)} (${num(r.test.expert_nominal_reward)})` : "–"),
           h("td", { class: "num" }, r.core_hours !== undefined ? num(r.core_hours) : "–"))), { id: "rounds-table" }));
   },
 });

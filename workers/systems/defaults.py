@@ -149,3 +149,7 @@ class CampaignRecipe(Settings):
     """Random plants that pick among the seeds."""
     test_instances: JsonInt = Field(100, ge=1, le=1000)
     """Random plants the figures are reported on, which took no part in any choice."""
+    nominal_episodes: JsonInt = Field(2, ge=1, le=64)
+    """Episodes of the whole task on the nominal plant, with the robot's noise, whose mean reward is
+    the nominal reward that the target compares: the model's and the expert's, on the same noise
+    (each of the expert's costs about one whole task run of synthesis)."""
