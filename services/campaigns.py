@@ -88,12 +88,14 @@ evaluation_task = ray.remote(num_cpus=1, max_retries=1)(run_evaluation)
 
 
 def run_expert(system: str, seed: int, episode: int) -> dict[str, Any]:
-    """Body of one of the expert's nominal-plant episodes (the noise of ``episode`` of the
-    campaign's :data:`NOMINAL` seeds): its reward and the seconds it took."""
+    """Body of one of the expert's nominal-plant episodes (on the noise of ``episode`` of the
+    campaign's :data:`NOMINAL` seeds): the reward of the MPC through the robot's policy structure
+    (what the target compares with), that of the MPC as it is, and the seconds they took."""
     t0 = time.perf_counter()
     noise = noise_seeds(seed, NOMINAL, episode + 1)[episode:]
-    ((reward, _),) = expert_outcomes(system, [None], noise)
-    return {"reward": reward, "seconds": time.perf_counter() - t0}
+    ((structured, _),) = expert_outcomes(system, [None], noise, structured=True)
+    ((mpc, _),) = expert_outcomes(system, [None], noise)
+    return {"reward": structured, "mpc_reward": mpc, "seconds": time.perf_counter() - t0}
 
 
 expert_task = ray.remote(num_cpus=1, max_retries=1)(run_expert)
@@ -358,8 +360,8 @@ class CampaignRunner:
                 self._evaluations.pop(k, None)
 
     def _expert(self, row: CampaignRow, spec: CampaignSpec) -> dict | None:
-        """The expert's nominal-plant reward, on the noise of the model's (once a campaign, from
-        round 0's test; its episodes run side by side), None while any runs."""
+        """The expert's nominal-plant rewards (:func:`run_expert`), on the noise of the model's (once
+        a campaign, from round 0's test; its episodes run side by side), None while any runs."""
         key = (row.id, 0, "expert", "")
         if key not in self._evaluations:
             n = spec.recipe.nominal_episodes
@@ -372,10 +374,10 @@ class CampaignRunner:
             episodes = ray.get(self._evaluations.pop(key))
         except RayError as exc:
             raise _CampaignFailed(f"the expert's nominal episodes failed: {exc}") from None
-        rewards = [e["reward"] for e in episodes]
         return {
-            "expert_nominal_reward": float(np.mean(rewards)),
-            "rewards": rewards,
+            "expert_nominal_reward": float(np.mean([e["reward"] for e in episodes])),
+            "mpc_nominal_reward": float(np.mean([e["mpc_reward"] for e in episodes])),
+            "episodes": episodes,
             "seconds": sum(e["seconds"] for e in episodes),
         }
 
@@ -406,7 +408,11 @@ class CampaignRunner:
         if figures is None or "expert" not in rounds[0]:
             return True
         expert = rounds[0]["expert"]
-        this["test"] = {**figures[0], "expert_nominal_reward": expert["expert_nominal_reward"]}
+        this["test"] = {
+            **figures[0],
+            "expert_nominal_reward": expert["expert_nominal_reward"],
+            "mpc_nominal_reward": expert.get("mpc_nominal_reward"),  # absent from campaigns before it
+        }
         this["evaluation_seconds"] += figures[0]["seconds"] + (expert["seconds"] if row.round == 0 else 0.0)
         previous = [r["selection_score"] for r in rounds[: row.round]]
         improved = not previous or this["selection_score"] > max(previous)

@@ -91,6 +91,9 @@ def test_an_evaluation_runs_with_the_robots_noise_seeded_per_plant_and_the_exper
     assert evaluate_set(card, 5, TEST, 2, nominal_episodes=1) == noisy
     (quiet, _), (loud, _) = expert_outcomes("cartpole", [None, None], [None, noise_seeds(5, NOMINAL, 1)[0]])
     assert np.isfinite(quiet) and np.isfinite(loud) and quiet != loud
+    # the cartpole's policies are the plain AMPC at the OCP's rate: the structured expert is the MPC
+    ((structured, crashed),) = expert_outcomes("cartpole", [None], noise_seeds(5, NOMINAL, 1), structured=True)
+    assert structured == pytest.approx(loud, abs=1e-6) and crashed is None  # (the solver's own tolerance)
 
 
 def test_a_recipe_refuses_policy_runs_in_round_0_and_a_round_without_jobs():

@@ -302,12 +302,12 @@ def test_campaign_pages_start_show_and_cancel_one(server, browser):
     rounds = service.campaigns.get(campaign_id).rounds
     figures = {"crash_free": 0.93, "success_true": 0.71, "gain": 0.071, "gain_low": 0.031, "gain_high": 0.116}
     figures |= {"mean_reward_nominal": -0.31, "mean_reward_true": -0.239, "instances": 100}
-    figures |= {"nominal_plant_reward": -0.186, "expert_nominal_reward": -0.0765}
+    figures |= {"nominal_plant_reward": -0.186, "expert_nominal_reward": -0.139, "mpc_nominal_reward": -0.0765}
     service.campaigns.save(campaign_id, rounds=[{**rounds[0], "test": figures, "core_hours": 2.59}, *rounds[1:]])
     browser.get(f"{base}/#/campaigns/{campaign_id}")
     row = wait_until(
         browser, lambda d: d.find_element(By.CSS_SELECTOR, "#rounds-table tbody tr[data-round='0']"), 30, "round 0"
     )
-    assert "-0.186 (-0.0765)" in row.text.replace("−", "-") and "93 %" in row.text
+    assert "-0.186 (-0.139)" in row.text.replace("−", "-") and "93 %" in row.text
     charts = browser.find_elements(By.CSS_SELECTOR, "#campaign-charts svg")
     assert len(charts) == 2 and all(c.find_elements(By.CSS_SELECTOR, "circle") for c in charts)

@@ -13,7 +13,7 @@ import pytest
 
 from workers.export_c import export_c
 from workers.model_card import ModelCard, ModelError, Network, Normalisation, card_from_json
-from workers.policy import AmpcPolicy, feedback_input
+from workers.policy import AmpcPolicy, feedback_input, in_structure, structured_input
 from workers.robot_sim import SimulatedRobot
 from workers.structures import AmpcStructure, LqrResidualStructure
 from workers.systems import get_system
@@ -210,3 +210,23 @@ def test_the_deployed_lqr_alone_balances_the_task_at_the_cards_6_ms(wheelbot):
     np.testing.assert_allclose(ep.inputs, [wheelbot.deployed_lqr_input(s) for s in seen], atol=1e-15)
     assert np.max(np.abs(ep.states[:, 1:3])) < 0.06 and np.max(np.abs(ep.states[-200:, 1:3])) < 0.005
     assert not robot.run(wheelbot.theta_nominal).crashed
+
+
+def test_an_expert_in_the_structure_is_applied_as_the_robot_applies_its_networks_correction(wheelbot):
+    """in_structure: the expert's whole input becomes the correction around the deployed LQR,
+    clipped to ±0.1 N·m, then to the torque bounds, and 0 past the cut-off; the networks' own
+    path (AmpcPolicy) applies the same function to their output."""
+    rng = np.random.default_rng(3)
+    states = rng.uniform(-0.3, 0.3, size=(64, wheelbot.nx))
+    states[0, 1] = 0.9  # past the 0.8 rad cut-off
+    lo, hi = np.asarray(wheelbot.u_min), np.asarray(wheelbot.u_max)
+    offsets = rng.uniform(-0.3, 0.3, size=(64, 2))
+    fb = feedback_input(DEPLOYED_STRUCTURE, states, 2)
+    for s, off, f in zip(states, offsets, fb, strict=True):
+        u = in_structure(lambda x, o=off: feedback_input(DEPLOYED_STRUCTURE, x, 2) + o, DEPLOYED_STRUCTURE, lo, hi)(s)
+        want = 0.0 if abs(s[1]) > 0.8 else np.clip(f + np.clip(off, -0.1, 0.1), lo, hi)
+        np.testing.assert_allclose(u, want, atol=1e-12)
+        np.testing.assert_allclose(structured_input(DEPLOYED_STRUCTURE, s, off, lo, hi), want, atol=1e-12)
+    # the plain AMPC structure is the expert's input, clipped to the bounds
+    plain = in_structure(lambda x: np.array([0.5, -0.05]), AmpcStructure(), lo, hi)(states[1])
+    np.testing.assert_allclose(plain, np.clip([0.5, -0.05], lo, hi))

@@ -20,7 +20,7 @@ from workers.model_card import ModelCard
 from workers.mpc import MpcPolicy
 from workers.ocp import ParametricOcp
 from workers.plant import Plant
-from workers.policy import AmpcPolicy
+from workers.policy import AmpcPolicy, in_structure
 from workers.settings import INT32_MAX, JsonInt, Settings
 from workers.systems import CampaignBudget, CampaignRecipe, CampaignTargets, System, get_system
 
@@ -173,20 +173,27 @@ def joined(parts: list[Evaluation]) -> Evaluation:
 
 
 def expert_outcomes(
-    system_name: str, thetas, noise: Sequence[Sequence[int]] | None = None
+    system_name: str, thetas, noise: Sequence[Sequence[int]] | None = None, structured: bool = False
 ) -> list[tuple[float, float | None]]:
-    """The expert's (the MPC's, every OCP interval, told θ_nom) whole task on the plant of each
-    true θ of ``thetas`` (None: the nominal plant), with the robot's noise drawn from ``noise[i]``
-    (None: noise-free): per plant (reward, task time [s] of the crash or None). What a policy's
-    nominal reward is measured against (on the noise of :data:`NOMINAL`'s seeds: noise-free, the
-    MPC warm-started at the upright rest stays there and never turns), and whether a policy's crash
-    is the plant's or the imitation's (scripts/compare-models.py --expert)."""
+    """The expert's (the MPC's, told θ_nom) whole task on the plant of each true θ of ``thetas``
+    (None: the nominal plant), with the robot's noise drawn from ``noise[i]`` (None: noise-free):
+    per plant (reward, task time [s] of the crash or None). What a policy's nominal reward is
+    measured against (on the noise of :data:`NOMINAL`'s seeds: noise-free, the wheelbot's MPC
+    warm-started at the upright rest stays there and never turns), and whether a policy's crash is
+    the plant's or the imitation's (scripts/compare-models.py --expert).
+
+    The MPC solves every OCP interval and its input is applied as it is; ``structured``: it solves
+    at the system's policy rate and its input goes through the system's policy structure
+    (:func:`workers.policy.in_structure`), as a robot running a perfect imitation would apply it."""
     system = get_system(system_name)
     ocp = ParametricOcp(system)
+    dt = (system.policy_dt or ocp.settings.dt) if structured else ocp.settings.dt
     seeds = noise if noise is not None else [None] * len(thetas)
     out = []
     for theta, seed in zip(thetas, seeds, strict=True):
-        outcome, _, ran_s = _run_task(system, Plant(system, theta, control_dt=ocp.settings.dt), MpcPolicy(ocp), seed)
+        mpc = MpcPolicy(ocp)
+        policy = in_structure(mpc, system.policy_structure, system.u_min, system.u_max) if structured else mpc
+        outcome, _, ran_s = _run_task(system, Plant(system, theta, control_dt=dt), policy, seed)
         out.append((outcome.reward, ran_s if outcome.crashed else None))
     return out
 

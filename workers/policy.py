@@ -8,7 +8,7 @@ evaluator here, the torch, ONNX and C exporters and the robot client.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
@@ -37,6 +37,34 @@ def feedback_input(structure: PolicyStructure, states: np.ndarray, nu: int) -> n
     if not isinstance(structure, LqrResidualStructure):
         return np.zeros((*states.shape[:-1], nu))
     return -(states @ structure.gain_matrix(states.shape[-1]).T)
+
+
+def structured_input(structure: PolicyStructure, state: np.ndarray, correction: np.ndarray, u_min, u_max) -> np.ndarray:
+    """The input a robot's controller of ``structure`` applies at ``state`` (..., nx) when its
+    networks give ``correction`` (..., nu): the whole input clipped to [u_min, u_max] for the plain
+    AMPC; u_fb(s) plus the correction clipped to the residual limit, then to the bounds, and 0 past
+    the cut-off angle for an ``lqr_residual`` structure."""
+    state = np.asarray(state, dtype=float)
+    if not isinstance(structure, LqrResidualStructure):
+        return np.clip(correction, u_min, u_max)
+    limit = np.asarray(structure.residual_limit)
+    nu = limit.size
+    u = np.clip(feedback_input(structure, state, nu) + np.clip(correction, -limit, limit), u_min, u_max)
+    cut = np.any(np.abs(state[..., list(structure.cutoff_states)]) > structure.cutoff_angle, axis=-1)
+    return np.where(cut[..., None], 0.0, u)
+
+
+def in_structure(expert: Callable[[np.ndarray], np.ndarray], structure: PolicyStructure, u_min, u_max):
+    """``expert`` (state (nx,) → its whole input (nu,)) as a robot's controller of ``structure``
+    would apply it were its networks exact: the correction u(s) − u_fb(s) through
+    :func:`structured_input`. The best that an imitation in that structure can do."""
+    nu = len(u_min)
+
+    def policy(state: np.ndarray) -> np.ndarray:
+        correction = np.asarray(expert(state), dtype=float) - feedback_input(structure, state, nu)
+        return structured_input(structure, state, correction, u_min, u_max)
+
+    return policy
 
 
 _ACTIVATIONS = {
@@ -116,12 +144,4 @@ class AmpcPolicy:
         dtheta = self.theta_vector(theta) - self.theta_nominal
         z = self._z(state)  # both networks see the same features
         u = self._action(z) + np.einsum("...ij,j->...i", self._sensitivity(z), dtheta)
-        structure = self.card.structure
-        if not isinstance(structure, LqrResidualStructure):
-            return np.clip(u, self.card.u_min, self.card.u_max)
-        limit = np.asarray(structure.residual_limit)
-        u = np.clip(
-            feedback_input(structure, state, self.nu) + np.clip(u, -limit, limit), self.card.u_min, self.card.u_max
-        )
-        cut = np.any(np.abs(state[..., list(structure.cutoff_states)]) > structure.cutoff_angle, axis=-1)
-        return np.where(cut[..., None], 0.0, u)
+        return structured_input(self.card.structure, state, u, self.card.u_min, self.card.u_max)

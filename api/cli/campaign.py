@@ -74,7 +74,7 @@ def _show(row: dict[str, Any], shown: tuple | None) -> tuple:
             f"{r['core_hours']:.3f} core-h; test on {t['instances']}: crash-free {t['crash_free']:.0%}, "
             f"success told θ {t['success_true']:.0%}, adaptation gain {t['gain']:+.4f} "
             f"[{t['gain_low']:+.4f}, {t['gain_high']:+.4f}], nominal plant {t['nominal_plant_reward']:.3f} "
-            f"(expert {t['expert_nominal_reward']:.3f}), model {r['model_id']}",
+            f"(the expert in the robot's structure {t['expert_nominal_reward']:.3f}), model {r['model_id']}",
             flush=True,
         )
     if row["state"] in FINISHED:

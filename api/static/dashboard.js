@@ -345,7 +345,8 @@ pages.campaign = (id) => ({
       { label: "told θ_nom", color: "#9333ea", dots: true, points: at("mean_reward_nominal") },
       { label: "told the true θ", color: "#2563eb", dots: true, points: at("mean_reward_true") },
       { label: "nominal plant", color: "#ea580c", dots: true, points: at("nominal_plant_reward") },
-      { label: "the expert, nominal plant", color: "#6b7280", points: at("expert_nominal_reward") }])] : [];
+      { label: "the expert in the robot's structure", color: "#6b7280", points: at("expert_nominal_reward") },
+      { label: "the MPC as it is", color: "#111827", points: at("mpc_nominal_reward") }])] : [];
     const cancel = h("button", { class: "danger", id: "cancel-campaign", disabled: !ACTIVE.has(c.state), onclick: () => act(() => api(`/campaigns/${id}/cancel`, { method: "POST" })) }, "Cancel");
     const study = h("button", { id: "study-on-best", disabled: !c.best_model_id, onclick: async () => {
       const s = await act(() => api("/studies", { method: "POST", json: { system: c.system, model_id: c.best_model_id } }));

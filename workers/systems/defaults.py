@@ -95,7 +95,8 @@ class CampaignTargets(Settings):
     does not depend on θ enough to show one)."""
     nominal_margin: float | None = None
     """The policy's reward on the nominal plant, told θ_nom, must be at least the expert's minus
-    this (in the task's reward units); None: no target on it."""
+    this (in the task's reward units): the expert is the MPC as a robot of the system's policy
+    structure would apply a perfect imitation of it, on the same noise; None: no target on it."""
 
 
 class CampaignBudget(Settings):
