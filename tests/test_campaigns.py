@@ -228,3 +228,20 @@ def test_a_later_round_probes_its_model_and_focuses_its_task_runs_on_the_plants_
     assert set(jobs) == {"task", "policy"}  # both of round 1's kinds driven by the best model
     assert probe["failed_plants"] and json.loads(jobs["task"]) == probe["failed_plants"]
     assert json.loads(jobs["policy"]) == []  # the focus is the task runs'
+
+
+def test_the_expert_reference_script_measures_the_nominal_plant_as_a_campaign_does(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    script, out = [sys.executable, str(root / "scripts" / "expert-reference.py")], tmp_path / "nominal.json"
+    args = ["--system", "cartpole", "--seed", "5", "--episodes", "1", "--workers", "1"]
+    model = str(root / "models" / "cartpole")
+    done = subprocess.run([*script, *args, "--model", model, "--json", str(out)], timeout=300)
+    assert done.returncode == 0
+    figures = json.loads(out.read_text())
+    card = load_model_card(root / "models" / "cartpole")
+    want = evaluate(card, np.zeros((0, 0)), [], noise_seeds(5, NOMINAL, 1)).nominal_plant_reward
+    assert figures[model]["rewards"] == [want]
+    assert len(figures["expert in the structure"]["rewards"]) == 1
+    wheelbot = str(root / "models" / "wheelbot")
+    wrong = subprocess.run([*script, *args, "--model", wheelbot], capture_output=True, text=True, timeout=300)
+    assert wrong.returncode == 2 and "is a wheelbot model, not cartpole" in wrong.stderr
