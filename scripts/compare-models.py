@@ -3,7 +3,8 @@
 θ, and the nominal plant) on the test set of campaign seed ``--seed``, the plants split across
 ``--workers`` processes.
 With a seed no campaign ran, the plants took no part in any choice. Each model's crashed plants
-are listed; ``--expert`` runs the expert (the MPC, told θ_nom) on those plants too, to tell a
+are listed; ``--expert`` runs the expert (the MPC told θ_nom, in the system's policy structure at
+its policy rate: what a perfect imitation would do) on those plants too, to tell a
 crash the imitation causes from a plant no controller told θ_nom holds (on the same noise).
 
     OMP_NUM_THREADS=1 .venv/bin/python scripts/compare-models.py --seed 1 --instances 100 \
@@ -77,7 +78,11 @@ def main() -> int:
             crashed = sorted({i for figures in out.values() for i in figures["crashes"]})
             t0 = time.perf_counter()
             runs = pool.map(
-                expert_outcomes, [system] * len(crashed), [[thetas[i]] for i in crashed], [[noise[i]] for i in crashed]
+                expert_outcomes,
+                [system] * len(crashed),
+                [[thetas[i]] for i in crashed],
+                [[noise[i]] for i in crashed],
+                [True] * len(crashed),
             )
             expert = {i: run[0] for i, run in zip(crashed, runs, strict=True)}
             out["expert"] = {
@@ -89,9 +94,8 @@ def main() -> int:
                 f"{i}: " + ("up" if t is None else f"crashed at {t:.2f}") + f" (R {r:.3f})"
                 for i, (r, t) in expert.items()
             ]
-            print(
-                f"expert told θ_nom on the {len(crashed)} plants: {', '.join(said)}; {time.perf_counter() - t0:.0f} s"
-            )
+            spent = time.perf_counter() - t0
+            print(f"expert in the structure told θ_nom on the {len(crashed)} plants: {', '.join(said)}; {spent:.0f} s")
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     return 0
