@@ -27,6 +27,7 @@ from workers.campaign import (
     evaluate_set,
     expert_outcomes,
     instance_thetas,
+    joined,
     noise_seeds,
     targets_met,
 )
@@ -245,3 +246,18 @@ def test_the_expert_reference_script_measures_the_nominal_plant_as_a_campaign_do
     wheelbot = str(root / "models" / "wheelbot")
     wrong = subprocess.run([*script, *args, "--model", wheelbot], capture_output=True, text=True, timeout=300)
     assert wrong.returncode == 2 and "is a wheelbot model, not cartpole" in wrong.stderr
+
+
+def test_compare_models_reports_a_campaigns_test_evaluation(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    model, out = str(root / "models" / "cartpole"), tmp_path / "figures.json"
+    script = [sys.executable, str(root / "scripts" / "compare-models.py"), "--seed", "5", "--instances", "3"]
+    done = subprocess.run([*script, "--workers", "2", model, "--expert", "--json", str(out)], timeout=600)
+    assert done.returncode == 0
+    got = json.loads(out.read_text())
+    card = load_model_card(model)
+    want = joined([evaluate_set(card, 5, TEST, 3, None, part, 2, 2) for part in range(2)]).figures(5)
+    assert {k: v for k, v in got[model].items() if k != "crashes"} == pytest.approx(want)
+    assert got["expert"]["plants"] == sorted(int(i) for i in got[model]["crashes"])
+    wrong = subprocess.run([*script, "--nominal-episodes", "0", model], capture_output=True, text=True, timeout=300)
+    assert wrong.returncode == 2 and "at least 1" in wrong.stderr
