@@ -69,11 +69,21 @@ def main() -> int:
     }
     t0 = time.perf_counter()
     with TestClient(create_app(service=service)) as client:
-        res = client.post("/api/v1/campaigns", json=body, headers={"Idempotency-Key": f"bench-{args.seed}"})
-        if res.status_code >= 400:
-            print(f"the service refused the campaign: {res.status_code} {res.text}", file=sys.stderr)
-            return 2
-        campaign_id, printed, row = res.json()["id"], 0, res.json()
+        # a campaign of this system and seed left unfinished in --data-dir resumes, even where this
+        # code's spec differs from the one that started it (a field added since has its default)
+        items = client.get("/api/v1/campaigns", params={"limit": 100}).json()["items"]
+        unfinished = [c for c in items if c["state"] in ("queued", "running") and c["system"] == args.system]
+        unfinished = [c for c in unfinished if c["spec"]["seed"] == args.seed]
+        if unfinished:
+            row = unfinished[0]
+            print(f"resuming campaign {row['id']} at round {row['round']}, {row['step']}", file=sys.stderr, flush=True)
+        else:
+            res = client.post("/api/v1/campaigns", json=body, headers={"Idempotency-Key": f"bench-{args.seed}"})
+            if res.status_code >= 400:
+                print(f"the service refused the campaign: {res.status_code} {res.text}", file=sys.stderr)
+                return 2
+            row = res.json()
+        campaign_id, printed = row["id"], 0
         print(f"campaign {campaign_id} in {data_dir}", file=sys.stderr, flush=True)
         while time.perf_counter() - t0 < 60 * args.timeout_min:
             row = client.get(f"/api/v1/campaigns/{campaign_id}").json()
