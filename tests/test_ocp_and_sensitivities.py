@@ -69,6 +69,14 @@ def test_sensitivity_is_nonzero_off_the_bounds_and_checked(cartpole, cartpole_oc
     k = int(np.argmax(np.where(interior, np.abs(sens.du_dtheta[:, 0, 1]), 0.0)))
     wrong[k, 0, 1] *= 1.5
     assert finite_difference_check(cartpole_ocp, sol, wrong).max_rel_error > 0.1
+    # a check above refine_above is repeated at a tenth of the step: the FD's truncation error falls
+    # as h², a wrong gradient's stays
+    refined = finite_difference_check(cartpole_ocp, sol, sens.du_dtheta, refine_above=0.0)
+    np.testing.assert_allclose(refined.steps, fd.steps / 10)
+    assert refined.max_rel_error < FD_TOLERANCE
+    assert finite_difference_check(cartpole_ocp, sol, wrong, refine_above=FD_TOLERANCE).max_rel_error > 0.1
+    kept = finite_difference_check(cartpole_ocp, sol, sens.du_dtheta, refine_above=FD_TOLERANCE)
+    np.testing.assert_array_equal(kept.steps, fd.steps)  # agreeing at the default step: not repeated
 
 
 def test_initial_state_sensitivity_from_the_same_factorisation_matches_finite_differences(cartpole, cartpole_ocp):

@@ -184,6 +184,7 @@ def label_solution(ocp: ParametricOcp, sol: OcpSolution, check_fd: bool = False)
     )
     if check_fd and result.du_dtheta is not None:
         result.fd_checked = True
-        result.fd_max_rel_error = finite_difference_check(ocp, sol, result.du_dtheta).max_rel_error
-        result.fd_x0_max_rel_error = finite_difference_check_x0(ocp, sol, sens.du_dx0).max_rel_error
+        in_theta = finite_difference_check(ocp, sol, result.du_dtheta, refine_above=FD_TOLERANCE)
+        in_x0 = finite_difference_check_x0(ocp, sol, sens.du_dx0, refine_above=FD_TOLERANCE)
+        result.fd_max_rel_error, result.fd_x0_max_rel_error = in_theta.max_rel_error, in_x0.max_rel_error
     return result

@@ -258,9 +258,28 @@ def _check(
     half_range: np.ndarray,
     rel_step: float,
     perturb: Callable[[int, float], tuple[np.ndarray, np.ndarray]],
+    refine_above: float | None = None,
 ) -> FiniteDifferenceCheck:
     """Central differences of u* under ``perturb(j, h) → (x0, θ)`` against ``analytic`` (N, nu, n),
-    with steps h_j = rel_step · half_range_j."""
+    with steps h_j = rel_step · half_range_j. ``refine_above``: where the error exceeds it, the
+    check is repeated at a tenth of the step, and that check is the result: a central difference's
+    truncation error falls as h², and where u* curves strongly it alone exceeds the tolerance at
+    the default step (on wheelbot task states, the failing checks' errors fell a hundredfold per
+    tenfold smaller step), while the re-solves' tolerance keeps the rounding error far below it."""
+    first = _check_at(ocp, sol, analytic, half_range, rel_step, perturb)
+    if refine_above is None or first.max_rel_error <= refine_above:
+        return first
+    return _check_at(ocp, sol, analytic, half_range, rel_step / 10, perturb)
+
+
+def _check_at(
+    ocp: ParametricOcp,
+    sol: OcpSolution,
+    analytic: np.ndarray,
+    half_range: np.ndarray,
+    rel_step: float,
+    perturb: Callable[[int, float], tuple[np.ndarray, np.ndarray]],
+) -> FiniteDifferenceCheck:
     steps = rel_step * half_range
     lay = ocp.layout
     fd = np.zeros_like(analytic)
@@ -278,20 +297,29 @@ def _check(
 
 
 def finite_difference_check(
-    ocp: ParametricOcp, sol: OcpSolution, du_dtheta: np.ndarray, rel_step: float = 1e-4
+    ocp: ParametricOcp,
+    sol: OcpSolution,
+    du_dtheta: np.ndarray,
+    rel_step: float = 1e-4,
+    refine_above: float | None = None,
 ) -> FiniteDifferenceCheck:
-    """Compare ``du_dtheta`` (N, nu, n_theta) with central differences in θ: h_j = rel_step · bound_j."""
+    """Compare ``du_dtheta`` (N, nu, n_theta) with central differences in θ: h_j = rel_step · bound_j
+    (``refine_above``: see :func:`_check`)."""
 
     def perturb(j: int, h: float) -> tuple[np.ndarray, np.ndarray]:
         theta = sol.theta.copy()
         theta[j] += h
         return sol.x0, theta
 
-    return _check(ocp, sol, du_dtheta, ocp.system.theta_bound, rel_step, perturb)
+    return _check(ocp, sol, du_dtheta, ocp.system.theta_bound, rel_step, perturb, refine_above)
 
 
 def finite_difference_check_x0(
-    ocp: ParametricOcp, sol: OcpSolution, du_dx0: np.ndarray, rel_step: float = 1e-5
+    ocp: ParametricOcp,
+    sol: OcpSolution,
+    du_dx0: np.ndarray,
+    rel_step: float = 1e-5,
+    refine_above: float | None = None,
 ) -> FiniteDifferenceCheck:
     """Compare ``du_dx0`` (N, nu, nx) with central differences in the initial state:
     h_i = rel_step · (half-width of the default region in state i).
@@ -306,4 +334,4 @@ def finite_difference_check_x0(
         x0[i] += h
         return x0, sol.theta
 
-    return _check(ocp, sol, du_dx0, state_half_range(ocp), rel_step, perturb)
+    return _check(ocp, sol, du_dx0, state_half_range(ocp), rel_step, perturb, refine_above)
