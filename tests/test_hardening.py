@@ -151,10 +151,13 @@ def test_a_tell_after_lease_and_grace_is_refused_whatever_happened_in_between(cl
 
 
 def test_a_tell_within_lease_and_grace_is_taken_whatever_happened_in_between(client):
-    sid = _study(client, lease_s=0.5, grace_s=60)
+    # the lease outlasts the two asks even on a loaded machine (with 0.5 s, c's ask could come after
+    # a's lease expired and be handed a's trial), and has expired before the tells
+    sid = _study(client, lease_s=3.0, grace_s=60)
     first = client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "a"}).json()["trial_id"]
     second = client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "c"}).json()["trial_id"]
-    time.sleep(1.0)
+    assert first != second
+    time.sleep(3.5)
     assert client.post(f"/api/v1/studies/{sid}/trials/{first}/tell", json={"reward": 0.5}).status_code == 200
     client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "b"})  # abandons the second
     assert client.post(f"/api/v1/studies/{sid}/trials/{second}/tell", json={"reward": 0.7}).status_code == 200
