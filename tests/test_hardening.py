@@ -135,9 +135,11 @@ def test_serve_logs_every_request_on_stderr(tmp_path):
 
 
 def test_a_tell_after_lease_and_grace_is_refused_whatever_happened_in_between(client):
-    sid = _study(client, lease_s=0.5, grace_s=0)
+    # a lease that the requests after an ask fit in even on a loaded machine (at 0.5 s, b's tell
+    # below could come after its own lease had run out)
+    sid = _study(client, lease_s=2.0, grace_s=0)
     alone = client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "a"}).json()["trial_id"]
-    time.sleep(1.0)
+    time.sleep(2.5)
     # nobody asked in between: the trial is still stored as pending, its lease over all the same
     late = client.post(f"/api/v1/studies/{sid}/trials/{alone}/tell", json={"reward": 0.5})
     assert late.status_code == 409, late.text
@@ -145,9 +147,9 @@ def test_a_tell_after_lease_and_grace_is_refused_whatever_happened_in_between(cl
     # someone asked in between (the trial abandoned): the same answer
     other = client.post(f"/api/v1/studies/{sid}/ask", json={"client_id": "b"}).json()["trial_id"]
     assert client.post(f"/api/v1/studies/{sid}/trials/{alone}/tell", json={"reward": 0.5}).status_code == 409
-    study = client.get(f"/api/v1/studies/{sid}").json()
-    assert study["best"] is None and study["trials"][alone]["status"] == "abandoned"
     assert client.post(f"/api/v1/studies/{sid}/trials/{other}/tell", json={"reward": 0.2}).status_code == 200
+    study = client.get(f"/api/v1/studies/{sid}").json()
+    assert study["best"]["trial_id"] == other and study["trials"][alone]["status"] == "abandoned"
 
 
 def test_a_tell_within_lease_and_grace_is_taken_whatever_happened_in_between(client):
