@@ -266,21 +266,21 @@ def _check(
     truncation error falls as h², and where u* curves strongly it alone exceeds the tolerance at
     the default step (on wheelbot task states, the failing checks' errors fell a hundredfold per
     tenfold smaller step), while the re-solves' tolerance keeps the rounding error far below it."""
-    first = _check_at(ocp, sol, analytic, half_range, rel_step, perturb)
-    if refine_above is None or first.max_rel_error <= refine_above:
-        return first
-    return _check_at(ocp, sol, analytic, half_range, rel_step / 10, perturb)
+    steps = rel_step * half_range
+    result = _central_differences(ocp, sol, analytic, half_range, steps, perturb)
+    if refine_above is not None and result.max_rel_error > refine_above:
+        return _check(ocp, sol, analytic, half_range, rel_step / 10, perturb)
+    return result
 
 
-def _check_at(
+def _central_differences(
     ocp: ParametricOcp,
     sol: OcpSolution,
     analytic: np.ndarray,
     half_range: np.ndarray,
-    rel_step: float,
+    steps: np.ndarray,
     perturb: Callable[[int, float], tuple[np.ndarray, np.ndarray]],
 ) -> FiniteDifferenceCheck:
-    steps = rel_step * half_range
     lay = ocp.layout
     fd = np.zeros_like(analytic)
     for j in range(steps.size):
