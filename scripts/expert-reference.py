@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from workers.campaign import NOMINAL, evaluate, expert_outcomes, noise_seeds
+from workers.campaign import TEST, evaluate, expert_outcomes, nominal_noise_seeds
 from workers.errors import PaampcError
 from workers.model_card import load_model_card
 from workers.systems import get_system
@@ -48,7 +48,7 @@ def main() -> int:
         ap.error(str(exc))
     if args.episodes < 1 or args.workers < 1:
         ap.error("--episodes and --workers: at least 1")
-    seeds = noise_seeds(args.seed, NOMINAL, args.episodes)
+    seeds = nominal_noise_seeds(args.seed, TEST, args.episodes)
     out: dict[str, dict] = {}
     with ProcessPoolExecutor(args.workers) as pool:
         for name, structured in (("expert in the structure", True), ("MPC as it is", False)):

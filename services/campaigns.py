@@ -30,7 +30,6 @@ from services.job_store import JobStore
 from services.models import CampaignRow, RunState, ShardRow, TrainingRow, get_or_not_found, next_seq, utcnow
 from services.training_service import TrainingStore
 from workers.campaign import (
-    NOMINAL,
     PROBE,
     SELECTION,
     TEST,
@@ -40,7 +39,7 @@ from workers.campaign import (
     expert_outcomes,
     instance_thetas,
     joined,
-    noise_seeds,
+    nominal_noise_seeds,
     selection_score,
     targets_met,
 )
@@ -55,6 +54,8 @@ from workers.training import TrainingSettings
 log = logging.getLogger("paampc.campaigns")
 
 ACTIVE = ("queued", "running")
+EXPERT_OF = {TEST: "expert", SELECTION: "selection_expert"}
+"""Where round 0 keeps the expert's nominal-plant episodes on the noise of each set's."""
 FINISHED = ("succeeded", "stopped", "failed", "cancelled")
 
 
@@ -87,12 +88,13 @@ def evaluation_figures(
 evaluation_task = ray.remote(num_cpus=1, max_retries=1)(run_evaluation)
 
 
-def run_expert(system: str, seed: int, episode: int) -> dict[str, Any]:
+def run_expert(system: str, seed: int, which: int, episode: int) -> dict[str, Any]:
     """Body of one of the expert's nominal-plant episodes (on the noise of ``episode`` of the
-    campaign's :data:`NOMINAL` seeds): the reward of the MPC through the robot's policy structure
-    (what the target compares with), that of the MPC as it is, and the seconds they took."""
+    nominal episodes of set ``which``, :func:`workers.campaign.nominal_noise_seeds`): the reward of
+    the MPC through the robot's policy structure (what the target compares with), that of the MPC
+    as it is, and the seconds they took."""
     t0 = time.perf_counter()
-    noise = noise_seeds(seed, NOMINAL, episode + 1)[episode:]
+    noise = nominal_noise_seeds(seed, which, episode + 1)[episode : episode + 1]
     ((structured, _),) = expert_outcomes(system, [None], noise, structured=True)
     ((mpc, _),) = expert_outcomes(system, [None], noise)
     return {"reward": structured, "mpc_reward": mpc, "seconds": time.perf_counter() - t0}
@@ -340,7 +342,7 @@ class CampaignRunner:
         for key, model in zip(keys, models, strict=True):
             if key not in self._evaluations:
                 parts = max(1, min(n, int(ray.cluster_resources().get("CPU", 1)) // len(models)))
-                nominal = recipe.nominal_episodes
+                nominal = recipe.nominal_episodes if which in (SELECTION, TEST) else 0
                 path = self.store.trainings.get_model(model).path
                 self._evaluations[key] = [
                     evaluation_task.remote(path, spec.seed, which, n, round, part, parts, nominal)
@@ -359,13 +361,18 @@ class CampaignRunner:
             for k in keys:
                 self._evaluations.pop(k, None)
 
-    def _expert(self, row: CampaignRow, spec: CampaignSpec) -> dict | None:
-        """The expert's nominal-plant rewards (:func:`run_expert`), on the noise of the model's (once
-        a campaign, from round 0's test; its episodes run side by side), None while any runs."""
-        key = (row.id, 0, "expert", "")
+    def _expert(self, row: CampaignRow, spec: CampaignSpec, which: int) -> dict | None:
+        """The expert's nominal-plant rewards (:func:`run_expert`) on the noise of set ``which``'s
+        nominal episodes (once a campaign, kept in round 0; the episodes run side by side), None
+        while any runs."""
+        rounds = self._rounds(row)
+        name = EXPERT_OF[which]
+        if name in rounds[0]:
+            return rounds[0][name]
+        key = (row.id, 0, name, "")
         if key not in self._evaluations:
             n = spec.recipe.nominal_episodes
-            self._evaluations[key] = [expert_task.remote(spec.system, spec.seed, j) for j in range(n)]
+            self._evaluations[key] = [expert_task.remote(spec.system, spec.seed, which, j) for j in range(n)]
         refs = self._evaluations[key]
         done, _ = ray.wait(refs, num_returns=len(refs), timeout=self.poll_s)
         if len(done) < len(refs):
@@ -374,26 +381,35 @@ class CampaignRunner:
             episodes = ray.get(self._evaluations.pop(key))
         except RayError as exc:
             raise _CampaignFailed(f"the expert's nominal episodes failed: {exc}") from None
-        return {
+        rounds[0][name] = {
             "expert_nominal_reward": float(np.mean([e["reward"] for e in episodes])),
             "mpc_nominal_reward": float(np.mean([e["mpc_reward"] for e in episodes])),
             "episodes": episodes,
             "seconds": sum(e["seconds"] for e in episodes),
         }
+        self.store.save(row.id, rounds=rounds)
+        return rounds[0][name]
 
     def _select(self, row: CampaignRow, spec: CampaignSpec) -> bool:
         rounds = self._rounds(row)
         this = rounds[row.round]
+        expert = self._expert(row, spec, SELECTION) if spec.targets.nominal_margin is not None else {}
         figures = self._evaluate(row, spec, SELECTION, this["model_ids"])
-        if figures is None:
+        if figures is None or expert is None:
             return True
-        scores = [selection_score(f) for f in figures]
+        rounds = self._rounds(self.store.get(row.id))
+        this = rounds[row.round]
+        reference = {k: expert[k] for k in ("expert_nominal_reward", "mpc_nominal_reward") if k in expert}
+        figures = [f | reference for f in figures]
+        scores = [selection_score(f, spec.targets) for f in figures]
         chosen = int(np.argmax(scores))
         this |= {
             "selection": dict(zip(this["model_ids"], figures, strict=True)),
             "model_id": this["model_ids"][chosen],
             "selection_score": scores[chosen],
-            "evaluation_seconds": this.get("evaluation_seconds", 0.0) + sum(f["seconds"] for f in figures),
+            "evaluation_seconds": this.get("evaluation_seconds", 0.0)
+            + sum(f["seconds"] for f in figures)
+            + (expert.get("seconds", 0.0) if row.round == 0 else 0.0),
         }
         self.store.save(row.id, rounds=rounds, step="test")
         return False
@@ -401,13 +417,12 @@ class CampaignRunner:
     def _test(self, row: CampaignRow, spec: CampaignSpec) -> bool:
         rounds = self._rounds(row)
         this = rounds[row.round]
-        if "expert" not in rounds[0] and (expert := self._expert(row, spec)) is not None:
-            rounds[0]["expert"] = expert
-            row = self.store.save(row.id, rounds=rounds)
+        expert = self._expert(row, spec, TEST)
         figures = self._evaluate(row, spec, TEST, [this["model_id"]])
-        if figures is None or "expert" not in rounds[0]:
+        if figures is None or expert is None:
             return True
-        expert = rounds[0]["expert"]
+        rounds = self._rounds(self.store.get(row.id))
+        this = rounds[row.round]
         this["test"] = {
             **figures[0],
             "expert_nominal_reward": expert["expert_nominal_reward"],

@@ -29,6 +29,9 @@ from workers.campaign import (
     instance_thetas,
     joined,
     noise_seeds,
+    nominal_noise_seeds,
+    selection_score,
+    target_checks,
     targets_met,
 )
 from workers.model_card import load_model_card
@@ -51,6 +54,26 @@ def test_the_figures_and_the_targets():
     assert targets_met(figures, CampaignTargets(crash_free=0.5, success_true=0.5, gain_above=-1.0))
     assert targets_met(figures, CampaignTargets(crash_free=0.5, success_true=0.5, gain_above=None))
     assert not targets_met(figures, CampaignTargets(crash_free=0.9, success_true=0.5, gain_above=None))
+
+
+def test_the_selection_ranks_by_the_targets_met_first_and_sees_its_own_nominal_noise():
+    """A seed that meets more targets on the selection instances wins over one that is up more
+    often; among equals the crash-free share decides. The selection's nominal episodes never run on
+    the test's noise (the test's seeds are those of every campaign so far)."""
+    targets = CampaignTargets(crash_free=0.9, success_true=0.0, gain_above=0.0, nominal_margin=0.05)
+    base = {"success_true": 1.0, "mean_reward_true": -0.2, "expert_nominal_reward": -0.14}
+    steady = base | {"crash_free": 1.0, "gain_low": -0.01, "nominal_plant_reward": -0.20}  # misses gain and nominal
+    adapts = base | {"crash_free": 0.92, "gain_low": 0.004, "nominal_plant_reward": -0.17}  # meets all four
+    assert target_checks(steady, targets) == {"crash_free": True, "success_true": True, "gain": False, "nominal": False}
+    assert targets_met(adapts, targets) and not targets_met(steady, targets)
+    assert selection_score(adapts, targets) > selection_score(steady, targets)
+    assert selection_score(adapts | {"crash_free": 0.95}, targets) > selection_score(adapts, targets)
+    free = targets.model_copy(update={"nominal_margin": None})  # paampc train --seeds: no expert episodes
+    assert target_checks({k: v for k, v in steady.items() if k != "expert_nominal_reward"}, free)["nominal"]
+    assert nominal_noise_seeds(3, TEST, 2) == [[3, NOMINAL, 0, 0], [3, NOMINAL, 1, 0]]
+    selection = nominal_noise_seeds(3, SELECTION, 2)
+    assert selection == [[3, NOMINAL, SELECTION, 0, 0], [3, NOMINAL, SELECTION, 1, 0]]
+    assert not set(map(tuple, selection)) & set(map(tuple, nominal_noise_seeds(3, TEST, 64)))
 
 
 def test_the_failures_a_probe_finds_are_the_crashes_the_misses_and_the_worst_quarter():

@@ -47,9 +47,16 @@ def instance_thetas(system: System, campaign_seed: int, which: int, n: int, roun
 
 
 def noise_seeds(campaign_seed: int, which: int, n: int, round: int | None = None) -> list[list[int]]:
-    """The seeds of the episodes' noise on the n instances of set ``which`` (:data:`NOMINAL`: the
-    nominal plant's episodes)."""
+    """The seeds of the episodes' noise on the n instances of set ``which``."""
     return [[*seed, 0] for seed in instance_seeds(campaign_seed, which, n, round)]
+
+
+def nominal_noise_seeds(campaign_seed: int, which: int, n: int) -> list[list[int]]:
+    """The seeds of the noise of the n nominal-plant episodes that go with set ``which``'s
+    evaluations, the model's and the expert's: the test set's [campaign_seed, NOMINAL, j, 0], any
+    other set's [campaign_seed, NOMINAL, which, j, 0], so that the selection never sees the test's
+    nominal noise."""
+    return noise_seeds(campaign_seed, NOMINAL, n, None if which == TEST else which)
 
 
 @dataclass(frozen=True)
@@ -148,10 +155,10 @@ def evaluate_set(
     """A campaign's evaluation of ``card`` on part ``part`` of ``parts`` (a contiguous slice) of the
     n instances of set ``which`` (a probe's: of ``round``), with the robot's noise seeded per
     instance (:func:`noise_seeds`), and with the first part ``nominal_episodes`` noisy episodes on
-    the nominal plant."""
+    the nominal plant (:func:`nominal_noise_seeds`)."""
     thetas = np.array_split(instance_thetas(get_system(card.system), campaign_seed, which, n, round), parts)[part]
     noise = np.array_split(np.array(noise_seeds(campaign_seed, which, n, round)), parts)[part].tolist()
-    nominal = noise_seeds(campaign_seed, NOMINAL, nominal_episodes) if part == 0 else []
+    nominal = nominal_noise_seeds(campaign_seed, which, nominal_episodes) if part == 0 else []
     return evaluate(card, thetas, noise, nominal)
 
 
@@ -178,7 +185,7 @@ def expert_outcomes(
     """The expert's (the MPC's, told θ_nom) whole task on the plant of each true θ of ``thetas``
     (None: the nominal plant), with the robot's noise drawn from ``noise[i]`` (None: noise-free):
     per plant (reward, task time [s] of the crash or None). What a policy's nominal reward is
-    measured against (on the noise of :data:`NOMINAL`'s seeds: noise-free, the wheelbot's MPC
+    measured against (on the noise of :func:`nominal_noise_seeds`: noise-free, the wheelbot's MPC
     warm-started at the upright rest stays there and never turns), and whether a policy's crash is
     the plant's or the imitation's (scripts/compare-models.py --expert).
 
@@ -198,22 +205,29 @@ def expert_outcomes(
     return out
 
 
-def selection_score(figures: dict[str, float]) -> float:
-    """How the selection instances rank a model: crash-free share first, then the mean reward told
-    the true θ (in the task's reward units; a crash costs the task's failure reward there too)."""
-    return figures["crash_free"] + figures["success_true"] + 1e-3 * figures["mean_reward_true"]
+def target_checks(figures: dict[str, float], targets: CampaignTargets) -> dict[str, bool]:
+    """Per target, whether an evaluation's ``figures`` meet it (a target set to None always is;
+    the nominal margin needs the expert's reward on the same noise, ``expert_nominal_reward``)."""
+    margin = targets.nominal_margin
+    return {
+        "crash_free": figures["crash_free"] >= targets.crash_free,
+        "success_true": figures["success_true"] >= targets.success_true,
+        "gain": targets.gain_above is None or figures["gain_low"] > targets.gain_above,
+        "nominal": margin is None or figures["nominal_plant_reward"] >= figures["expert_nominal_reward"] - margin,
+    }
 
 
 def targets_met(figures: dict[str, float], targets: CampaignTargets) -> bool:
-    return (
-        figures["crash_free"] >= targets.crash_free
-        and figures["success_true"] >= targets.success_true
-        and (targets.gain_above is None or figures["gain_low"] > targets.gain_above)
-        and (
-            targets.nominal_margin is None
-            or figures["nominal_plant_reward"] >= figures["expert_nominal_reward"] - targets.nominal_margin
-        )
-    )
+    return all(target_checks(figures, targets).values())
+
+
+def selection_score(figures: dict[str, float], targets: CampaignTargets) -> float:
+    """How the selection instances rank a model: the number of ``targets`` it meets there first,
+    then its crash-free share and task success, then its mean reward told the true θ (in the task's
+    reward units, |R| < 100; a crash costs the task's failure reward there too). The fraction
+    after the count stays below 1, so a model that meets more targets always ranks first."""
+    met = sum(target_checks(figures, targets).values())
+    return met + (figures["crash_free"] + figures["success_true"]) / 2.5 + 1e-3 * figures["mean_reward_true"]
 
 
 class CampaignSpec(Settings):

@@ -154,8 +154,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _train_and_select(data, settings: TrainingSettings, seeds: list[int], out: Path, show) -> tuple:
     """One model per seed (beside ``out``, then removed), the one the selection instances rank first
-    (:func:`workers.campaign.selection_score`) saved in ``out`` with its closed-loop validation on
-    the test instances and each seed's selection figures."""
+    (:func:`workers.campaign.selection_score` on the system's campaign targets, but the nominal
+    margin, which would need the expert's episodes) saved in ``out`` with its closed-loop
+    validation on the test instances and each seed's selection figures."""
     import shutil
     from dataclasses import replace
 
@@ -163,18 +164,20 @@ def _train_and_select(data, settings: TrainingSettings, seeds: list[int], out: P
 
     from services.model_store import save_model, train_validate_save
     from workers.campaign import SELECTION, evaluate_set, selection_score
+    from workers.systems import get_system
     from workers.training import validate_closed_loop
 
     places = {seed: out.parent / f".{out.name}.seed{seed}" for seed in seeds}
     cards, figures = {}, {}
+    targets = get_system(data.metadata["system"]).campaign_targets.model_copy(update={"nominal_margin": None})
     try:
         for seed in seeds:
             only = settings.model_copy(update={"seed": seed, "validation_instances": 0})
             cards[seed], _ = train_validate_save(data, only, places[seed], on_epoch=show)
             n = max(1, settings.validation_instances)
             figures[seed] = evaluate_set(cards[seed], 0, SELECTION, n).figures()
-            print(f"seed {seed}: selection score {selection_score(figures[seed]):.4f}", flush=True)
-        chosen = max(seeds, key=lambda k: selection_score(figures[k]))
+            print(f"seed {seed}: selection score {selection_score(figures[seed], targets):.4f}", flush=True)
+        chosen = max(seeds, key=lambda k: selection_score(figures[k], targets))
         card, where = cards[chosen], places[chosen]
         validation = {}
         if settings.validation_instances > 0:
