@@ -1,7 +1,7 @@
 """Run a model's stored closed-loop validation again, with its stored sizes (or ``--instances``
 plants, where a model has none stored, e.g. a campaign's), on the plants it is drawn from now
-(the campaigns' test set, which no choice sees: workers.training.validation), and write it into
-the card; what chose the model (a seed, a weight) never saw these plants.
+(the campaigns' test set, which no choice sees: workers.training.validation), with the robot's
+noise, and write it into the card; what chose the model (a seed, a weight) never saw these plants.
 
     OMP_NUM_THREADS=1 .venv/bin/python scripts/revalidate-card.py models/wheelbot [--instances 100]
 """
@@ -41,10 +41,11 @@ def main() -> int:
     data["validation"] = validation
     write_atomic(model_dir / CARD_FILE, json.dumps(data).encode())
     told_nom, told_true = validation["instances_theta_nominal"], validation["instances_theta_true"]
+    low, high = validation["adaptation_gain_interval"]
     print(
         f"{model_dir}: {told_nom['episodes']} test plants; crashes told θ_nom {told_nom['crash_rate']:.0%}, "
-        f"told the true θ {told_true['crash_rate']:.0%}; gain {validation['adaptation_gain']:+.4f}; "
-        f"{time.perf_counter() - t0:.0f} s"
+        f"told the true θ {told_true['crash_rate']:.0%}; gain {validation['adaptation_gain']:+.4f} "
+        f"[{low:+.4f}, {high:+.4f}]; {time.perf_counter() - t0:.0f} s"
     )
     return 0
 

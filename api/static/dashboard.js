@@ -223,7 +223,9 @@ pages.models = () => ({
 });
 
 function validationRows(v) {
-  return Object.entries(v).filter(([k]) => k !== "settings").map(([k, x]) => (x && typeof x === "object"
+  return Object.entries(v).filter(([k]) => k !== "settings").map(([k, x]) => (Array.isArray(x)
+    ? h("tr", {}, h("td", {}, k), h("td", { colspan: 4, class: "num" }, `[${x.map((e) => num(e)).join(", ")}]`))
+    : x && typeof x === "object"
     ? h("tr", {}, h("td", {}, k), h("td", { class: "num" }, x.episodes ?? "–"), h("td", { class: "num" }, x.success_rate === undefined ? "–" : `${num(100 * x.success_rate)} %`),
       h("td", { class: "num" }, num(x.mean_reward)), h("td", { class: "num" }, num(x.min_reward)))
     : h("tr", {}, h("td", {}, k), h("td", { colspan: 4, class: "num" }, num(x)))));
@@ -247,7 +249,7 @@ pages.model = (id) => ({
       h("h3", {}, "Sensitivity network: relative RMSE per parameter"),
       table(["θ", "θ_nom", "rel. RMSE G̃"], m.parameter_names.map((n, i) => h("tr", {}, h("td", {}, n), h("td", { class: "num" }, num(m.theta_nominal[i], 4)),
         h("td", { class: "num" }, num((mt.rmse_g_rel || {})[n]))))),
-      h("h3", {}, "Closed loop"),
+      h("h3", {}, m.validation?.settings?.noise ? "Closed loop, with the robot's noise" : "Closed loop"),
       m.validation ? table(["case", "episodes", "success", "mean reward", "min reward"], validationRows(m.validation), { id: "validation-table" }) : h("p", { class: "muted" }, "not validated"),
       h("h3", {}, "Artifacts"),
       h("p", {}, Object.entries(m.artifacts).flatMap(([fmt, path]) => [h("a", { href: "#", onclick: (ev) => { ev.preventDefault(); act(() => download(path.slice(API.length), `${m.id}-${fmt}`)); } }, fmt), " "])));
