@@ -404,7 +404,7 @@ class CampaignRunner:
         scores = [selection_score(f, spec.targets) for f in figures]
         chosen = int(np.argmax(scores))
         this |= {
-            "selection": dict(zip(this["model_ids"], figures, strict=True)),
+            "selection": {m: f | {"score": c} for m, f, c in zip(this["model_ids"], figures, scores, strict=True)},
             "model_id": this["model_ids"][chosen],
             "selection_score": scores[chosen],
             "evaluation_seconds": this.get("evaluation_seconds", 0.0)

@@ -303,11 +303,17 @@ def test_campaign_pages_start_show_and_cancel_one(server, browser):
     figures = {"crash_free": 0.93, "success_true": 0.71, "gain": 0.071, "gain_low": 0.031, "gain_high": 0.116}
     figures |= {"mean_reward_nominal": -0.31, "mean_reward_true": -0.239, "instances": 100}
     figures |= {"nominal_plant_reward": -0.186, "expert_nominal_reward": -0.139, "mpc_nominal_reward": -0.0765}
-    service.campaigns.save(campaign_id, rounds=[{**rounds[0], "test": figures, "core_hours": 2.59}, *rounds[1:]])
+    selection = {"m0": figures | {"score": 3.66}, "m1": figures | {"crash_free": 1.0, "score": 2.68}}
+    tested = {**rounds[0], "test": figures, "core_hours": 2.59, "selection": selection, "model_id": "m0"}
+    service.campaigns.save(campaign_id, rounds=[tested, *rounds[1:]])
     browser.get(f"{base}/#/campaigns/{campaign_id}")
     row = wait_until(
         browser, lambda d: d.find_element(By.CSS_SELECTOR, "#rounds-table tbody tr[data-round='0']"), 30, "round 0"
     )
     assert "-0.186 (-0.139)" in row.text.replace("−", "-") and "93 %" in row.text
+    chosen = browser.find_element(By.CSS_SELECTOR, "#selection-table tbody tr[data-model='m0']")
+    other = browser.find_element(By.CSS_SELECTOR, "#selection-table tbody tr[data-model='m1']")
+    assert "(chosen)" in chosen.text and "3.66" in chosen.text
+    assert "(chosen)" not in other.text and "100 %" in other.text
     charts = browser.find_elements(By.CSS_SELECTOR, "#campaign-charts svg")
     assert len(charts) == 2 and all(c.find_elements(By.CSS_SELECTOR, "circle") for c in charts)

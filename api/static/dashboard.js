@@ -371,7 +371,16 @@ pages.campaign = (id) => ({
           h("td", { class: "num" }, r.test ? `${num(100 * r.test.success_true)} %` : "–"),
           h("td", { class: "num" }, r.test ? `${num(r.test.gain)} [${num(r.test.gain_low)}, ${num(r.test.gain_high)}]` : "–"),
           h("td", { class: "num" }, r.test ? `${num(r.test.nominal_plant_reward)} (${num(r.test.expert_nominal_reward)})` : "–"),
-          h("td", { class: "num" }, r.core_hours !== undefined ? num(r.core_hours) : "–"))), { id: "rounds-table" }));
+          h("td", { class: "num" }, r.core_hours !== undefined ? num(r.core_hours) : "–"))), { id: "rounds-table" }),
+      h("h3", {}, "Selection: each round's seeds on the selection instances"),
+      h("p", { class: "muted" }, "The round's model is the seed with the highest score: the targets it meets there first, then crash-free share and success, then reward."),
+      table(["round", "model", "crash-free", "success (true θ)", "gain [95 %]", "nominal plant (expert)", "score"],
+        c.rounds.flatMap((r) => Object.entries(r.selection || {}).map(([m, f]) => h("tr", { dataset: { round: r.round, model: m }, class: m === r.model_id ? "chosen" : "" },
+          h("td", { class: "num" }, r.round), h("td", {}, link(`#/models/${m}`, m), m === r.model_id ? " (chosen)" : ""),
+          h("td", { class: "num" }, `${num(100 * f.crash_free)} %`), h("td", { class: "num" }, `${num(100 * f.success_true)} %`),
+          h("td", { class: "num" }, `${num(f.gain)} [${num(f.gain_low)}, ${num(f.gain_high)}]`),
+          h("td", { class: "num" }, f.expert_nominal_reward === undefined ? num(f.nominal_plant_reward) : `${num(f.nominal_plant_reward)} (${num(f.expert_nominal_reward)})`),
+          h("td", { class: "num" }, f.score === undefined ? "–" : num(f.score))))), { id: "selection-table" }));
   },
 });
 
