@@ -54,9 +54,9 @@ from workers.training import TrainingSettings
 log = logging.getLogger("paampc.campaigns")
 
 ACTIVE = ("queued", "running")
+FINISHED = ("succeeded", "stopped", "failed", "cancelled")
 EXPERT_OF = {TEST: "expert", SELECTION: "selection_expert"}
 """Where round 0 keeps the expert's nominal-plant episodes on the noise of each set's."""
-FINISHED = ("succeeded", "stopped", "failed", "cancelled")
 
 
 def run_evaluation(
@@ -94,7 +94,7 @@ def run_expert(system: str, seed: int, which: int, episode: int) -> dict[str, An
     the MPC through the robot's policy structure (what the target compares with), that of the MPC
     as it is, and the seconds they took."""
     t0 = time.perf_counter()
-    noise = nominal_noise_seeds(seed, which, episode + 1)[episode : episode + 1]
+    noise = [nominal_noise_seeds(seed, which, episode + 1)[episode]]
     ((structured, _),) = expert_outcomes(system, [None], noise, structured=True)
     ((mpc, _),) = expert_outcomes(system, [None], noise)
     return {"reward": structured, "mpc_reward": mpc, "seconds": time.perf_counter() - t0}
