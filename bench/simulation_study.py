@@ -18,6 +18,7 @@ per episode for each strategy, with the θ_nom reward as a reference line.
     .venv/bin/python bench/simulation_study.py --instances 12 --turbo '{"n_init": 4}' --strategies turbo
     .venv/bin/python bench/simulation_study.py --robots 4   # rounds of 4 robots (bench/batch_tuning.py compares)
     .venv/bin/python bench/simulation_study.py --first-instance 1000 --strategies turbo,sobol,optuna-tpe,optuna-gp
+    .venv/bin/python bench/simulation_study.py --model models/wheelbot --strategies turbo,turbo-budget --max-crashes 1
 """
 
 from __future__ import annotations
@@ -42,8 +43,12 @@ WARM_STARTS = ("turbo-nominal", "turbo-sibling")
 """TuRBO with a head start (StudyCreate.warm_start): from a NOMINAL_EPISODES-episode TuRBO study on
 the nominal plant (a simulation, one per seed), or from another instance's SIBLING_EPISODES-episode
 TuRBO study (a sibling robot: instance i + SIBLING_OFFSET)."""
-STRATEGIES = ("turbo", "sobol", *OPTUNA_STRATEGIES, *WARM_STARTS)
-"""paampc's, the peers a user might pick instead (Optuna's TPE and GP samplers), the head starts."""
+CRASH_VARIANTS = ("turbo-budget", "turbo-constraint")
+"""TuRBO with a crash budget (``max_crashes`` = ``--max-crashes``: the constraint GP once it is
+spent) and with every crash a constraint from the start (``crashes = "constraint"``)."""
+STRATEGIES = ("turbo", "sobol", *OPTUNA_STRATEGIES, *WARM_STARTS, *CRASH_VARIANTS)
+"""paampc's, the peers a user might pick instead (Optuna's TPE and GP samplers), the head starts,
+the crash handlings."""
 NOMINAL_EPISODES, SIBLING_EPISODES, SIBLING_OFFSET = 100, 20, 500
 NOMINAL_STUDY = 999
 """The study-seed stand-in for the nominal plant's instance number."""
@@ -138,13 +143,23 @@ def told(study: tuple[list[float], list[bool], list[np.ndarray]], model_dir: str
     return np.array(xs), np.array([failure if c else y for y, c in zip(ys, crashed, strict=True)])
 
 
+def variant_settings(strategy: str, turbo: dict, max_crashes: int) -> dict:
+    """The TurboSettings overrides of ``strategy``: ``turbo``'s, and a crash variant's own."""
+    if strategy == "turbo-budget":
+        return {**turbo, "max_crashes": max_crashes}
+    if strategy == "turbo-constraint":
+        return {**turbo, "crashes": "constraint"}
+    return turbo
+
+
 def _run(args: tuple) -> tuple[tuple[int, int, str], list[float], list[bool]]:
-    instance, seed, strategy, episodes, model, turbo, noisy, robots, source = args
+    instance, seed, strategy, episodes, model, turbo, noisy, robots, source, max_crashes = args
     if strategy == "turbo-sibling":
         sibling = run_study(instance + SIBLING_OFFSET, seed, "turbo", SIBLING_EPISODES, model, turbo, noisy)
         source = told(sibling, model)
-    plain = "turbo" if strategy in WARM_STARTS else strategy
-    ys, crashed, _ = run_study(instance, seed, plain, episodes, model, turbo, noisy, robots, source)
+    plain = "turbo" if strategy in WARM_STARTS + CRASH_VARIANTS else strategy
+    settings = variant_settings(strategy, turbo, max_crashes)
+    ys, crashed, _ = run_study(instance, seed, plain, episodes, model, settings, noisy, robots, source)
     return (instance, seed, strategy), ys, crashed
 
 
@@ -160,8 +175,13 @@ def paired_bootstrap(diff: np.ndarray, rng: np.random.Generator, draws: int = 10
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def summarise(rewards: dict[tuple[int, int, str], list[float]], strategies: tuple[str, ...]) -> dict:
-    """The study's figures: mean best after each checkpoint, paired intervals, share improved."""
+def summarise(
+    rewards: dict[tuple[int, int, str], list[float]],
+    strategies: tuple[str, ...],
+    crashes: dict[tuple[int, int, str], list[bool]] | None = None,
+) -> dict:
+    """The study's figures: mean best after each checkpoint, paired intervals, share improved,
+    and (with ``crashes``) the share of tuning episodes (after θ_nom's) that crashed."""
     instances = sorted({i for i, _, _ in rewards})
     seeds = sorted({s for _, s, _ in rewards})
     # best[strategy]: (instances, seeds, episodes) best so far
@@ -185,12 +205,15 @@ def summarise(rewards: dict[tuple[int, int, str], list[float]], strategies: tupl
             "improved_share": float(np.mean(b[:, :, -1] > initial + 1e-3)),
             "min_final": float(b[:, :, -1].min()),
         }
+        if crashes is not None:
+            tuning = [c for (i, s, name), cs in crashes.items() if name == st for c in cs[1:]]
+            out[st]["tuning_crash_share"] = float(np.mean(tuning)) if tuning else 0.0
     rng = np.random.default_rng(0)
     # TuRBO and each head start against every other strategy, paired per instance
-    references = [a for a in ("turbo", *WARM_STARTS) if a in strategies]
+    references = [a for a in ("turbo", *WARM_STARTS, *CRASH_VARIANTS) if a in strategies]
     for a, b in ((a, b) for a in references for b in strategies if b != a):
         if b in references and references.index(b) > references.index(a):
-            continue  # one sign of each pair: a head start minus cold TuRBO
+            continue  # one sign of each pair: a head start (a crash variant) minus cold TuRBO
         out[f"{a}_minus_{b}"] = {}
         for k in CHECKPOINTS:
             if k > n_ep:
@@ -223,6 +246,8 @@ def plot(summary: dict, system: str, path: Path, noisy: bool) -> None:
         "optuna-gp": "tab:purple",
         "turbo-nominal": "tab:cyan",
         "turbo-sibling": "tab:olive",
+        "turbo-budget": "tab:red",
+        "turbo-constraint": "tab:pink",
     }
     for st, b in summary["_best"].items():
         flat = b.reshape(-1, b.shape[2])
@@ -259,6 +284,9 @@ def main() -> None:
     ap.add_argument("--model", type=Path, default=ROOT / "models" / "cartpole")
     ap.add_argument("--strategies", default="turbo,sobol", help=f"comma-separated, of {', '.join(STRATEGIES)}")
     ap.add_argument("--turbo", default="{}", help="TurboSettings overrides as JSON (variants)")
+    ap.add_argument(
+        "--max-crashes", type=int, default=1, help="turbo-budget's crash budget (TurboSettings.max_crashes)"
+    )
     ap.add_argument("--deterministic", action="store_true", help="noise-free episodes")
     ap.add_argument(
         "--robots", type=int, default=1, help="robots in lockstep: rounds of this many episodes, one ask of as many"
@@ -295,6 +323,7 @@ def main() -> None:
                 noisy,
                 args.robots,
                 nominal.get(s) if st == "turbo-nominal" else None,
+                args.max_crashes,
             )
             for st in strategies  # TuRBO's studies first: they are the long ones
             for i in range(args.first_instance, args.first_instance + args.instances)
@@ -311,11 +340,12 @@ def main() -> None:
         for key in sorted(rewards):
             for k, (y, c) in enumerate(zip(rewards[key], crashes[key], strict=True)):
                 w.writerow([*key, k, y, int(c)])
-    summary = summarise(rewards, strategies)
+    summary = summarise(rewards, strategies, crashes)
     summary.update(
         system=system,
         noisy=noisy,
         turbo_settings=turbo,
+        max_crashes=args.max_crashes,
         robots=args.robots,
         wall_s=wall,
         workers=args.workers,
@@ -336,7 +366,8 @@ def main() -> None:
         means = " / ".join(f"{v:.4f}" for v in r["mean_best"].values())
         print(
             f"{st:<13} mean best after {'/'.join(map(str, r['mean_best']))} episodes: {means}; "
-            f"improved on θ_nom in {r['improved_share']:.1%} of studies; worst final {r['min_final']:.3f}"
+            f"improved on θ_nom in {r['improved_share']:.1%} of studies; worst final {r['min_final']:.3f}; "
+            f"tuning episodes crashed {r['tuning_crash_share']:.1%}"
         )
     for name, k, d in ((n, k, d) for n, v in summary.items() if "_minus_" in n for k, d in v.items()):
         print(

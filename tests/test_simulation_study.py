@@ -52,3 +52,23 @@ def test_a_head_start_is_compared_with_cold_turbo_and_every_other_strategy():
     assert pairs == ["turbo-nominal_minus_sobol", "turbo-nominal_minus_turbo", "turbo_minus_sobol"]
     assert np.isclose(summary["turbo-nominal_minus_turbo"][20]["mean"], 0.02)
     assert np.isclose(summary["turbo-nominal_minus_sobol"][5]["mean"], 0.07)
+
+
+def test_the_crash_share_counts_tuning_episodes_and_a_crash_variant_is_compared_with_cold_turbo():
+    rewards = _rewards(0.05)
+    for (i, s, st), ys in list(rewards.items()):
+        if st == "turbo":
+            rewards[(i, s, "turbo-budget")] = list(ys)
+    # every θ_nom episode crashed (it is no tuning episode); one tuning episode of each turbo study
+    crashes = {key: [True] + [k == 3 and key[2] == "turbo" for k in range(1, 20)] for key in rewards}
+    summary = study.summarise(rewards, ("turbo", "sobol", "turbo-budget"), crashes)
+    assert np.isclose(summary["turbo"]["tuning_crash_share"], 1 / 19)
+    assert summary["sobol"]["tuning_crash_share"] == summary["turbo-budget"]["tuning_crash_share"] == 0.0
+    assert np.isclose(summary["turbo-budget_minus_turbo"][20]["mean"], 0.0)
+    assert "turbo_minus_turbo-budget" not in summary
+
+
+def test_the_crash_variants_set_the_budget_or_the_constraint_and_keep_the_other_overrides():
+    assert study.variant_settings("turbo-budget", {"n_init": 2}, 3) == {"n_init": 2, "max_crashes": 3}
+    assert study.variant_settings("turbo-constraint", {}, 3) == {"crashes": "constraint"}
+    assert study.variant_settings("turbo", {"n_init": 2}, 3) == {"n_init": 2}
