@@ -19,6 +19,12 @@ per episode for each strategy, with the θ_nom reward as a reference line.
     .venv/bin/python bench/simulation_study.py --robots 4   # rounds of 4 robots (bench/batch_tuning.py compares)
     .venv/bin/python bench/simulation_study.py --first-instance 1000 --strategies turbo,sobol,optuna-tpe,optuna-gp
     .venv/bin/python bench/simulation_study.py --model models/wheelbot --strategies turbo,turbo-budget --max-crashes 1
+    .venv/bin/python bench/simulation_study.py --model models/wheelbot --from-csv A/rewards.csv --from-csv B/rewards.csv
+
+``--from-csv`` runs no study: it prints the summary of earlier runs' episodes, pooled (runs on
+disjoint instances make one larger set). Per strategy the crash figures count the tuning episodes
+(after θ_nom's): their crashed share, the studies with a crash, and the crashed share of the
+episodes after a study's first crash (what a budget of one crash acts on).
 """
 
 from __future__ import annotations
@@ -206,8 +212,13 @@ def summarise(
             "min_final": float(b[:, :, -1].min()),
         }
         if crashes is not None:
-            tuning = [c for (i, s, name), cs in crashes.items() if name == st for c in cs[1:]]
+            studies = [cs[1:] for (_, _, name), cs in crashes.items() if name == st]
+            tuning = [c for cs in studies for c in cs]
+            # what a budget of one crash changes: the episodes after a study's first tuning crash
+            after = [c for cs in studies if any(cs) for c in cs[cs.index(True) + 1 :]]
             out[st]["tuning_crash_share"] = float(np.mean(tuning)) if tuning else 0.0
+            out[st]["crashed_studies"] = sum(any(cs) for cs in studies)
+            out[st]["crash_share_after_first"] = float(np.mean(after)) if after else 0.0
     rng = np.random.default_rng(0)
     # TuRBO and each head start against every other strategy, paired per instance
     references = [a for a in ("turbo", *WARM_STARTS, *CRASH_VARIANTS) if a in strategies]
@@ -270,42 +281,9 @@ def plot(summary: dict, system: str, path: Path, noisy: bool) -> None:
     fig.savefig(path, dpi=120)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--instances", type=int, default=100)
-    ap.add_argument(
-        "--first-instance",
-        type=int,
-        default=0,
-        help="instances first … first+n−1: from 1000 on, plants that no default of TuRBO was chosen on (0–99)",
-    )
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--model", type=Path, default=ROOT / "models" / "cartpole")
-    ap.add_argument("--strategies", default="turbo,sobol", help=f"comma-separated, of {', '.join(STRATEGIES)}")
-    ap.add_argument("--turbo", default="{}", help="TurboSettings overrides as JSON (variants)")
-    ap.add_argument(
-        "--max-crashes", type=int, default=1, help="turbo-budget's crash budget (TurboSettings.max_crashes)"
-    )
-    ap.add_argument("--deterministic", action="store_true", help="noise-free episodes")
-    ap.add_argument(
-        "--robots", type=int, default=1, help="robots in lockstep: rounds of this many episodes, one ask of as many"
-    )
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--out", type=Path, default=ROOT / "paampc-data" / "simulation-study")
-    ap.add_argument("--figure", type=Path, default=None, help="default: docs/simulation_study_<system>.png")
-    args = ap.parse_args()
-    strategies = tuple(s for s in args.strategies.split(",") if s)
-    if not strategies or not set(strategies) <= set(STRATEGIES):
-        ap.error(f"--strategies takes {', '.join(STRATEGIES)}")
-    if not 1 <= args.robots <= 64:
-        ap.error("--robots takes 1 to 64 (what one ask may be for)")
-    turbo = json.loads(args.turbo)
-    args.out.mkdir(parents=True, exist_ok=True)
-    system = load_model_card(args.model).system
-    noisy = not args.deterministic
-    model = str(args.model)
-    t0 = time.perf_counter()
+def run_studies(args: argparse.Namespace, strategies: tuple[str, ...], turbo: dict, noisy: bool) -> tuple[dict, dict]:
+    """Every study of the run on ``args.workers`` processes: (rewards, crashes) per (instance, seed, strategy)."""
+    model, t0 = str(args.model), time.perf_counter()
     rewards: dict[tuple[int, int, str], list[float]] = {}
     crashes: dict[tuple[int, int, str], list[bool]] = {}
     with Pool(args.workers, initializer=_single_threaded) as pool:
@@ -333,10 +311,86 @@ def main() -> None:
             rewards[key], crashes[key] = ys, crashed
             # progress on stderr: a wheelbot study of 100 instances takes an hour
             print(f"{done}/{len(tasks)} studies done, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    return rewards, crashes
+
+
+CSV_HEADER = ["instance", "seed", "strategy", "episode", "reward", "crashed"]
+
+
+def read_csv(paths: list[Path], strategies: tuple[str, ...]) -> tuple[dict, dict]:
+    """(rewards, crashes) of ``strategies`` from earlier runs' rewards.csv, pooled (runs on
+    disjoint instances, or the same studies, which must then agree)."""
+    rewards: dict[tuple[int, int, str], dict[int, float]] = {}
+    crashes: dict[tuple[int, int, str], dict[int, bool]] = {}
+    for path in paths:
+        with open(path, newline="") as fh:
+            for row in csv.DictReader(fh):
+                if row["strategy"] not in strategies:
+                    continue
+                key = (int(row["instance"]), int(row["seed"]), row["strategy"])
+                k, y = int(row["episode"]), float(row["reward"])
+                if rewards.setdefault(key, {}).setdefault(k, y) != y:
+                    raise SystemExit(f"{path}: study {key} episode {k} differs from an earlier file's")
+                crashes.setdefault(key, {})[k] = row["crashed"] == "1"
+    missing = set(strategies) - {st for _, _, st in rewards}
+    if missing:
+        raise SystemExit(f"--from-csv: no episodes of {', '.join(sorted(missing))}")
+    return (
+        {key: [ys[k] for k in sorted(ys)] for key, ys in rewards.items()},
+        {key: [cs[k] for k in sorted(cs)] for key, cs in crashes.items()},
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--instances", type=int, default=100)
+    ap.add_argument(
+        "--first-instance",
+        type=int,
+        default=0,
+        help="instances first … first+n−1: from 1000 on, plants that no default of TuRBO was chosen on (0–99)",
+    )
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--model", type=Path, default=ROOT / "models" / "cartpole")
+    ap.add_argument("--strategies", default="turbo,sobol", help=f"comma-separated, of {', '.join(STRATEGIES)}")
+    ap.add_argument("--turbo", default="{}", help="TurboSettings overrides as JSON (variants)")
+    ap.add_argument(
+        "--max-crashes", type=int, default=1, help="turbo-budget's crash budget (TurboSettings.max_crashes)"
+    )
+    ap.add_argument("--deterministic", action="store_true", help="noise-free episodes")
+    ap.add_argument(
+        "--robots", type=int, default=1, help="robots in lockstep: rounds of this many episodes, one ask of as many"
+    )
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--out", type=Path, default=ROOT / "paampc-data" / "simulation-study")
+    ap.add_argument("--figure", type=Path, default=None, help="default: docs/simulation_study_<system>.png")
+    ap.add_argument(
+        "--from-csv",
+        type=Path,
+        action="append",
+        default=[],
+        help="no studies: the summary of earlier runs' rewards.csv (repeatable: pooled), --strategies of them",
+    )
+    args = ap.parse_args()
+    strategies = tuple(s for s in args.strategies.split(",") if s)
+    if not strategies or not set(strategies) <= set(STRATEGIES):
+        ap.error(f"--strategies takes {', '.join(STRATEGIES)}")
+    if not 1 <= args.robots <= 64:
+        ap.error("--robots takes 1 to 64 (what one ask may be for)")
+    turbo = json.loads(args.turbo)
+    args.out.mkdir(parents=True, exist_ok=True)
+    system = load_model_card(args.model).system
+    noisy = not args.deterministic
+    t0 = time.perf_counter()
+    if args.from_csv:
+        rewards, crashes = read_csv(args.from_csv, strategies)
+    else:
+        rewards, crashes = run_studies(args, strategies, turbo, noisy)
     wall = time.perf_counter() - t0
     with open(args.out / "rewards.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["instance", "seed", "strategy", "episode", "reward", "crashed"])
+        w.writerow(CSV_HEADER)
         for key in sorted(rewards):
             for k, (y, c) in enumerate(zip(rewards[key], crashes[key], strict=True)):
                 w.writerow([*key, k, y, int(c)])
@@ -355,7 +409,11 @@ def main() -> None:
         f"== simulation study ({system}, {'noisy' if noisy else 'noise-free'} episodes, TuRBO overrides {turbo}): "
         f"{summary['instances']} instances x {summary['seeds']} seeds x {summary['episodes']} episodes "
         f"({args.robots} per round), "
-        f"{wall:.0f} s on {args.workers} processes =="
+        + (
+            f"read from {len(args.from_csv)} runs' rewards.csv =="
+            if args.from_csv
+            else f"{wall:.0f} s on {args.workers} processes =="
+        )
     )
     print(
         f"θ_nom episode: mean {summary['initial_mean']:.3f}, min {summary['initial_min']:.3f}; "
@@ -367,7 +425,8 @@ def main() -> None:
         print(
             f"{st:<13} mean best after {'/'.join(map(str, r['mean_best']))} episodes: {means}; "
             f"improved on θ_nom in {r['improved_share']:.1%} of studies; worst final {r['min_final']:.3f}; "
-            f"tuning episodes crashed {r['tuning_crash_share']:.1%}"
+            f"tuning episodes crashed {r['tuning_crash_share']:.1%} ({r['crashed_studies']} studies with a crash; "
+            f"after a study's first crash {r['crash_share_after_first']:.1%})"
         )
     for name, k, d in ((n, k, d) for n, v in summary.items() if "_minus_" in n for k, d in v.items()):
         print(

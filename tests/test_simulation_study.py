@@ -6,6 +6,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 _spec = importlib.util.spec_from_file_location(
     "simulation_study", Path(__file__).resolve().parents[1] / "bench" / "simulation_study.py"
@@ -63,6 +64,8 @@ def test_the_crash_share_counts_tuning_episodes_and_a_crash_variant_is_compared_
     crashes = {key: [True] + [k == 3 and key[2] == "turbo" for k in range(1, 20)] for key in rewards}
     summary = study.summarise(rewards, ("turbo", "sobol", "turbo-budget"), crashes)
     assert np.isclose(summary["turbo"]["tuning_crash_share"], 1 / 19)
+    # every turbo study crashed once, at episode 3, and never after it
+    assert summary["turbo"]["crashed_studies"] == 18 and summary["turbo"]["crash_share_after_first"] == 0.0
     assert summary["sobol"]["tuning_crash_share"] == summary["turbo-budget"]["tuning_crash_share"] == 0.0
     assert np.isclose(summary["turbo-budget_minus_turbo"][20]["mean"], 0.0)
     assert "turbo_minus_turbo-budget" not in summary
@@ -72,3 +75,17 @@ def test_the_crash_variants_set_the_budget_or_the_constraint_and_keep_the_other_
     assert study.variant_settings("turbo-budget", {"n_init": 2}, 3) == {"n_init": 2, "max_crashes": 3}
     assert study.variant_settings("turbo-constraint", {}, 3) == {"crashes": "constraint"}
     assert study.variant_settings("turbo", {"n_init": 2}, 3) == {"n_init": 2}
+
+
+def test_earlier_runs_csvs_are_pooled_and_a_disagreeing_repeat_is_refused(tmp_path: Path) -> None:
+    header = ",".join(study.CSV_HEADER)
+    (tmp_path / "a.csv").write_text(f"{header}\n0,0,turbo,0,-0.5,0\n0,0,turbo,1,-0.4,1\n0,0,sobol,0,-0.5,0\n")
+    (tmp_path / "b.csv").write_text(f"{header}\n1,0,turbo,1,-0.2,0\n1,0,turbo,0,-0.3,0\n0,0,turbo,1,-0.4,1\n")
+    rewards, crashes = study.read_csv([tmp_path / "a.csv", tmp_path / "b.csv"], ("turbo",))
+    assert rewards == {(0, 0, "turbo"): [-0.5, -0.4], (1, 0, "turbo"): [-0.3, -0.2]}
+    assert crashes == {(0, 0, "turbo"): [False, True], (1, 0, "turbo"): [False, False]}
+    (tmp_path / "c.csv").write_text(f"{header}\n0,0,turbo,1,-0.1,0\n")
+    with pytest.raises(SystemExit, match="differs"):
+        study.read_csv([tmp_path / "a.csv", tmp_path / "c.csv"], ("turbo",))
+    with pytest.raises(SystemExit, match="optuna-tpe"):
+        study.read_csv([tmp_path / "a.csv"], ("turbo", "optuna-tpe"))
