@@ -45,17 +45,19 @@ from workers.model_card import load_model_card
 from workers.optuna_samplers import OPTUNA_STRATEGIES, optuna_suggest
 
 ROOT = Path(__file__).resolve().parents[1]
-WARM_STARTS = ("turbo-nominal", "turbo-sibling")
+WARM_STARTS = ("turbo-nominal", "turbo-sibling", "turbo-same")
 """TuRBO with a head start (StudyCreate.warm_start): from a NOMINAL_EPISODES-episode TuRBO study on
-the nominal plant (a simulation, one per seed), or from another instance's SIBLING_EPISODES-episode
-TuRBO study (a sibling robot: instance i + SIBLING_OFFSET)."""
+the nominal plant (a simulation, one per seed), from another instance's SIBLING_EPISODES-episode
+TuRBO study (a sibling robot: instance i + SIBLING_OFFSET), or from the same instance's earlier
+SIBLING_EPISODES-episode study under study seed + SAME_SEED_OFFSET (the same robot tuned before,
+other noise: a source on the same plant)."""
 CRASH_VARIANTS = ("turbo-budget", "turbo-constraint")
 """TuRBO with a crash budget (``max_crashes`` = ``--max-crashes``: the constraint GP once it is
 spent) and with every crash a constraint from the start (``crashes = "constraint"``)."""
 STRATEGIES = ("turbo", "sobol", *OPTUNA_STRATEGIES, *WARM_STARTS, *CRASH_VARIANTS)
 """paampc's, the peers a user might pick instead (Optuna's TPE and GP samplers), the head starts,
 the crash handlings."""
-NOMINAL_EPISODES, SIBLING_EPISODES, SIBLING_OFFSET = 100, 20, 500
+NOMINAL_EPISODES, SIBLING_EPISODES, SIBLING_OFFSET, SAME_SEED_OFFSET = 100, 20, 500, 50
 NOMINAL_STUDY = 999
 """The study-seed stand-in for the nominal plant's instance number."""
 CHECKPOINTS = (5, 10, 20)
@@ -160,9 +162,11 @@ def variant_settings(strategy: str, turbo: dict, max_crashes: int) -> dict:
 
 def _run(args: tuple) -> tuple[tuple[int, int, str], list[float], list[bool]]:
     instance, seed, strategy, episodes, model, turbo, noisy, robots, source, max_crashes = args
-    if strategy == "turbo-sibling":
-        sibling = run_study(instance + SIBLING_OFFSET, seed, "turbo", SIBLING_EPISODES, model, turbo, noisy)
-        source = told(sibling, model)
+    if strategy in ("turbo-sibling", "turbo-same"):
+        other, other_seed = (
+            (instance + SIBLING_OFFSET, seed) if strategy == "turbo-sibling" else (instance, seed + SAME_SEED_OFFSET)
+        )
+        source = told(run_study(other, other_seed, "turbo", SIBLING_EPISODES, model, turbo, noisy), model)
     plain = "turbo" if strategy in WARM_STARTS + CRASH_VARIANTS else strategy
     settings = variant_settings(strategy, turbo, max_crashes)
     ys, crashed, _ = run_study(instance, seed, plain, episodes, model, settings, noisy, robots, source)
@@ -257,6 +261,7 @@ def plot(summary: dict, system: str, path: Path, noisy: bool) -> None:
         "optuna-gp": "tab:purple",
         "turbo-nominal": "tab:cyan",
         "turbo-sibling": "tab:olive",
+        "turbo-same": "tab:gray",
         "turbo-budget": "tab:red",
         "turbo-constraint": "tab:pink",
     }
