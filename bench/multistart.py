@@ -191,7 +191,8 @@ def report_homotopy(name: str, legs: dict[str, list[Leg]], first_iterations: lis
     fixed = legs["fixed"]
     print(
         f"\n== {name}: homotopy steps, {len(fixed)} starts whose first solve converged "
-        f"(first solve: {np.mean(first_iterations):.0f} iterations on average) =="
+        f"(the first solve of all {len(first_iterations)} starts: "
+        f"{np.mean(first_iterations):.0f} iterations on average) =="
     )
     print("| steps | reached θ | iterations after the first solve | time | cost vs fixed: same / lower / higher |")
     print("|---|---|---|---|---|")
