@@ -7,7 +7,7 @@ from datetime import UTC, datetime
 from enum import StrEnum
 from typing import ClassVar, TypeVar
 
-from sqlalchemy import JSON, DateTime, ForeignKey, Integer, String, Text, UniqueConstraint, false, func, select
+from sqlalchemy import JSON, DateTime, ForeignKey, Integer, String, Text, UniqueConstraint, delete, false, func, select
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
 from workers.errors import NotFoundError
@@ -44,7 +44,13 @@ RowT = TypeVar("RowT", bound=Base)
 
 def get_or_not_found(s: Session, table: type[RowT], key: str, what: str, for_update: bool = False) -> RowT:
     """The row of ``table`` with primary key ``key``, else NotFoundError(``what``, ``key``) (a 404 at
-    the API); ``for_update``: locked until the transaction ends (SELECT … FOR UPDATE)."""
+    the API); ``for_update``: locked until the transaction ends (SELECT … FOR UPDATE; on SQLite
+    the whole database's write lock)."""
+    if for_update and s.get_bind().dialect.name == "sqlite":
+        # SQLite has no row lock: a write that touches no row takes the database's write lock,
+        # so that the read below is inside the write transaction and no other process's
+        # change can come in between (without it, six robots on two engines ran out of retries)
+        s.execute(delete(table).where(false()).execution_options(synchronize_session=False))
     row = s.get(table, key, with_for_update=for_update)
     if row is None:
         raise NotFoundError(what, key)

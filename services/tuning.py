@@ -55,8 +55,7 @@ WRITE_ATTEMPTS = 8
 """How often a change is run again after another process changed the study in between."""
 RETRY_BACKOFF_S = 0.005
 """First pause before a change runs again; doubled per attempt and jittered, so that two
-processes that keep colliding on one study fall out of step (without it, 8 attempts ran out
-in CI with six robots on two engines)."""
+processes that keep colliding on one study fall out of step."""
 SUGGESTION_WAIT_S = 120.0
 """How long an ask waits for the suggestion being computed for the study as it is, rather
 than computing it a second time (one TuRBO step: seconds at 1,000 trials)."""
@@ -92,9 +91,9 @@ class TuningEngine:
     def _changing(self, study_id: str, change: Callable[[], T]) -> T:
         """Run ``change`` (a read-modify-write of one study in one transaction, reading the study
         with ``_study(..., for_change=True)``) until it commits on the version it read. The lock orders
-        this process's changes of the study, the row lock other processes' (PostgreSQL); where
-        there is no row lock (SQLite reads outside the write transaction), the version catches
-        a change in between and the change runs again."""
+        this process's changes of the study, the row lock other processes' (PostgreSQL) or the
+        database's write lock (SQLite, see get_or_not_found); the version is the last guard:
+        a change that another process made in between makes this one run again."""
         for attempt in range(1, WRITE_ATTEMPTS + 1):
             try:
                 with self._lock(study_id):
