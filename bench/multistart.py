@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from workers.ocp import ParametricOcp
-from workers.solve import NlpResult, call_nlp
+from workers.solve import NlpResult, call_nlp, costs_agree
 from workers.systems import get_system
 
 VARIANTS = ("fixed", "direct", "coarser", "finer", "adaptive")
@@ -96,10 +96,6 @@ def finer(path: list[np.ndarray]) -> list[np.ndarray]:
 def coarser(path: list[np.ndarray]) -> list[np.ndarray]:
     """The path with every second intermediate point left out."""
     return [*path[:-1:2], path[-1]]
-
-
-def same(a: float, b: float, tol: float) -> bool:
-    return abs(a - b) <= tol * max(1.0, abs(b))
 
 
 def run_system(name: str, n_states: int, n_starts: int, seed: int) -> None:
@@ -163,7 +159,7 @@ def report_starts(name: str, default: int, min_agreeing: int, tol: float, starts
         for rows in starts.values():
             best_k = [min(c for _, c, _ in rows[i][:k]) for i in solved]
             ref = [best_all[i] for i in solved]
-            same_k = np.mean([same(b, a, tol) for b, a in zip(best_k, ref, strict=True)])
+            same_k = np.mean([costs_agree(b, a, tol) for b, a in zip(best_k, ref, strict=True)])
             excess = [(b - a) / max(1.0, abs(a)) for b, a in zip(best_k, ref, strict=True) if np.isfinite(b)]
             t = np.mean([sum(tt for _, _, tt in row[:k]) for row in rows])
             cells.append(f"{same_k:.0%} / {np.mean(excess):+.2%} / {t * 1e3:.0f} ms")
@@ -175,12 +171,12 @@ def report_starts(name: str, default: int, min_agreeing: int, tol: float, starts
             best, k = np.inf, 0
             for k, (ok, c, _) in enumerate(row[:default], start=1):
                 best = min(best, c)
-                if ok and sum(same(cc, best, tol) for o, cc, _ in row[:k] if o) >= min_agreeing:
+                if ok and sum(costs_agree(cc, best, tol) for o, cc, _ in row[:k] if o) >= min_agreeing:
                     break
             used.append(k)
             kept.append(best)
             times.append(sum(tt for _, _, tt in row[:k]))
-        share = np.mean([same(kept[i], best_all[i], tol) for i in solved])
+        share = np.mean([costs_agree(kept[i], best_all[i], tol) for i in solved])
         print(
             f"production rule, {v} (≤ {default} starts, stop once {min_agreeing} agree): {np.mean(used):.2f} starts, "
             f"the best of all {share:.0%}, {np.mean(times) * 1e3:.0f} ms per sample"
@@ -198,8 +194,8 @@ def report_homotopy(name: str, legs: dict[str, list[Leg]], first_iterations: lis
     print("|---|---|---|---|---|")
     for v, out in legs.items():
         both = [(a, b) for a, b in zip(out, fixed, strict=True) if a.converged and b.converged]
-        lower = sum(a.cost < b.cost and not same(a.cost, b.cost, tol) for a, b in both)
-        higher = sum(a.cost > b.cost and not same(a.cost, b.cost, tol) for a, b in both)
+        lower = sum(a.cost < b.cost and not costs_agree(a.cost, b.cost, tol) for a, b in both)
+        higher = sum(a.cost > b.cost and not costs_agree(a.cost, b.cost, tol) for a, b in both)
         vs = "" if v == "fixed" else f"{len(both) - lower - higher} / {lower} / {higher}"
         print(
             f"| {v} | {sum(x.converged for x in out)}/{len(out)} | {np.mean([x.iterations for x in out]):.1f} "

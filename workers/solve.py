@@ -196,6 +196,12 @@ def solve_along(
     return res
 
 
+def costs_agree(cost: float, best: float, tol: float) -> bool:
+    """Whether a start's ``cost`` is ``best``'s within the relative ``tol`` (absolute below |best| = 1):
+    the rule by which the multi-start's starts agree (OcpSettings.agree_tol)."""
+    return abs(cost - best) <= tol * max(1.0, abs(best))
+
+
 def solve_ocp(
     ocp: ParametricOcp,
     x0: np.ndarray,
@@ -233,7 +239,7 @@ def solve_ocp(
                 best = last
             if best is not None:
                 ok_costs = [r.cost for r in records if r.return_status in SUCCESS_STATUSES]
-                agreeing = sum(abs(c - best.cost) <= st.agree_tol * max(1.0, abs(best.cost)) for c in ok_costs)
+                agreeing = sum(costs_agree(c, best.cost, st.agree_tol) for c in ok_costs)
                 if agreeing >= st.min_agreeing:
                     break
         if best is not None:
