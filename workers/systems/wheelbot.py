@@ -327,7 +327,7 @@ class Wheelbot(System):
     # plants (what kept it up), and now and then a whole task run (~40 % of the samples)
     campaign_recipe = CampaignRecipe(
         first_samples={"task": 8800},
-        round_samples={"task": 4400},
+        round_samples={"task": 2200},
         rollout_steps=120,
         whole_task_share=0.07,
         shard_size=1100,
