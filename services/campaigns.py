@@ -304,10 +304,13 @@ class CampaignRunner:
         datasets = [j for r in rounds[: row.round + 1] for j in r["job_ids"]]
         if "training_ids" not in this:
             ids = []
+            warm = row.round > 0 and recipe.warm_start is not None
+            init_model_id = row.best_model_id if warm else None
+            epochs = max(1, round(recipe.epochs * recipe.warm_start)) if warm else recipe.epochs  # type: ignore[operator]
             for seed in range(recipe.seeds):
                 settings = TrainingSettings(
                     seed=seed,
-                    epochs=recipe.epochs,
+                    epochs=epochs,
                     batch_size=recipe.batch_size,
                     sobolev_weight=recipe.sobolev_weight,
                     sensitivity_smoothness=recipe.sensitivity_smoothness,
@@ -315,10 +318,17 @@ class CampaignRunner:
                 )
                 key = f"campaign-{row.id}-{row.round}-seed{seed}"
                 training, _ = self.store.trainings.create(
-                    datasets[-1], settings, False, self.models_root, key, also_dataset_ids=datasets[:-1]
+                    datasets[-1],
+                    settings,
+                    False,
+                    self.models_root,
+                    key,
+                    also_dataset_ids=datasets[:-1],
+                    init_model_id=init_model_id,
                 )
                 ids.append(training.id)
             this["training_ids"] = ids
+            this["init_model_id"] = init_model_id
             self.store.save(row.id, rounds=rounds)
         trainings = [self.store.trainings.get(t) for t in this["training_ids"]]
         if any(t.state in (RunState.QUEUED.value, RunState.RUNNING.value) for t in trainings):

@@ -108,10 +108,12 @@ def train_validate_save(
     settings: TrainingSettings,
     out_dir: Path,
     on_epoch: Callable[[dict], None] | None = None,
+    init_model: Path | None = None,
 ) -> tuple[ModelCard, Path]:
-    """Make one model version from ``data``: train with ``settings`` (see :func:`workers.training.train`),
-    validate in closed loop (``validation_instances`` 0 skips it), write the artifacts. Returns the
-    saved card and the path of its model.json."""
+    """Make one model version from ``data``: train with ``settings`` (see :func:`workers.training.train`;
+    ``init_model``: the model.json of a model to start from), validate in closed loop
+    (``validation_instances`` 0 skips it), write the artifacts. Returns the saved card and the path
+    of its model.json."""
     provenance = Provenance(
         datasets=tuple(data.metadata["datasets"]),
         dataset_rows=data.n_rows_total,
@@ -119,8 +121,10 @@ def train_validate_save(
         seed=settings.seed,
         code_version=data.metadata.get("code_version"),
         git_commit=_git_commit(),
+        init_model=None if init_model is None else str(init_model),
     )
-    model = train(data, settings, on_epoch=on_epoch, provenance=provenance)
+    init = None if init_model is None else load_model_card(init_model, field="init_model")
+    model = train(data, settings, on_epoch=on_epoch, provenance=provenance, init=init)
     card = model.card
     if settings.validation_instances > 0:
         card = replace(card, validation=validate_closed_loop(card, settings.validation()))

@@ -47,10 +47,12 @@ def _progress_path(out_dir: Path) -> Path:
     return out_dir / "progress.json"
 
 
-def run_training(dataset_dirs: list[str], settings: TrainingSettings, out_dir: str) -> dict:
-    """Body of the training task: train on the datasets together, validate in closed loop, write
-    the artifacts (:func:`services.model_store.train_validate_save`), reporting each epoch beside
-    the model."""
+def run_training(
+    dataset_dirs: list[str], settings: TrainingSettings, out_dir: str, init_model: str | None = None
+) -> dict:
+    """Body of the training task: train on the datasets together (from the model.json
+    ``init_model``, or from scratch), validate in closed loop, write the artifacts
+    (:func:`services.model_store.train_validate_save`), reporting each epoch beside the model."""
     from services.model_store import train_validate_save
     from services.training_data import load_training_data
 
@@ -65,7 +67,8 @@ def run_training(dataset_dirs: list[str], settings: TrainingSettings, out_dir: s
         tmp.write_text(json.dumps({**rec, "n_samples": len(data.states)}))
         os.replace(tmp, progress)
 
-    card, _ = train_validate_save(data, settings, out, on_epoch=report)
+    init = None if init_model is None else Path(init_model)
+    card, _ = train_validate_save(data, settings, out, on_epoch=report, init_model=init)
     return {
         "metrics": dict(card.metrics),
         "validation": card.validation,
@@ -92,10 +95,12 @@ class TrainingStore:
         models_root: Path,
         key: str | None,
         also_dataset_ids: Sequence[str] = (),
+        init_model_id: str | None = None,
     ) -> tuple[TrainingRow, bool]:
         """Queue a training with ``settings`` on a dataset with a finished shard, together with
         ``also_dataset_ids`` (each of the same system, with a finished shard; ``follow``: again as
-        the first dataset's new shards commit); returns (training, created). A repeat of an
+        the first dataset's new shards commit), from the networks of the model ``init_model_id`` (of
+        the same system) or from scratch; returns (training, created). A repeat of an
         idempotency ``key`` returns the first training (see create_once)."""
         also = list(dict.fromkeys(also_dataset_ids))
         request = {
@@ -103,6 +108,7 @@ class TrainingStore:
             **settings.model_dump(mode="json"),
             "follow": follow,
             "also_dataset_ids": also,
+            "init_model_id": init_model_id,
         }
         digest = request_hash(request)
 
@@ -111,6 +117,11 @@ class TrainingStore:
             for other in also:
                 if self._trainable(s, other, "also_dataset_ids").system != job.system:
                     raise InvalidInputError("also_dataset_ids", f"{other} is not a {job.system} dataset")
+            if init_model_id is not None:
+                init = get_or_not_found(s, ModelRow, init_model_id, "model")
+                if init.system != job.system:
+                    why = f"{init_model_id} is a {init.system} model, not {job.system}"
+                    raise InvalidInputError("init_model_id", why)
             tid = uuid.uuid4().hex[:16]
             row = TrainingRow(
                 id=tid,
@@ -321,8 +332,10 @@ class TrainingRunner:
                 uris = [self.store.jobs.get_job(d).dataset_uri for d in datasets]
                 if self.store.claim(row):  # else another runner took it first
                     settings = TrainingSettings.from_record(row.options)
+                    init_id = row.options.get("init_model_id")
+                    init = None if init_id is None else self.store.get_model(init_id).path
                     self._running[row.id] = training_task.remote(
-                        uris, settings, self.store.round_dir(row, row.rounds + 1)
+                        uris, settings, self.store.round_dir(row, row.rounds + 1), init
                     )
                 return
         if not self._running:

@@ -193,3 +193,23 @@ def test_a_training_on_several_datasets_reads_them_all(client, dataset_id):
     assert len(provenance["datasets"]) == 2 and provenance["dataset_rows"] == 36
     missing = client.post("/api/v1/trainings", json={**request, "also_dataset_ids": ["nope"]})
     assert missing.status_code == 404
+
+
+def test_a_training_starts_from_a_model_of_the_same_system(client, dataset_id):
+    """init_model_id: the training starts from that model's networks (its provenance names it); an
+    unknown model is 404, a model of another system (the shipped wheelbot's) 422 on the field."""
+    request = {"dataset_id": dataset_id, **TINY, "validation_instances": 0}
+    first = wait_training(client, client.post("/api/v1/trainings", json=request).json()["id"], {"succeeded", "failed"})
+    assert first["state"] == "succeeded", first["error"]
+    res = client.post("/api/v1/trainings", json={**request, "epochs": 2, "init_model_id": first["model_id"]})
+    assert res.status_code == 201, res.json()
+    warm = wait_training(client, res.json()["id"], {"succeeded", "failed"})
+    assert warm["state"] == "succeeded", warm["error"]
+    assert warm["options"]["init_model_id"] == first["model_id"]
+    provenance = client.get(f"/api/v1/models/{warm['model_id']}").json()["provenance"]
+    assert first["id"] in provenance["init_model"]  # the first training's model directory
+    assert client.get(f"/api/v1/models/{first['model_id']}").json()["provenance"]["init_model"] is None
+    assert client.post("/api/v1/trainings", json={**request, "init_model_id": "nope"}).status_code == 404
+    wheelbot = next(m["id"] for m in client.get("/api/v1/models").json()["items"] if m["system"] == "wheelbot")
+    res = client.post("/api/v1/trainings", json={**request, "init_model_id": wheelbot})
+    assert res.status_code == 422 and res.json()["errors"][0]["field"] == "init_model_id", res.json()

@@ -231,7 +231,8 @@ def test_a_campaign_flag_out_of_range_exits_2_before_any_request():
 def test_a_later_round_probes_its_model_and_focuses_its_task_runs_on_the_plants_it_failed(tmp_path):
     """bench/campaign.py on the point mass, held to two rounds by a target it cannot meet: round 1
     runs the best model on fresh probe plants first, then labels along its task runs (a share of
-    them on the probe's failed plants) and its runs from random states (DAgger)."""
+    them on the probe's failed plants) and its runs from random states (DAgger), and trains from
+    that model."""
     root = Path(__file__).resolve().parents[1]
     res = subprocess.run(
         [sys.executable, str(root / "bench" / "campaign.py"), "--system", "pointmass", "--plugins",
@@ -249,6 +250,13 @@ def test_a_later_round_probes_its_model_and_focuses_its_task_runs_on_the_plants_
         (row,) = db.execute("SELECT rounds FROM campaigns").fetchone()
         probe = json.loads(row)[1]["probe"]
         jobs = dict(db.execute("SELECT sampling, focus_plants FROM jobs WHERE policy_model IS NOT NULL").fetchall())
+        options = {tid: json.loads(o) for tid, o in db.execute("SELECT id, options FROM trainings")}
+    # round 1's trainings start from round 0's chosen model, for a quarter of the epochs (150)
+    first, later = json.loads(row)
+    assert first["init_model_id"] is None and later["init_model_id"] in first["model_ids"]
+    for tid in later["training_ids"]:
+        assert (options[tid]["init_model_id"], options[tid]["epochs"]) == (later["init_model_id"], 38)
+    assert all(options[tid]["epochs"] == 150 for tid in first["training_ids"])
     assert set(jobs) == {"task", "policy"}  # both of round 1's kinds driven by the best model
     assert probe["failed_plants"] and json.loads(jobs["task"]) == probe["failed_plants"]
     assert json.loads(jobs["policy"]) == []  # the focus is the task runs'

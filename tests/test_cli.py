@@ -117,6 +117,8 @@ def test_existing_dataset_with_other_arguments_is_refused(tmp_path):
             ["train", "--dataset", "{view}", "--out", "m", "--sensitivity-smoothness", "-1"],
             "--sensitivity-smoothness: Input should be greater than or equal to 0",
         ),
+        (["train", "--dataset", "{view}", "--out", "m", "--init-model", "/nowhere"], "cannot read a model at /nowhere"),
+        (["train", "--dataset", "{view}", "--out", "m", "--init-model", "{cartpole}"], "--init-model: {cartpole}"),
         (["training-view", "--dataset", "/nowhere", "--out", "v"], "--dataset: /nowhere is not a dataset directory"),
         (["training-view", "--dataset", "{tmp}", "--out", "v"], "has no committed shards"),
         (["robot-sim", "--study", "s", "--model", "/nowhere"], "cannot read a model at /nowhere"),
@@ -133,8 +135,9 @@ def test_a_missing_or_wrong_file_exits_2(args, message, tmp_path):
     file.write_text("not a directory")
 
     def fill(text: str) -> str:
-        view = Path(__file__).resolve().parents[1] / "data" / "wheelbot" / "task-view"
-        return text.format(file=file, tmp=tmp_path, view=view)
+        root = Path(__file__).resolve().parents[1]
+        view, cartpole = root / "data" / "wheelbot" / "task-view", root / "models" / "cartpole"
+        return text.format(file=file, tmp=tmp_path, view=view, cartpole=cartpole)
 
     res = paampc(*map(fill, args), cwd=tmp_path)
     assert_fails_with(res, 2, fill(message))

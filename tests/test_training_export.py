@@ -396,3 +396,29 @@ def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, m
     alone = held_out_metrics(model.card, data.states[:1], data.u0[:1], data.g0[:1])
     assert alone["rmse_u"] > 0  # a network trained for a few epochs does not hit a sample exactly
     assert alone["rmse_u_rel"] == pytest.approx(alone["rmse_u"] / 1e-12)
+
+
+def test_a_warm_start_begins_where_its_model_ended_and_refuses_another_shape(dataset_dir, model):
+    """A training from a model keeps its normalisation and starts from its weights: one epoch at a
+    tiny learning rate ends where the model was, while a fresh one epoch is far off; a model of
+    other networks or another system cannot start it (InvalidInputError on init_model)."""
+    data = load_training_data(dataset_dir)
+    one = SMALL_NETS.model_copy(update={"epochs": 1, "patience": 1, "action_lr": 1e-9, "sensitivity_lr": 1e-9})
+    warm = train(data, one, init=model.card)
+    fresh = train(data, one)
+    assert np.array_equal(warm.card.normalisation.input_scale, model.card.normalisation.input_scale)
+    assert warm.card.metrics["rmse_u"] == pytest.approx(model.card.metrics["rmse_u"], rel=1e-3)
+    theta = np.asarray(model.card.theta_nominal) * 1.2  # through G̃ too
+
+    def gap(card) -> float:
+        return max(
+            float(np.abs(AmpcPolicy(card)(x, theta) - AmpcPolicy(model.card)(x, theta)).max()) for x in data.states[:20]
+        )
+
+    assert gap(warm.card) < 1e-3 < 0.1 < gap(fresh.card)
+    with pytest.raises(InvalidInputError) as exc:
+        train(data, one.model_copy(update={"action_hidden": [16, 16]}), init=model.card)
+    assert exc.value.field == "init_model" and "action network" in str(exc.value)
+    with pytest.raises(InvalidInputError) as exc:
+        train(data, one, init=replace(model.card, system="pendulum"))
+    assert exc.value.field == "init_model"

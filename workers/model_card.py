@@ -198,6 +198,9 @@ class Provenance:
     """paampc version that synthesised the data."""
     git_commit: str | None
     """Commit of the code that trained; None where it is not a git checkout."""
+    init_model: str | None = None
+    """The model (its model.json) whose networks and normalisation the training started from; None:
+    from scratch."""
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> Provenance:
@@ -210,6 +213,7 @@ class Provenance:
             int(d["seed"]),
             d.get("code_version"),
             d.get("git_commit") or None,
+            d.get("init_model"),
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -220,6 +224,7 @@ class Provenance:
             "seed": self.seed,
             "code_version": self.code_version,
             "git_commit": self.git_commit,
+            "init_model": self.init_model,
         }
 
 

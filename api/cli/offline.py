@@ -127,13 +127,19 @@ def cmd_training_view(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from services.model_store import train_validate_save
     from services.training_data import load_training_data
+    from workers.model_card import load_model_card
 
     settings = settings_from_args(TrainingSettings, args)  # refused before any data is read
     for d in args.dataset:
         if not d.is_dir():
             raise InvalidInputError("--dataset", f"{d} is not a dataset directory ({missing_or_file(d)})")
     out = output_dir(args.out, "--out")  # before the training, not after it
+    init = None if args.init_model is None else args.init_model.resolve()
+    if init is not None:
+        load_model_card(init, field="--init-model")  # a wrong path is refused before any data is read
     data = load_training_data([d.resolve() for d in args.dataset])
+    if init is not None:
+        load_model_card(init, data.metadata["system"], field="--init-model")
 
     def show(rec: dict) -> None:
         if rec["epoch"] % 25 == 0:
@@ -144,15 +150,17 @@ def cmd_train(args: argparse.Namespace) -> int:
             )
 
     if args.seeds and len(args.seeds) > 1:
-        card, path = _train_and_select(data, settings, args.seeds, out, show)
+        card, path = _train_and_select(data, settings, args.seeds, out, show, init)
     else:
         settings = settings.model_copy(update={"seed": args.seeds[0]}) if args.seeds else settings
-        card, path = train_validate_save(data, settings, out, on_epoch=show)
+        card, path = train_validate_save(data, settings, out, on_epoch=show, init_model=init)
     print(json.dumps({"model": str(path), "metrics": card.metrics, "validation": card.validation}, indent=2))
     return 0
 
 
-def _train_and_select(data, settings: TrainingSettings, seeds: list[int], out: Path, show) -> tuple:
+def _train_and_select(
+    data, settings: TrainingSettings, seeds: list[int], out: Path, show, init: Path | None = None
+) -> tuple:
     """One model per seed (beside ``out``, then removed), the one the selection instances rank first
     (:func:`workers.campaign.selection_score` on the system's campaign targets, but the nominal
     margin, which would need the expert's episodes) saved in ``out`` with its closed-loop
@@ -173,7 +181,7 @@ def _train_and_select(data, settings: TrainingSettings, seeds: list[int], out: P
     try:
         for seed in seeds:
             only = settings.model_copy(update={"seed": seed, "validation_instances": 0})
-            cards[seed], _ = train_validate_save(data, only, places[seed], on_epoch=show)
+            cards[seed], _ = train_validate_save(data, only, places[seed], on_epoch=show, init_model=init)
             n = max(1, settings.validation_instances)
             figures[seed] = evaluate_set(cards[seed], 0, SELECTION, n).figures()
             print(f"seed {seed}: selection score {selection_score(figures[seed], targets):.4f}", flush=True)

@@ -111,6 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--out", type=Path, required=True, help="model directory to write")
     tr.add_argument(
+        "--init-model",
+        type=Path,
+        default=None,
+        help="a model directory (or its model.json) of the same system and networks to start from: a warm start "
+        "with its weights and normalisation (fewer --epochs suffice)",
+    )
+    tr.add_argument(
         "--seeds",
         type=_seed_list,
         default=None,

@@ -41,7 +41,13 @@ def create_training(
     """Queue a training on a dataset with at least one finished shard (else 409). With an
     ``Idempotency-Key`` a repeat returns the first training (200)."""
     row, created = service.trainings.create(
-        body.dataset_id, body.settings(), body.follow, service.models_root, idempotency_key, body.also_dataset_ids
+        body.dataset_id,
+        body.settings(),
+        body.follow,
+        service.models_root,
+        idempotency_key,
+        body.also_dataset_ids,
+        body.init_model_id,
     )
     if not created:
         response.status_code = 200

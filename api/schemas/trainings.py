@@ -44,6 +44,12 @@ class TrainingCreate(TrainingSettings, Strict):
         description="more datasets of the same system to train on together with dataset_id (each with a finished "
         "shard), as paampc train --dataset repeated",
     )
+    init_model_id: str | None = Field(
+        None,
+        pattern=ID_PATTERN,
+        description="a model of the same system, structure and networks to start from (a warm start: its weights "
+        "and normalisation), as paampc train --init-model; None: from scratch",
+    )
 
     def settings(self) -> TrainingSettings:
         """The training's settings, without the dataset and follow."""
@@ -86,6 +92,9 @@ class ProvenanceOut(BaseModel):
     seed: int
     code_version: str | None = Field(description="paampc version that synthesised the data")
     git_commit: str | None = Field(description="commit of the code that trained; None outside a git checkout")
+    init_model: str | None = Field(
+        None, description="the model.json whose weights and normalisation the training started from; None: from scratch"
+    )
 
 
 class ModelOut(FromRow):

@@ -142,6 +142,11 @@ class CampaignRecipe(Settings):
     """Upper bound on each training's epochs per network (early stopping)."""
     batch_size: JsonInt = Field(512, ge=1, le=1_000_000)
     """Each training's batch size."""
+    warm_start: float | None = Field(0.25, gt=0.0, le=1.0)
+    """A later round's trainings start from the best model so far (its weights and normalisation;
+    each seed keeps its own split and batches) and run at most this share of ``epochs``: the data
+    grows by a round's samples, so the model needs fitting again, not learning anew. None: from
+    scratch with ``epochs``, as in round 0."""
     sobolev_weight: float = Field(0.0, ge=0.0, le=1e3)
     """Each training's Sobolev weight (TrainingSettings.sobolev_weight)."""
     sensitivity_smoothness: float = Field(0.0, ge=0.0, le=1e3)

@@ -31,15 +31,17 @@ def fit_network(
     slope: Callable[..., Any] | None = None,
     slope_va: tuple[np.ndarray, ...] = (),
     slope_weight: float = 0.0,
+    init: Any = None,
 ):
     """AdamW with a cosine schedule and early stopping over ``n_train`` rows whose (inputs,
     targets, *extra) ``batch`` builds from row indices; returns (best model, history).
     ``slope(model, *extra)``: a loss term on the network's slope in the state (Ũ's Sobolev term,
     G̃'s smoothness) added with ``slope_weight`` (and on the validation rows, with ``slope_va``),
-    so that early stopping sees it too."""
+    so that early stopping sees it too. ``init``: a network of the same shape to start from (a
+    warm start) instead of a fresh one."""
     import torch
 
-    model = mlp(x_va.shape[1], y_va.shape[1], net)
+    model = init if init is not None else mlp(x_va.shape[1], y_va.shape[1], net)
     opt = torch.optim.AdamW(model.parameters(), lr=net.lr, weight_decay=st.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=st.epochs, eta_min=0.05 * net.lr)
     loss_fn = loss_function(st.loss)

@@ -77,6 +77,24 @@ def card_network(model, activation: str) -> Network:
     )
 
 
+def torch_network(net: Network):
+    """The torch MLP of :func:`mlp` with a card's network's weights copied in: the inverse of
+    :func:`card_network` (what π is rebuilt from, and what a warm-started training starts from)."""
+    import torch
+
+    skip = net.skip is not None
+    model = mlp(net.n_in, net.n_out, NetworkSettings(net.hidden, net.activation, skip=skip))
+    body = model.body if skip else model
+    linear = [m for m in body if isinstance(m, torch.nn.Linear)]
+    with torch.no_grad():
+        for m, w, b in zip(linear, net.weights, net.biases, strict=True):
+            m.weight.copy_(torch.tensor(np.asarray(w), dtype=torch.float64))
+            m.bias.copy_(torch.tensor(np.asarray(b), dtype=torch.float64))
+        if skip:
+            model.skip.weight.copy_(torch.tensor(np.asarray(net.skip), dtype=torch.float64))
+    return model
+
+
 def torch_policy(card: ModelCard):
     """π(s, θ) as a torch module (state (B, nx), θ (B, n_theta)) → u (B, nu), rebuilt from a
     card with its structure (see :class:`workers.policy.AmpcPolicy`): the reference the numpy,
@@ -88,27 +106,14 @@ def torch_policy(card: ModelCard):
 
     nu, nt = card.nu, card.n_theta
 
-    def build(net: Network):
-        skip = net.skip is not None
-        model = mlp(net.n_in, net.n_out, NetworkSettings(net.hidden, net.activation, skip=skip))
-        body = model.body if skip else model
-        linear = [m for m in body if isinstance(m, torch.nn.Linear)]
-        with torch.no_grad():
-            for m, w, b in zip(linear, net.weights, net.biases, strict=True):
-                m.weight.copy_(tensor(w))
-                m.bias.copy_(tensor(b))
-            if skip:
-                model.skip.weight.copy_(tensor(net.skip))
-        return model
-
     structure = card.structure
     residual = isinstance(structure, LqrResidualStructure)
 
     class Ampc(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.action = build(card.action_net)
-            self.sensitivity = build(card.sensitivity_net)
+            self.action = torch_network(card.action_net)
+            self.sensitivity = torch_network(card.sensitivity_net)
             self.angles = list(card.angle_states)
             self.nx = len(card.state_names)
             self.register_buffer("theta_nominal", tensor(card.theta_nominal))

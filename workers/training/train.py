@@ -20,13 +20,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from workers.errors import InvalidInputError
-from workers.model_card import ModelCard, Normalisation, Provenance
+from workers.model_card import ModelCard, Network, Normalisation, Provenance
 from workers.policy import state_features
 from workers.structures import PolicyStructure
 from workers.systems import System, get_system
 from workers.training.fit import StateSlopes, fit_network
 from workers.training.metrics import held_out_metrics
-from workers.training.networks import card_network
+from workers.training.networks import card_network, torch_network
 from workers.training.samples import STATS_CHUNK_ROWS, MirroredSamples, Moments, TrainingData
 from workers.training.settings import TrainingSettings
 from workers.training.structure import (
@@ -115,9 +115,14 @@ def train(
     settings: TrainingSettings,
     on_epoch: Callable[[dict], None] | None = None,
     provenance: Provenance | None = None,
+    init: ModelCard | None = None,
 ) -> TrainedModel:
     """Train Ũ and G̃ on ``data`` with ``settings`` (network fields left unset: the data's system's,
-    see :meth:`TrainingSettings.for_system`); deterministic for a seed (single-threaded torch)."""
+    see :meth:`TrainingSettings.for_system`); deterministic for a seed (single-threaded torch).
+
+    ``init``: a warm start, from a model of the same system, structure and networks (a campaign's
+    best model so far, trained on part of ``data``): both networks start from its weights and keep
+    its normalisation, so that its weights mean what they meant; else :class:`InvalidInputError`."""
     import torch
 
     meta = data.metadata
@@ -147,6 +152,9 @@ def train(
     nu, nt = data.g0.shape[1], data.g0.shape[2]
     labelled = LabelledRows(system, structure, samples, nu, nt)
     norm, std_u, std_g, state_spread = labelled.normalise()
+    if init is not None:
+        _check_warm_start(init, system, st, structure, control_dt)
+        norm = init.normalisation
     targets = Targets(norm, st.sensitivity_clip)
     # Jacobians per Ũ's scale and per spread of each state
     j_scale = np.asarray(norm.u_scale, float)[:, None] / state_spread[None, :]
@@ -190,6 +198,7 @@ def train(
         slopes.sobolev if sobolev else None,
         (x_va, jacobian_targets(data.dx0[va])) if sobolev else (),  # type: ignore[index]
         st.sobolev_weight,
+        torch_network(init.action_net) if init is not None else None,
     )
     smooth = st.sensitivity_smoothness > 0
     sens, hist_g = fit_network(
@@ -204,6 +213,7 @@ def train(
         slopes.smoothness if smooth else None,
         (x_va, draw_dtheta(len(va))) if smooth else (),
         st.sensitivity_smoothness,
+        torch_network(init.sensitivity_net) if init is not None else None,
     )
     train_time = time.perf_counter() - t0
 
@@ -232,3 +242,30 @@ def train(
     )
     state = {"action": action.state_dict(), "sensitivity": sens.state_dict()}
     return TrainedModel(replace(card, metrics=metrics), state)
+
+
+def _check_warm_start(
+    init: ModelCard, system: System, st: TrainingSettings, structure: PolicyStructure, control_dt: float
+) -> None:
+    """That ``init`` can start a training with settings ``st`` (filled for ``system``): the same
+    system, structure, period and networks (layers, activation, linear skip)."""
+    if init.system != system.name:
+        raise InvalidInputError("init_model", f"a {init.system} model cannot start a {system.name} training")
+    if type(init.structure) is not type(structure) or abs(init.control_dt - control_dt) > 1e-12:
+        raise InvalidInputError(
+            "init_model", f"its structure runs every {init.control_dt} s, this training's every {control_dt} s"
+        )
+    for name, net, want in (
+        ("action", init.action_net, st.action_network),
+        ("sensitivity", init.sensitivity_net, st.sensitivity_network),
+    ):
+        if _shape(net) != (tuple(want.hidden), want.activation, want.skip):
+            raise InvalidInputError(
+                "init_model",
+                f"its {name} network {_shape(net)} is not this training's {tuple(want.hidden)}, "
+                f"{want.activation}, skip {want.skip}",
+            )
+
+
+def _shape(net: Network) -> tuple[tuple[int, ...], str, bool]:
+    return tuple(net.hidden), net.activation, net.skip is not None
