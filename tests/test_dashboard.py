@@ -305,12 +305,15 @@ def test_campaign_pages_start_show_and_cancel_one(server, browser):
     figures |= {"nominal_plant_reward": -0.186, "expert_nominal_reward": -0.139, "mpc_nominal_reward": -0.0765}
     selection = {"m0": figures | {"score": 3.66}, "m1": figures | {"crash_free": 1.0, "score": 2.68}}
     tested = {**rounds[0], "test": figures, "core_hours": 2.59, "selection": selection, "model_id": "m0"}
+    tested |= {"training_ids": ["t0", "t1"], "init_model_id": "m9"}  # trained from a model, as a later round is
     service.campaigns.save(campaign_id, rounds=[tested, *rounds[1:]])
     browser.get(f"{base}/#/campaigns/{campaign_id}")
     row = wait_until(
         browser, lambda d: d.find_element(By.CSS_SELECTOR, "#rounds-table tbody tr[data-round='0']"), 30, "round 0"
     )
     assert "-0.186 (-0.139)" in row.text.replace("−", "-") and "93 %" in row.text
+    assert "t0, t1 from m9" in row.text
+    assert row.find_element(By.LINK_TEXT, "m9").get_attribute("href").endswith("#/models/m9")
     chosen = browser.find_element(By.CSS_SELECTOR, "#selection-table tbody tr[data-model='m0']")
     other = browser.find_element(By.CSS_SELECTOR, "#selection-table tbody tr[data-model='m1']")
     assert "(chosen)" in chosen.text and "3.66" in chosen.text

@@ -365,7 +365,7 @@ pages.campaign = (id) => ({
       table(["round", "labelled", "samples", "jobs", "trainings", "model", "crash-free", "success (true θ)", "gain [95 %]", "nominal plant (expert)", "core-h"],
         c.rounds.map((r) => h("tr", { dataset: { round: r.round } },
           h("td", { class: "num" }, r.round), h("td", {}, r.kind || "–"), h("td", { class: "num", title: r.samples_by_kind ? Object.entries(r.samples_by_kind).map(([k, n]) => `${k} ${n}`).join(", ") : "" }, r.samples_by_kind ? Object.values(r.samples_by_kind).join(" + ") : (r.samples ?? "–")),
-          h("td", {}, ...((r.job_ids || []).length ? r.job_ids.flatMap((j, i) => [i ? ", " : "", link(`#/jobs/${j}`, j)]) : ["–"])), h("td", {}, (r.training_ids || []).join(", ") || "–"),
+          h("td", {}, ...((r.job_ids || []).length ? r.job_ids.flatMap((j, i) => [i ? ", " : "", link(`#/jobs/${j}`, j)]) : ["–"])), h("td", {}, (r.training_ids || []).join(", ") || "–", ...(r.init_model_id ? [" from ", link(`#/models/${r.init_model_id}`, r.init_model_id)] : [])),
           h("td", {}, r.model_id ? link(`#/models/${r.model_id}`, r.model_id) : "–"),
           h("td", { class: "num" }, r.test ? `${num(100 * r.test.crash_free)} %` : "–"),
           h("td", { class: "num" }, r.test ? `${num(100 * r.test.success_true)} %` : "–"),
