@@ -400,7 +400,8 @@ def test_relative_errors_are_measured_against_the_training_spread(dataset_dir, m
 
 def test_a_warm_start_begins_where_its_model_ended_and_refuses_another_shape(dataset_dir, model):
     """A training from a model keeps its normalisation and starts from its weights: one epoch at a
-    tiny learning rate ends where the model was, while a fresh one epoch is far off; a model of
+    tiny learning rate ends where the model was, while a fresh one epoch is far off, and one that
+    makes it worse keeps where it began; a model of
     other networks or another system cannot start it (InvalidInputError on init_model)."""
     data = load_training_data(dataset_dir)
     one = SMALL_NETS.model_copy(update={"epochs": 1, "patience": 1, "action_lr": 1e-9, "sensitivity_lr": 1e-9})
@@ -416,6 +417,9 @@ def test_a_warm_start_begins_where_its_model_ended_and_refuses_another_shape(dat
         )
 
     assert gap(warm.card) < 1e-3 < 0.1 < gap(fresh.card)
+    # where it starts is a candidate of the early stopping: an epoch that wrecks it is not kept
+    wild = train(data, one.model_copy(update={"action_lr": 0.5, "sensitivity_lr": 0.5}), init=model.card)
+    assert gap(wild.card) == 0.0
     with pytest.raises(InvalidInputError) as exc:
         train(data, one.model_copy(update={"action_hidden": [16, 16]}), init=model.card)
     assert exc.value.field == "init_model" and "action network" in str(exc.value)

@@ -47,7 +47,21 @@ def fit_network(
     loss_fn = loss_function(st.loss)
     xv, yv = torch.from_numpy(x_va), torch.from_numpy(y_va)
     gen = torch.Generator().manual_seed(st.seed)
+
+    def held_out_loss() -> float:
+        model.eval()
+        with torch.no_grad():
+            val = float(loss_fn(model(xv), yv))
+        if slope is not None:  # needs autograd through the inputs, so outside no_grad
+            val += slope_weight * float(slope(model, *slope_va).detach())
+        return val
+
+    def weights() -> dict:
+        return {k: v.clone() for k, v in model.state_dict().items()}
+
     best, best_state, stale, history = math.inf, None, 0, []
+    if init is not None:  # where a warm start begins is a candidate too: it never ends worse on the held-out rows
+        best, best_state = held_out_loss(), weights()
     for epoch in range(st.epochs):
         model.train()
         perm = torch.randperm(n_train, generator=gen).numpy()
@@ -63,18 +77,13 @@ def fit_network(
             opt.step()
             total += float(loss.detach()) * len(idx)
         sched.step()
-        model.eval()
-        with torch.no_grad():
-            val = float(loss_fn(model(xv), yv))
-        if slope is not None:  # needs autograd through the inputs, so outside no_grad
-            val += slope_weight * float(slope(model, *slope_va).detach())
+        val = held_out_loss()
         record = {"network": name, "epoch": epoch, "train_loss": total / n_train, "val_loss": val}
         history.append(record)
         if on_epoch:
             on_epoch(record)
         if val < best - 1e-9:
-            best, stale = val, 0
-            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+            best, stale, best_state = val, 0, weights()
         else:
             stale += 1
             if stale >= st.patience:
