@@ -39,6 +39,7 @@ from workers.errors import ConflictError, InvalidInputError
 from workers.model_card import load_model_card
 from workers.systems import get_system
 from workers.training import TrainingSettings
+from workers.training.train import check_init_networks
 
 log = logging.getLogger("paampc.training")
 
@@ -122,6 +123,12 @@ class TrainingStore:
                 if init.system != job.system:
                     why = f"{init_model_id} is a {init.system} model, not {job.system}"
                     raise InvalidInputError("init_model_id", why)
+                # refused here, not as a failed training: the networks must match the settings'
+                check_init_networks(
+                    load_model_card(init.path, field="init_model_id"),
+                    settings.for_system(get_system(job.system)),
+                    "init_model_id",
+                )
             tid = uuid.uuid4().hex[:16]
             row = TrainingRow(
                 id=tid,

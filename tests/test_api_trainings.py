@@ -213,3 +213,7 @@ def test_a_training_starts_from_a_model_of_the_same_system(client, dataset_id):
     wheelbot = next(m["id"] for m in client.get("/api/v1/models").json()["items"] if m["system"] == "wheelbot")
     res = client.post("/api/v1/trainings", json={**request, "init_model_id": wheelbot})
     assert res.status_code == 422 and res.json()["errors"][0]["field"] == "init_model_id", res.json()
+    # the shipped cartpole's networks are 64 wide, these settings' 16: refused at the request
+    res = client.post("/api/v1/trainings", json={**request, "init_model_id": "shipped-cartpole"})
+    assert res.status_code == 422 and res.json()["errors"][0]["field"] == "init_model_id", res.json()
+    assert "action network" in res.json()["errors"][0]["reason"], res.json()

@@ -255,13 +255,19 @@ def _check_warm_start(
         raise InvalidInputError(
             "init_model", f"its structure runs every {init.control_dt} s, this training's every {control_dt} s"
         )
+    check_init_networks(init, st)
+
+
+def check_init_networks(init: ModelCard, st: TrainingSettings, field: str = "init_model") -> None:
+    """That ``init``'s two networks have the layers, activation and linear skip of settings ``st``
+    (filled by :meth:`TrainingSettings.for_system`), else :class:`InvalidInputError` on ``field``."""
     for name, net, want in (
         ("action", init.action_net, st.action_network),
         ("sensitivity", init.sensitivity_net, st.sensitivity_network),
     ):
         if _shape(net) != (tuple(want.hidden), want.activation, want.skip):
             raise InvalidInputError(
-                "init_model",
+                field,
                 f"its {name} network {_shape(net)} is not this training's {tuple(want.hidden)}, "
                 f"{want.activation}, skip {want.skip}",
             )
