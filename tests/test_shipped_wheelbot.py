@@ -1,5 +1,6 @@
-"""The wheelbot policy shipped in models/wheelbot: the robot's structure, the whole task on the
-nominal plant against the expert, and artifacts that agree (ONNX and the C export)."""
+"""The wheelbot policy shipped in models/wheelbot (a campaign's): the robot's structure, the whole
+task on the nominal plant against the expert, the adaptation, and artifacts that agree (ONNX and
+the C export)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from workers.systems.wheelbot import CONTROL_PERIOD, DEPLOYED_STRUCTURE
 MODEL = Path(__file__).resolve().parents[1] / "models" / "wheelbot"
 EXPERT_REWARD = -0.209
 """R_b of the receding-horizon MPC on the nominal plant through the task (README's table)."""
-INSTANCE = 18
+INSTANCE = 19
 
 
 @pytest.fixture(scope="module")
@@ -51,19 +52,22 @@ def test_the_stored_validation_covers_100_random_instances(policy):
     told_true, told_nominal = validation["instances_theta_true"], validation["instances_theta_nominal"]
     assert told_true["mean_reward"] > told_nominal["mean_reward"]
     assert told_true["crash_rate"] <= told_nominal["crash_rate"] <= 0.05
-    assert policy.card.settings["sensitivity_smoothness"] > 0  # what the whole step needs (README)
+    assert told_true["success_rate"] > told_nominal["success_rate"]
+    assert policy.card.settings["sensitivity_smoothness"] > 0  # what the whole step needs (docs/wheelbot.md)
 
 
-def test_told_the_true_theta_it_stays_up_where_told_theta_nominal_it_crashes(policy):
-    """Closed loop, the whole task: a random instance (bench seed 0, #18) on which the policy
-    crashes told θ_nom (6.9 s in) and stays up told the plant's true θ."""
+def test_told_the_true_theta_it_settles_the_task_where_told_theta_nominal_it_misses_it(policy):
+    """Closed loop, the whole task: a random instance (bench seed 0, #19) on which the policy
+    told θ_nom stays up but misses the yaw steps (settled 0.15 rad off, R_b −0.48) and told the
+    plant's true θ settles them (0.07 rad, R_b −0.18)."""
     system = get_system("wheelbot")
     rng = np.random.default_rng(0)
     theta_true = [system.random_instance(rng) for _ in range(INSTANCE + 1)][INSTANCE]
     plant, task = Plant(system, theta_true, control_dt=policy.card.control_dt), system.task()
-    nominal = task.outcome(task.run(plant, lambda s: policy(s, None)))
-    adapted = task.outcome(task.run(plant, lambda s: policy(s, plant.theta)))
-    assert nominal.crashed and not adapted.crashed
+    nominal, adapted = task.run(plant, lambda s: policy(s, None)), task.run(plant, lambda s: policy(s, plant.theta))
+    assert not task.outcome(nominal).crashed and not task.outcome(adapted).crashed
+    assert task.metrics(nominal)["settled_yaw_error"] > 0.1 > task.metrics(adapted)["settled_yaw_error"]
+    assert task.outcome(adapted).reward > task.outcome(nominal).reward + 0.1
 
 
 def test_onnx_and_c_agree_with_numpy(policy, tmp_path):
