@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Trains the wheelbot model made by hand before the campaigns (the one shipped before the
-# campaign's; its card: data/wheelbot/by-hand) from its training views (float32 copies of its two datasets' ok
-# rows, only the columns training reads): the committed ones in data/wheelbot/ by default, or
+# Trains the wheelbot model made by hand before the campaigns (shipped before the campaign's;
+# its card: data/wheelbot/by-hand) from its training views (float32 copies of its two datasets'
+# ok rows, only the columns training reads): the committed ones in data/wheelbot/ by default, or
 # those made from the datasets of docs/wheelbot.md's commands (DATA=their folder). It is the
-# baseline a campaign's model is compared with (scripts/compare-models.py); the shipped model
-# is the campaign's (scripts/reproduce-wheelbot-model.sh).
+# baseline a campaign's model is compared with (scripts/compare-models.py); the shipped model is
+# the campaign's (scripts/reproduce-wheelbot-model.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-venv.sh
