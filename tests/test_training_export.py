@@ -426,3 +426,40 @@ def test_a_warm_start_begins_where_its_model_ended_and_refuses_another_shape(dat
     with pytest.raises(InvalidInputError) as exc:
         train(data, one, init=replace(model.card, system="pendulum"))
     assert exc.value.field == "init_model"
+
+
+def test_revalidate_card_writes_a_validated_model_with_every_artifact(tmp_path):
+    """scripts/revalidate-card.py --out (how a campaign's model is shipped): the card's networks,
+    its validation on the test plants, and the weights, ONNX and C rebuilt from the card."""
+    import sys
+    from pathlib import Path
+
+    import onnxruntime as ort
+    import torch
+
+    from services.model_store import ARTIFACT_FILES
+    from workers.training.networks import torch_network
+
+    root = Path(__file__).resolve().parents[1]
+    script = [sys.executable, str(root / "scripts" / "revalidate-card.py")]
+    source, out = root / "models" / "cartpole", tmp_path / "shipped"
+    done = subprocess.run([*script, str(source), "--instances", "2", "--out", str(out)], timeout=600)
+    assert done.returncode == 0
+    assert all((out / name).is_file() for name in (*ARTIFACT_FILES, "model.json"))
+    card, original = load_model_card(out), load_model_card(source)
+    for net in ("action_net", "sensitivity_net"):
+        assert card.to_json()[net] == original.to_json()[net]
+    assert card.validation["instance_set"] == "test" and card.validation["instances_theta_nominal"]["episodes"] == 2
+    weights = torch.load(out / "weights.pt")
+    for name, net in (("action", card.action_net), ("sensitivity", card.sensitivity_net)):
+        for key, value in torch_network(net).state_dict().items():
+            assert torch.equal(weights[name][key], value)
+    policy = AmpcPolicy(card)
+    rng = np.random.default_rng(3)
+    states, thetas = rng.normal(size=(5, 4)), policy.theta_nominal + 0.1 * rng.normal(size=(5, card.n_theta))
+    got = ort.InferenceSession(str(out / "model.onnx")).run(None, {"state": states, "theta": thetas})[0]
+    np.testing.assert_allclose(got, [policy(s, t) for s, t in zip(states, thetas, strict=True)], atol=1e-9)
+    for bad, reason in ((["--instances", "0"], "at least 1"), ([], "has no model.json")):
+        where = str(tmp_path) if not bad else str(source)
+        wrong = subprocess.run([*script, where, *bad], capture_output=True, text=True, timeout=300)
+        assert wrong.returncode == 2 and reason in wrong.stderr
